@@ -1,0 +1,415 @@
+//! The planner: walks a strategy's plans in preference order and each plan's steps in
+//! dependency order, asks the grounding plugin where each step's prompt applies, decides
+//! (proceed, retry on a new frame, skip an optional step, or leave the plan for the next
+//! one), hands proceeding steps to a [`StepExecutor`], and records every decision.
+
+use crate::record::{RecordError, RunRecorder};
+use crate::strategy::{Plan, Step, Strategy, StrategyError, arms_name};
+use crate::{Frame, Grounding, GroundingError, GroundingPlugin, HeatmapSummary, StepId};
+use serde::Serialize;
+use serde_json::{Value, json};
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// A source of frames; the planner takes a new one for every grounding.
+pub trait FrameSource {
+    fn next_frame(&mut self) -> Result<Frame, FrameError>;
+}
+
+/// Why no frame could be had.
+#[derive(Debug, thiserror::Error)]
+#[error("frame source: {0}")]
+pub struct FrameError(pub String);
+
+/// The same image over and over, each time with a new frame id (a still scene).
+pub struct StaticFrames {
+    frame: Frame,
+}
+
+impl StaticFrames {
+    pub fn new(frame: Frame) -> Self {
+        Self { frame }
+    }
+}
+
+impl FrameSource for StaticFrames {
+    fn next_frame(&mut self) -> Result<Frame, FrameError> {
+        let out = self.frame.clone();
+        self.frame.id += 1;
+        Ok(out)
+    }
+}
+
+/// What the executor is given for one step.
+pub struct StepContext<'a> {
+    pub strategy: &'a Strategy,
+    pub plan: &'a Plan,
+    pub step: &'a Step,
+    pub frame: &'a Frame,
+    pub grounding: &'a Grounding,
+    pub attempt: u32,
+}
+
+/// The result of executing a step that did not fail outright.
+#[derive(Debug, Clone, PartialEq)]
+pub enum StepOutcome {
+    /// Done; `detail` goes into the record.
+    Done { detail: Value },
+    /// The step cannot be done from this grounding (e.g. no feasible grasp); the planner
+    /// retries, skips or takes the next plan as for low confidence.
+    Infeasible { reason: String, detail: Value },
+}
+
+/// An execution failure: the run stops, after [`StepExecutor::stop_all`].
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct ExecError(pub String);
+
+/// Turns a grounded step into action (grasp assignment, arm commands).
+pub trait StepExecutor {
+    /// Name for the record.
+    fn name(&self) -> &str;
+    fn execute(&mut self, ctx: &StepContext<'_>) -> Result<StepOutcome, ExecError>;
+    /// Stop all motion; called before anything else when the run fails.
+    fn stop_all(&mut self, _reason: &str) {}
+}
+
+/// Executes nothing: grounding and decisions only.
+pub struct GroundOnly;
+
+impl StepExecutor for GroundOnly {
+    fn name(&self) -> &str {
+        "ground-only"
+    }
+    fn execute(&mut self, _ctx: &StepContext<'_>) -> Result<StepOutcome, ExecError> {
+        Ok(StepOutcome::Done { detail: Value::Null })
+    }
+}
+
+/// What the planner decided for one grounding.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Decision {
+    Proceed,
+    Retry,
+    Skip,
+    AbandonPlan,
+}
+
+/// Outcome of the whole run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RunOutcome {
+    Succeeded,
+    Failed,
+}
+
+/// One line of the run summary.
+#[derive(Debug, Clone, Serialize)]
+pub struct StepReport {
+    pub plan: String,
+    pub step: StepId,
+    pub prompt: String,
+    pub arms: String,
+    pub confidence: Option<f64>,
+    pub outcome: String,
+    pub detail: Value,
+    pub millis: f64,
+}
+
+/// The run as a whole, for the summary table.
+#[derive(Debug, Clone, Serialize)]
+pub struct RunSummary {
+    pub category: String,
+    pub plugin: String,
+    pub outcome: RunOutcome,
+    pub plan: Option<String>,
+    pub reason: Option<String>,
+    pub steps: Vec<StepReport>,
+}
+
+/// Errors that prevent a run from being carried out or recorded.
+#[derive(Debug, thiserror::Error)]
+pub enum PlannerError {
+    #[error(transparent)]
+    Strategy(#[from] StrategyError),
+    #[error(transparent)]
+    Record(#[from] RecordError),
+    #[error("writing heatmap {path}: {source}")]
+    Heatmap { path: PathBuf, source: std::io::Error },
+}
+
+/// Walks strategies with one plugin.
+pub struct Planner<'a> {
+    plugin: &'a dyn GroundingPlugin,
+    /// When set, each grounding's heatmap is written here as `<step>-<attempt>.npy`.
+    pub heatmap_dir: Option<PathBuf>,
+}
+
+#[derive(Serialize)]
+struct StepEvent<'a> {
+    plan: &'a str,
+    step: &'a StepId,
+    prompt: &'a str,
+    arms: &'a str,
+    regions: u8,
+    action: crate::strategy::Action,
+    attempt: u32,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    frame: Option<u64>,
+    plugin: &'a str,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    heatmap: Option<HeatmapSummary>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    heatmap_file: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    confidence: Option<f64>,
+    min_confidence: f64,
+    decision: Decision,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    reason: Option<String>,
+    timings_ms: Value,
+}
+
+fn round4(v: f32) -> f64 {
+    (f64::from(v) * 1e4).round() / 1e4
+}
+
+fn ms(t: Instant) -> f64 {
+    (t.elapsed().as_secs_f64() * 1e6).round() / 1e3
+}
+
+enum PlanEnd {
+    Completed,
+    Abandoned(String),
+    Failed(String),
+}
+
+impl<'a> Planner<'a> {
+    pub fn new(plugin: &'a dyn GroundingPlugin) -> Self {
+        Self { plugin, heatmap_dir: None }
+    }
+
+    /// Run `strategy` to completion, a plan switch or a failure.
+    #[tracing::instrument(skip_all, fields(category = %strategy.category, plugin = self.plugin.name()))]
+    pub fn run(
+        &self,
+        strategy: &Strategy,
+        frames: &mut dyn FrameSource,
+        executor: &mut dyn StepExecutor,
+        record: &mut RunRecorder,
+    ) -> Result<RunSummary, PlannerError> {
+        strategy.check_vocabulary(self.plugin.name(), self.plugin.vocabulary())?;
+        record.emit(
+            "run_started",
+            json!({
+                "category": strategy.category,
+                "strategy": strategy.source.display().to_string(),
+                "plugin": self.plugin.name(),
+                "weights_hash": self.plugin.weights_hash(),
+                "executor": executor.name(),
+                "plans": strategy.plans.iter().map(|p| &p.id).collect::<Vec<_>>(),
+            }),
+        )?;
+        let mut summary = RunSummary {
+            category: strategy.category.to_string(),
+            plugin: self.plugin.name().to_owned(),
+            outcome: RunOutcome::Failed,
+            plan: None,
+            reason: None,
+            steps: Vec::new(),
+        };
+        let mut reasons = Vec::new();
+        for plan in &strategy.plans {
+            record.emit("plan_started", json!({"plan": plan.id, "preference": plan.preference}))?;
+            match self.run_plan(strategy, plan, frames, executor, record, &mut summary)? {
+                PlanEnd::Completed => {
+                    record.emit("plan_completed", json!({"plan": plan.id}))?;
+                    summary.outcome = RunOutcome::Succeeded;
+                    summary.plan = Some(plan.id.clone());
+                    record.emit("run_finished", json!({"outcome": "succeeded", "plan": plan.id}))?;
+                    return Ok(summary);
+                }
+                PlanEnd::Abandoned(reason) => {
+                    tracing::info!(plan = %plan.id, %reason, "plan abandoned");
+                    record.emit("plan_abandoned", json!({"plan": plan.id, "reason": reason}))?;
+                    reasons.push(format!("plan {}: {reason}", plan.id));
+                }
+                PlanEnd::Failed(reason) => {
+                    executor.stop_all(&reason);
+                    tracing::warn!(plan = %plan.id, %reason, "run failed");
+                    record.emit("run_finished", json!({"outcome": "failed", "plan": plan.id, "reason": reason}))?;
+                    summary.reason = Some(reason);
+                    return Ok(summary);
+                }
+            }
+        }
+        let reason = format!("no plan could be completed ({})", reasons.join("; "));
+        executor.stop_all(&reason);
+        record.emit("run_finished", json!({"outcome": "failed", "reason": reason}))?;
+        summary.reason = Some(reason);
+        Ok(summary)
+    }
+
+    fn run_plan(
+        &self,
+        strategy: &Strategy,
+        plan: &Plan,
+        frames: &mut dyn FrameSource,
+        executor: &mut dyn StepExecutor,
+        record: &mut RunRecorder,
+        summary: &mut RunSummary,
+    ) -> Result<PlanEnd, PlannerError> {
+        let mut skipped: Vec<&StepId> = Vec::new();
+        for step in &plan.steps {
+            let base = |attempt, frame, decision, reason: Option<String>| StepEvent {
+                plan: &plan.id,
+                step: &step.id,
+                prompt: step.prompt.as_str(),
+                arms: arms_name(step.arms),
+                regions: step.regions,
+                action: step.action,
+                attempt,
+                frame,
+                plugin: self.plugin.name(),
+                heatmap: None,
+                heatmap_file: None,
+                confidence: None,
+                min_confidence: round4(step.min_confidence),
+                decision,
+                reason,
+                timings_ms: json!({}),
+            };
+            if let Some(held) = step.continues.as_ref().filter(|c| skipped.contains(c)) {
+                let reason = format!("continues skipped step `{held}`");
+                record.emit("step", base(0, None, Decision::Skip, Some(reason.clone())))?;
+                summary.steps.push(report(plan, step, None, "skipped", json!(reason), 0.0));
+                skipped.push(&step.id);
+                continue;
+            }
+            let mut attempt = 0;
+            loop {
+                let t_frame = Instant::now();
+                let frame = match frames.next_frame() {
+                    Ok(f) => f,
+                    Err(e) => return Ok(PlanEnd::Failed(format!("step `{}`: {e}", step.id))),
+                };
+                let frame_ms = ms(t_frame);
+                let t_ground = Instant::now();
+                let grounding = match self.ground_one(&frame, step) {
+                    Ok(g) => g,
+                    Err(e) => return Ok(PlanEnd::Failed(format!("step `{}`: {e}", step.id))),
+                };
+                let ground_ms = ms(t_ground);
+                let heatmap_file = self.save_heatmap(step, attempt, &grounding)?;
+                let low = grounding.confidence < step.min_confidence;
+                let can_retry = attempt < step.retries;
+                let (decision, reason) = if !low {
+                    (Decision::Proceed, None)
+                } else {
+                    let why = format!("confidence {:.3} below {:.3}", grounding.confidence, step.min_confidence);
+                    (fallback_decision(step, can_retry), Some(why))
+                };
+                let mut ev = base(attempt, Some(frame.id), decision, reason.clone());
+                ev.heatmap = Some(grounding.heatmap.summary());
+                ev.heatmap_file = heatmap_file;
+                ev.confidence = Some(round4(grounding.confidence));
+                ev.timings_ms = json!({"frame": frame_ms, "ground": ground_ms});
+                record.emit("step", ev)?;
+                let conf = Some(round4(grounding.confidence));
+                let (decision, reason) = if decision == Decision::Proceed {
+                    let ctx = StepContext { strategy, plan, step, frame: &frame, grounding: &grounding, attempt };
+                    let t_exec = Instant::now();
+                    let outcome = executor.execute(&ctx);
+                    let exec_ms = ms(t_exec);
+                    match outcome {
+                        Ok(StepOutcome::Done { detail }) => {
+                            record.emit(
+                                "step_executed",
+                                json!({"plan": plan.id, "step": step.id, "outcome": "done", "detail": detail,
+                                       "timings_ms": {"execute": exec_ms}}),
+                            )?;
+                            summary.steps.push(report(plan, step, conf, "done", detail, ground_ms + exec_ms));
+                            break;
+                        }
+                        Ok(StepOutcome::Infeasible { reason, detail }) => {
+                            let decision = fallback_decision(step, can_retry);
+                            record.emit(
+                                "step_executed",
+                                json!({"plan": plan.id, "step": step.id, "outcome": "infeasible", "reason": reason,
+                                       "decision": decision, "detail": detail, "timings_ms": {"execute": exec_ms}}),
+                            )?;
+                            (decision, format!("infeasible: {reason}"))
+                        }
+                        Err(e) => {
+                            record.emit(
+                                "step_executed",
+                                json!({"plan": plan.id, "step": step.id, "outcome": "failed", "reason": e.0,
+                                       "timings_ms": {"execute": exec_ms}}),
+                            )?;
+                            summary.steps.push(report(plan, step, conf, "failed", json!(e.0), ground_ms + exec_ms));
+                            return Ok(PlanEnd::Failed(format!("step `{}`: {e}", step.id)));
+                        }
+                    }
+                } else {
+                    (decision, reason.unwrap_or_default())
+                };
+                match decision {
+                    Decision::Retry => attempt += 1,
+                    Decision::Skip => {
+                        summary.steps.push(report(plan, step, conf, "skipped", json!(reason), ground_ms));
+                        skipped.push(&step.id);
+                        break;
+                    }
+                    Decision::AbandonPlan | Decision::Proceed => {
+                        summary.steps.push(report(plan, step, conf, "abandoned", json!(reason), ground_ms));
+                        return Ok(PlanEnd::Abandoned(format!("step `{}`: {reason}", step.id)));
+                    }
+                }
+            }
+        }
+        Ok(PlanEnd::Completed)
+    }
+
+    fn ground_one(&self, frame: &Frame, step: &Step) -> Result<Grounding, GroundingError> {
+        let mut out = self.plugin.ground(frame, std::slice::from_ref(&step.prompt))?;
+        if out.len() != 1 {
+            return Err(GroundingError::Backend {
+                plugin: self.plugin.name().to_owned(),
+                reason: format!("asked 1 prompt, got {} answers", out.len()),
+            });
+        }
+        Ok(out.remove(0))
+    }
+
+    fn save_heatmap(&self, step: &Step, attempt: u32, g: &Grounding) -> Result<Option<String>, PlannerError> {
+        let Some(dir) = &self.heatmap_dir else { return Ok(None) };
+        let name = format!("{}-{attempt}.npy", step.id);
+        let path = dir.join(&name);
+        g.heatmap.write_npy(&path).map_err(|source| PlannerError::Heatmap { path, source })?;
+        Ok(Some(name))
+    }
+}
+
+fn fallback_decision(step: &Step, can_retry: bool) -> Decision {
+    if can_retry {
+        Decision::Retry
+    } else if step.optional {
+        Decision::Skip
+    } else {
+        Decision::AbandonPlan
+    }
+}
+
+fn report(plan: &Plan, step: &Step, confidence: Option<f64>, outcome: &str, detail: Value, millis: f64) -> StepReport {
+    StepReport {
+        plan: plan.id.clone(),
+        step: step.id.clone(),
+        prompt: step.prompt.to_string(),
+        arms: arms_name(step.arms).to_owned(),
+        confidence,
+        outcome: outcome.to_owned(),
+        detail,
+        millis,
+    }
+}

@@ -1,0 +1,12 @@
+# Dress: any sleeves are brought to the centre first (optional: many dresses have none),
+# then the dress is folded from the shoulders onto the hem.
+category: dress
+description: Optional sleeves to the centre, then shoulders onto the hem.
+min_confidence: 0.3
+plans:
+  - id: sleeves_then_half
+    steps:
+      - { id: grasp_sleeves, prompt: grasp_sleeve, arms: both, regions: 2, action: grasp, optional: true, min_confidence: 0.4 }
+      - { id: sleeves_to_center, prompt: put_center, arms: both, regions: 2, action: place, continues: grasp_sleeves }
+      - { id: grasp_shoulders, prompt: grasp_shoulder, arms: both, regions: 2, action: grasp, after: [sleeves_to_center], retries: 1 }
+      - { id: shoulders_to_hem, prompt: put_hem, arms: both, regions: 2, action: place, continues: grasp_shoulders }

@@ -1,0 +1,12 @@
+# Long pants: first one leg onto the other (pick on the right, place on the left), then the
+# folded pants from the waist down onto the legs.
+category: pants
+description: Right leg onto the left leg, then the waist onto the legs.
+min_confidence: 0.3
+plans:
+  - id: legs_then_waist
+    steps:
+      - { id: pick_right_leg, prompt: pick, arms: both, regions: 2, action: grasp, side: right }
+      - { id: place_on_left_leg, prompt: place, arms: both, regions: 2, action: place, side: left, continues: pick_right_leg }
+      - { id: grasp_waist, prompt: grasp_pantswaist, arms: both, regions: 2, action: grasp, after: [place_on_left_leg], retries: 1 }
+      - { id: waist_to_legs, prompt: put_pantslegs, arms: both, regions: 2, action: place, continues: grasp_waist }

@@ -1,0 +1,36 @@
+# Short-sleeved T-shirt, laid flat front down. Sleeves are folded onto the body, then the
+# shirt is folded in half from the shoulders down onto the hem.
+category: short_T-shirt
+description: Sleeves to the centre, then shoulders onto the hem.
+min_confidence: 0.3
+plans:
+  - id: sleeves_then_half
+    steps:
+      - id: grasp_sleeves
+        prompt: grasp_sleeve
+        arms: both
+        regions: 2
+        action: grasp
+        retries: 1
+        description: Both arms take one sleeve each.
+      - id: sleeves_to_center
+        prompt: put_center
+        arms: both
+        regions: 2
+        action: place
+        continues: grasp_sleeves
+        description: Lay both sleeves over the middle of the body.
+      - id: grasp_shoulders
+        prompt: grasp_shoulder
+        arms: both
+        regions: 2
+        action: grasp
+        after: [sleeves_to_center]
+        retries: 1
+      - id: shoulders_to_hem
+        prompt: put_hem
+        arms: both
+        regions: 2
+        action: place
+        continues: grasp_shoulders
+        description: Fold the top half down onto the hem.

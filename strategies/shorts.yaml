@@ -1,0 +1,16 @@
+# Shorts, two alternative plans. Plan A picks the two right regions and places them on the
+# two left ones (right to left). Plan B folds top to bottom: the waist onto the legs. Plan A
+# needs a confident grounding of both right regions; otherwise the planner takes plan B.
+category: shorts
+description: A) right regions onto left regions; B) waist onto the legs.
+plans:
+  - id: A
+    preference: 0
+    steps:
+      - { id: pick_right, prompt: pick, arms: both, regions: 2, action: grasp, side: right, min_confidence: 0.5 }
+      - { id: place_left, prompt: place, arms: both, regions: 2, action: place, side: left, continues: pick_right, min_confidence: 0.5 }
+  - id: B
+    preference: 1
+    steps:
+      - { id: grasp_waist, prompt: grasp_pantswaist, arms: both, regions: 2, action: grasp, side: top, min_confidence: 0.3, retries: 1 }
+      - { id: waist_to_legs, prompt: put_pantslegs, arms: both, regions: 2, action: place, side: bottom, continues: grasp_waist, min_confidence: 0.3 }

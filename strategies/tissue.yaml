@@ -1,0 +1,9 @@
+# Tissue: pulled out of its box by the exposed sheet and placed flat.
+category: tissue
+description: Pull a sheet out of the box and place it.
+min_confidence: 0.3
+plans:
+  - id: pull_out_and_place
+    steps:
+      - { id: pull_sheet, prompt: pull_out, arms: either, regions: 1, action: pull, retries: 2 }
+      - { id: place_sheet, prompt: place, arms: either, regions: 1, action: place, continues: pull_sheet }

@@ -1,0 +1,146 @@
+//! Scripted replays of several strategies, compared with golden run records checked in
+//! under `tests/golden/`. Set `AGDO_BLESS=1` to rewrite the golden files after a deliberate
+//! change, then review the diff.
+
+use crate::common::{agdo_in, repo, text};
+use agdo_core::planner::{GroundOnly, Planner, RunOutcome, RunSummary, StaticFrames};
+use agdo_core::record::{self, RunRecorder};
+use agdo_core::scripted::ScriptedPlugin;
+use agdo_core::strategy::StrategySource;
+use agdo_core::{Frame, GroundingPlugin};
+use serde_json::Value;
+
+fn replay(category: &str, script: &str) -> (RunSummary, Vec<Value>) {
+    let plugin = ScriptedPlugin::from_file(&repo(&format!("tests/scripts/{script}.yaml"))).unwrap();
+    let strategy = StrategySource::Embedded.load(category).unwrap();
+    let mut frames = StaticFrames::new(Frame::rgb_only(0, image::RgbImage::new(64, 64)));
+    let mut rec = RunRecorder::in_memory();
+    let summary = Planner::new(&plugin).run(&strategy, &mut frames, &mut GroundOnly, &mut rec).unwrap();
+    (summary, rec.events().to_vec())
+}
+
+fn check_golden(name: &str, events: &[Value]) {
+    let path = repo(&format!("tests/golden/{name}.jsonl"));
+    if std::env::var_os("AGDO_BLESS").is_some() {
+        let lines: Vec<String> = events.iter().map(|e| record::comparable(e).to_string()).collect();
+        std::fs::write(&path, lines.join("\n") + "\n").unwrap();
+    }
+    let golden = record::read_jsonl(&path).unwrap();
+    let diff = record::diff(&golden, events);
+    assert!(diff.is_empty(), "run differs from {}:\n{}", path.display(), diff.join("\n"));
+}
+
+fn decisions(events: &[Value]) -> Vec<(String, String)> {
+    events
+        .iter()
+        .filter(|e| e["event"] == "step")
+        .map(|e| (e["step"].as_str().unwrap().to_owned(), e["decision"].as_str().unwrap().to_owned()))
+        .collect()
+}
+
+fn pairs(v: &[(&str, &str)]) -> Vec<(String, String)> {
+    v.iter().map(|(a, b)| (a.to_string(), b.to_string())).collect()
+}
+
+#[test]
+fn short_tshirt_runs_its_plan_in_order() {
+    let (summary, events) = replay("short_T-shirt", "short_T-shirt");
+    assert_eq!(summary.outcome, RunOutcome::Succeeded);
+    assert_eq!(
+        decisions(&events),
+        pairs(&[
+            ("grasp_sleeves", "proceed"),
+            ("sleeves_to_center", "proceed"),
+            ("grasp_shoulders", "proceed"),
+            ("shoulders_to_hem", "proceed")
+        ])
+    );
+    // The heatmap summary of the first step sees the scripted left sleeve blob as the peak.
+    assert_eq!(events[2]["heatmap"]["peak"], serde_json::json!([8, 20]));
+    check_golden("short_T-shirt", &events);
+}
+
+#[test]
+fn shorts_fall_back_to_plan_b_when_plan_a_is_not_confident() {
+    let (summary, events) = replay("shorts", "shorts_fallback");
+    assert_eq!(summary.outcome, RunOutcome::Succeeded);
+    assert_eq!(summary.plan.as_deref(), Some("B"));
+    assert_eq!(
+        decisions(&events),
+        pairs(&[("pick_right", "abandon_plan"), ("grasp_waist", "proceed"), ("waist_to_legs", "proceed")])
+    );
+    let abandoned = events.iter().find(|e| e["event"] == "plan_abandoned").unwrap();
+    assert_eq!(abandoned["plan"], "A");
+    assert!(abandoned["reason"].as_str().unwrap().contains("confidence 0.300 below 0.500"));
+    check_golden("shorts_fallback", &events);
+}
+
+#[test]
+fn dress_skips_optional_sleeves_and_retries_shoulders() {
+    let (summary, events) = replay("dress", "dress_optional");
+    assert_eq!(summary.outcome, RunOutcome::Succeeded);
+    assert_eq!(
+        decisions(&events),
+        pairs(&[
+            ("grasp_sleeves", "skip"),
+            ("sleeves_to_center", "skip"),
+            ("grasp_shoulders", "retry"),
+            ("grasp_shoulders", "proceed"),
+            ("shoulders_to_hem", "proceed")
+        ])
+    );
+    // The retry grounds a new frame.
+    let frames: Vec<u64> =
+        events.iter().filter(|e| e["event"] == "step" && e["step"] == "grasp_shoulders").map(|e| e["frame"].as_u64().unwrap()).collect();
+    assert_eq!(frames.len(), 2);
+    assert!(frames[1] > frames[0]);
+    check_golden("dress_optional", &events);
+}
+
+#[test]
+fn tissue_fails_with_the_reason_after_its_retries() {
+    let (summary, events) = replay("tissue", "tissue_fail");
+    assert_eq!(summary.outcome, RunOutcome::Failed);
+    assert_eq!(
+        decisions(&events),
+        pairs(&[("pull_sheet", "retry"), ("pull_sheet", "retry"), ("pull_sheet", "abandon_plan")])
+    );
+    let reason = summary.reason.unwrap();
+    assert!(reason.contains("no plan could be completed"), "{reason}");
+    assert!(reason.contains("step `pull_sheet`: confidence 0.050 below 0.300"), "{reason}");
+    check_golden("tissue_fail", &events);
+}
+
+#[test]
+fn prompts_outside_the_plugin_vocabulary_are_refused_before_grounding() {
+    let dir = tempfile::tempdir().unwrap();
+    let script = dir.path().join("s.yaml");
+    std::fs::write(&script, "size: [8, 8]\nvocabulary: [pick, place]\nprompts: {}\n").unwrap();
+    let plugin = ScriptedPlugin::from_file(&script).unwrap();
+    assert_eq!(plugin.vocabulary().len(), 2);
+    let strategy = StrategySource::Embedded.load("short_T-shirt").unwrap();
+    let mut frames = StaticFrames::new(Frame::rgb_only(0, image::RgbImage::new(8, 8)));
+    let mut rec = RunRecorder::in_memory();
+    let err = Planner::new(&plugin).run(&strategy, &mut frames, &mut GroundOnly, &mut rec).unwrap_err();
+    assert!(err.to_string().contains("prompt `grasp_sleeve` is not in the vocabulary of plugin `scripted`"), "{err}");
+    assert!(rec.events().is_empty(), "nothing is recorded for a refused run");
+}
+
+#[test]
+fn plan_command_writes_record_and_heatmaps() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = agdo_in(
+        &repo("."),
+        &["plan", "--category", "towel", "--out", dir.path().to_str().unwrap()],
+    );
+    let (stdout, stderr) = text(&out);
+    assert!(out.status.success(), "{stdout}{stderr}");
+    assert!(stdout.contains("outcome: succeeded with plan quarter_fold"), "{stdout}");
+    let events = record::read_jsonl(&dir.path().join("record.jsonl")).unwrap();
+    assert_eq!(events.first().unwrap()["event"], "run_started");
+    assert_eq!(events.last().unwrap()["outcome"], "succeeded");
+    let heatmaps = std::fs::read_dir(dir.path().join("heatmaps")).unwrap().count();
+    assert_eq!(heatmaps, 4, "one heatmap per grounding");
+    let h = agdo_core::Heatmap::read_npy(&dir.path().join("heatmaps/pick_right-0.npy")).unwrap();
+    assert_eq!((h.width(), h.height()), (224, 224));
+}

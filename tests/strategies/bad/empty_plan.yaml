@@ -1,0 +1,4 @@
+category: towel
+plans:
+  - id: fold
+    steps: []

@@ -1,0 +1,6 @@
+category: towel
+plans:
+  - id: fold
+    steps:
+      - { id: pick_right, prompt: pick, arms: both, regions: 2, action: grasp }
+      - { id: place_left, prompt: place, arms: both, regions: 2, action: place, after: [pick_rigth] }

@@ -1,0 +1,5 @@
+category: towel
+plans:
+  - id: fold
+    steps:
+      - { id: pick_right, prompt: pick, arms: both, regions: 2, action: grasp, speed: 3 }
