@@ -15,7 +15,7 @@ build: setup
 	$(CARGO) build --release --bin agdo
 
 run: build
-	target/release/agdo plan --category short_T-shirt --out runs/demo
+	target/release/agdo demo --out runs/demo
 
 test: setup
 	$(CARGO) test --release --workspace

@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 
 mod cmd;
+mod organize;
 mod plugins;
 
 #[derive(Parser)]
@@ -19,6 +20,12 @@ enum Command {
     /// List, show, check and draw organizing strategies.
     #[command(subcommand)]
     Strategies(cmd::strategies::StrategiesCmd),
+    /// Organize one object: ground, plan grasps and move the arms, step by step.
+    Organize(Box<cmd::organize::OrganizeArgs>),
+    /// The main job: organize synthetic scenes of a few categories with simulated arms.
+    Demo(cmd::demo::DemoArgs),
+    /// Re-run a recorded organize run and report where the decisions differ.
+    Replay(cmd::replay::ReplayArgs),
     /// Walk a category's strategy with a grounding plugin and record every decision.
     Plan(cmd::plan::PlanArgs),
     /// Write a procedural AGDDO15-layout data set with RGB-D frames and annotations.
@@ -29,23 +36,41 @@ enum Command {
     Ground(cmd::ground::GroundArgs),
     /// Assign arms to grasp candidates of one step (Clarabel) and print the answer as JSON.
     Assign(cmd::assign::AssignArgs),
+    /// Serve a simulated pair of FR3 arms on the Zenoh command plane.
+    SimArms(cmd::sim_arms::SimArmsArgs),
+    /// Serve a grounding plugin over Zenoh for planners on other machines (`remote` plugin).
+    Serve(cmd::serve::ServeArgs),
+    /// Train OS-AGDO or OOAL on one-shot data (released recipe or `--recipe fixed`).
+    Train(Box<cmd::train::TrainArgs>),
+    /// Score a plugin on a data set's test split: KLD, SIM, NSS table, JSON and overlays.
+    Eval(cmd::eval::EvalArgs),
+    /// Run two plugins on the same test images: side-by-side pictures and a report.
+    Compare(cmd::compare::CompareArgs),
 }
 
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn,zenoh=error".into()),
         )
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Strategies(c) => cmd::strategies::run(c),
+        Command::Organize(a) => cmd::organize::run(*a),
+        Command::Demo(a) => cmd::demo::run(a),
+        Command::Replay(a) => cmd::replay::run(a),
         Command::Plan(a) => cmd::plan::run(a),
         Command::Synth(a) => cmd::synth::run(a),
         Command::Metrics(a) => cmd::metrics::run(a),
         Command::Ground(a) => cmd::ground::run(a),
         Command::Assign(a) => cmd::assign::run(a),
+        Command::SimArms(a) => cmd::sim_arms::run(a),
+        Command::Serve(a) => cmd::serve::run(a),
+        Command::Train(a) => cmd::train::run(*a),
+        Command::Eval(a) => cmd::eval::run(a),
+        Command::Compare(a) => cmd::compare::run(a),
     };
     match result {
         Ok(code) => code,

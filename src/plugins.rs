@@ -6,5 +6,6 @@ use agdo_core::PluginRegistry;
 pub fn registry() -> PluginRegistry {
     let mut registry = PluginRegistry::with_core_plugins();
     agdo_plugins::register(&mut registry);
+    agdo_robots::remote::register(&mut registry);
     registry
 }

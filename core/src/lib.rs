@@ -7,6 +7,7 @@
 //! It never links libtorch, OpenCV or zenoh, so it builds and tests in seconds.
 
 pub mod dataset;
+pub mod eval;
 pub mod frame;
 pub mod geometry;
 pub mod grasp;
@@ -14,6 +15,7 @@ pub mod grounding;
 pub mod heatmap;
 pub mod ids;
 pub mod metrics;
+pub mod overlay;
 pub mod planner;
 pub mod readers;
 pub mod record;

@@ -48,6 +48,10 @@ pub struct StepContext<'a> {
     pub frame: &'a Frame,
     pub grounding: &'a Grounding,
     pub attempt: u32,
+    /// Provenance for records: the plugin, its weights hash and the saved heatmap file.
+    pub plugin: &'a str,
+    pub weights_hash: Option<&'a str>,
+    pub heatmap_file: Option<&'a str>,
 }
 
 /// The result of executing a step that did not fail outright.
@@ -58,12 +62,30 @@ pub enum StepOutcome {
     /// The step cannot be done from this grounding (e.g. no feasible grasp); the planner
     /// retries, skips or takes the next plan as for low confidence.
     Infeasible { reason: String, detail: Value },
+    /// Ground the step again on a new frame (an operator asked for it); not a retry.
+    Reground { reason: String },
+    /// Leave the step out (an operator asked for it); steps continuing it are left out too.
+    Skipped { reason: String },
 }
 
 /// An execution failure: the run stops, after [`StepExecutor::stop_all`].
 #[derive(Debug, thiserror::Error)]
-#[error("{0}")]
-pub struct ExecError(pub String);
+#[error("{reason}")]
+pub struct ExecError {
+    pub reason: String,
+    /// What was done before the failure (e.g. the commands sent), for the record.
+    pub detail: Value,
+}
+
+impl ExecError {
+    pub fn new(reason: impl Into<String>) -> Self {
+        Self { reason: reason.into(), detail: Value::Null }
+    }
+
+    pub fn with_detail(reason: impl Into<String>, detail: Value) -> Self {
+        Self { reason: reason.into(), detail }
+    }
+}
 
 /// Turns a grounded step into action (grasp assignment, arm commands).
 pub trait StepExecutor {
@@ -72,6 +94,10 @@ pub trait StepExecutor {
     fn execute(&mut self, ctx: &StepContext<'_>) -> Result<StepOutcome, ExecError>;
     /// Stop all motion; called before anything else when the run fails.
     fn stop_all(&mut self, _reason: &str) {}
+    /// A plan was left for the next one: put down whatever it holds. An error fails the run.
+    fn plan_abandoned(&mut self, _plan: &Plan, _reason: &str) -> Result<Value, ExecError> {
+        Ok(Value::Null)
+    }
 }
 
 /// Executes nothing: grounding and decisions only.
@@ -232,8 +258,19 @@ impl<'a> Planner<'a> {
                 }
                 PlanEnd::Abandoned(reason) => {
                     tracing::info!(plan = %plan.id, %reason, "plan abandoned");
-                    record.emit("plan_abandoned", json!({"plan": plan.id, "reason": reason}))?;
-                    reasons.push(format!("plan {}: {reason}", plan.id));
+                    match executor.plan_abandoned(plan, &reason) {
+                        Ok(detail) => {
+                            record.emit("plan_abandoned", json!({"plan": plan.id, "reason": reason, "detail": detail}))?;
+                            reasons.push(format!("plan {}: {reason}", plan.id));
+                        }
+                        Err(e) => {
+                            executor.stop_all(&e.reason);
+                            let reason = format!("plan {}: putting down held cloth: {e}", plan.id);
+                            record.emit("run_finished", json!({"outcome": "failed", "plan": plan.id, "reason": reason}))?;
+                            summary.reason = Some(reason);
+                            return Ok(summary);
+                        }
+                    }
                 }
                 PlanEnd::Failed(reason) => {
                     executor.stop_all(&reason);
@@ -312,13 +349,25 @@ impl<'a> Planner<'a> {
                 };
                 let mut ev = base(attempt, Some(frame.id), decision, reason.clone());
                 ev.heatmap = Some(grounding.heatmap.summary());
+                let ev_heatmap_file = heatmap_file.clone();
                 ev.heatmap_file = heatmap_file;
                 ev.confidence = Some(round4(grounding.confidence));
                 ev.timings_ms = json!({"frame": frame_ms, "ground": ground_ms});
                 record.emit("step", ev)?;
                 let conf = Some(round4(grounding.confidence));
                 let (decision, reason) = if decision == Decision::Proceed {
-                    let ctx = StepContext { strategy, plan, step, frame: &frame, grounding: &grounding, attempt };
+                    let weights_hash = self.plugin.weights_hash();
+                    let ctx = StepContext {
+                        strategy,
+                        plan,
+                        step,
+                        frame: &frame,
+                        grounding: &grounding,
+                        attempt,
+                        plugin: self.plugin.name(),
+                        weights_hash: weights_hash.as_deref(),
+                        heatmap_file: ev_heatmap_file.as_deref(),
+                    };
                     let t_exec = Instant::now();
                     let outcome = executor.execute(&ctx);
                     let exec_ms = ms(t_exec);
@@ -341,13 +390,29 @@ impl<'a> Planner<'a> {
                             )?;
                             (decision, format!("infeasible: {reason}"))
                         }
+                        Ok(StepOutcome::Reground { reason }) => {
+                            record.emit(
+                                "step_executed",
+                                json!({"plan": plan.id, "step": step.id, "outcome": "reground", "reason": reason,
+                                       "timings_ms": {"execute": exec_ms}}),
+                            )?;
+                            continue;
+                        }
+                        Ok(StepOutcome::Skipped { reason }) => {
+                            record.emit(
+                                "step_executed",
+                                json!({"plan": plan.id, "step": step.id, "outcome": "skipped", "reason": reason,
+                                       "timings_ms": {"execute": exec_ms}}),
+                            )?;
+                            (Decision::Skip, reason)
+                        }
                         Err(e) => {
                             record.emit(
                                 "step_executed",
-                                json!({"plan": plan.id, "step": step.id, "outcome": "failed", "reason": e.0,
-                                       "timings_ms": {"execute": exec_ms}}),
+                                json!({"plan": plan.id, "step": step.id, "outcome": "failed", "reason": e.reason,
+                                       "detail": e.detail, "timings_ms": {"execute": exec_ms}}),
                             )?;
-                            summary.steps.push(report(plan, step, conf, "failed", json!(e.0), ground_ms + exec_ms));
+                            summary.steps.push(report(plan, step, conf, "failed", json!(e.reason), ground_ms + exec_ms));
                             return Ok(PlanEnd::Failed(format!("step `{}`: {e}", step.id)));
                         }
                     }

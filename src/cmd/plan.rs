@@ -24,6 +24,9 @@ pub struct PlanArgs {
     /// Weights of a learned plugin.
     #[arg(long)]
     pub weights: Option<PathBuf>,
+    /// Plugin-specific setting `key=value`; repeatable.
+    #[arg(long = "plugin-option", value_name = "KEY=VALUE", value_parser = super::organize::parse_option)]
+    pub plugin_options: Vec<(String, String)>,
     /// Colour image to ground on (default: a blank 224x224 view).
     #[arg(long)]
     pub image: Option<PathBuf>,
@@ -40,6 +43,7 @@ pub fn run(args: PlanArgs) -> Result<ExitCode> {
         weights: args.weights.clone(),
         script: args.script.clone(),
         category: Some(args.category.clone()),
+        options: args.plugin_options.iter().cloned().collect(),
         ..Default::default()
     };
     let plugin = crate::plugins::registry().create(&args.plugin, &cfg)?;

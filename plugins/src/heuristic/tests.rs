@@ -1,0 +1,156 @@
+//! Tests of the heuristic plugin on synthetic views of flat-laid objects, against their
+//! annotated interaction points.
+
+use super::*;
+use agdo_core::synth::{SynthConfig, generate_empty_view, generate_view};
+
+fn config() -> SynthConfig {
+    SynthConfig { width: 320, height: 240, seed: 2025, ..Default::default() }
+}
+
+fn plugin(category: Option<&str>) -> HeuristicPlugin {
+    HeuristicPlugin::from_config(&PluginConfig { category: category.map(str::to_owned), ..Default::default() }).unwrap()
+}
+
+/// Local maxima of at least half the map's maximum, at least `radius` pixels apart.
+fn peaks(map: &Heatmap, radius: usize) -> Vec<[f64; 2]> {
+    let (w, h) = (map.width(), map.height());
+    let floor = 0.5 * map.max();
+    let mut out = Vec::new();
+    for y in 0..h {
+        for x in 0..w {
+            let v = map.get(x, y);
+            if v < floor || v <= 0.0 {
+                continue;
+            }
+            let (x0, x1, y0, y1) =
+                (x.saturating_sub(radius), (x + radius).min(w - 1), y.saturating_sub(radius), (y + radius).min(h - 1));
+            let is_max = (y0..=y1).all(|yy| (x0..=x1).all(|xx| map.get(xx, yy) <= v));
+            if is_max && out.iter().all(|p: &[f64; 2]| (p[0] - x as f64).hypot(p[1] - y as f64) > radius as f64) {
+                out.push([x as f64, y as f64]);
+            }
+        }
+    }
+    out
+}
+
+fn nearest(p: [f64; 2], set: &[[f64; 2]]) -> f64 {
+    set.iter().map(|q| (q[0] - p[0]).hypot(q[1] - p[1])).fold(f64::INFINITY, f64::min)
+}
+
+/// Tolerance in units of the ground-truth kernel width (4.5 % of the object's larger side):
+/// two widths is where the ground truth falls to e^-2 = 14 % of its peak, i.e. the edge of
+/// the annotated region; on a 0.5 m object that is 4.5 cm, inside a sleeve end or a corner.
+const TOLERANCE_SIGMAS: f64 = 2.0;
+/// Bound on the mean error, in kernel widths: the peaks sit on the points, not just near them.
+const MEAN_SIGMAS: f64 = 0.5;
+
+#[test]
+fn heuristic_peaks_land_on_the_annotated_points() {
+    let categories = agdo_core::vocab::AGDDO15_CATEGORIES;
+    let mut worst: Vec<(f64, String)> = Vec::new();
+    let (mut total, mut within) = (0usize, 0usize);
+    for category in categories {
+        let p = plugin(Some(category));
+        for view in 1..=4 {
+            let v = generate_view(category, view, &config()).unwrap();
+            let prompts: Vec<Affordance> = v.annotations.points.keys().map(|a| Affordance::new(a).unwrap()).collect();
+            let answers = p.ground(&v.frame, &prompts).unwrap();
+            let sigma = v.annotations.sigma_px;
+            for g in &answers {
+                let truth = &v.annotations.points[g.prompt.as_str()];
+                let found = peaks(&g.heatmap, sigma.round().max(2.0) as usize);
+                let am = g.heatmap.argmax();
+                // The strongest answer lies on an annotated point, and every annotated point
+                // has a peak of its own.
+                let mut errors = vec![nearest([am[0] as f64, am[1] as f64], truth)];
+                errors.extend(truth.iter().map(|t| nearest(*t, &found)));
+                for e in errors {
+                    total += 1;
+                    let in_sigmas = e / sigma;
+                    if in_sigmas <= TOLERANCE_SIGMAS {
+                        within += 1;
+                    }
+                    worst.push((in_sigmas, format!("{category}#{view}/{}", g.prompt)));
+                }
+                assert!(g.confidence > 0.3, "{category}#{view}/{}: confidence {}", g.prompt, g.confidence);
+            }
+        }
+    }
+    worst.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let mean = worst.iter().map(|w| w.0).sum::<f64>() / worst.len() as f64;
+    eprintln!(
+        "heuristic landmark error: mean {mean:.2} sigma, {within}/{total} within {TOLERANCE_SIGMAS} sigma; worst {:?}",
+        &worst[..5]
+    );
+    assert_eq!(within, total, "worst cases (error in sigmas): {:?}", &worst[..5.min(worst.len())]);
+    assert!(mean <= MEAN_SIGMAS, "mean error {mean} sigma");
+}
+
+#[test]
+fn an_empty_table_gives_zero_confidence() {
+    let p = plugin(Some("towel"));
+    let all: Vec<Affordance> = agddo15_affordances();
+    for index in 0..4 {
+        let frame = generate_empty_view(index, &config()).unwrap();
+        for g in p.ground(&frame, &all).unwrap() {
+            assert!(g.confidence < 0.05, "empty table {index}: {} confidence {}", g.prompt, g.confidence);
+            assert!(g.heatmap.max() < 1e-6);
+        }
+    }
+}
+
+#[test]
+fn confidence_is_higher_for_the_right_category() {
+    let pick = [Affordance::new("pick").unwrap()];
+    for (truth, wrong) in [("towel", "short_T-shirt"), ("pants", "towel"), ("short_T-shirt", "tie"), ("socks", "hat")] {
+        let v = generate_view(truth, 1, &config()).unwrap();
+        let right = plugin(Some(truth)).analyse(&v.frame).unwrap().fit.unwrap().confidence;
+        let other = plugin(Some(wrong)).analyse(&v.frame).unwrap().fit.unwrap().confidence;
+        assert!(right > other + 0.2, "{truth}: {right} as itself vs {other} as {wrong}");
+        // Without a category the best fit is the true one.
+        assert_eq!(plugin(None).analyse(&v.frame).unwrap().fit.unwrap().category, truth);
+        let _ = plugin(Some(truth)).ground(&v.frame, &pick).unwrap();
+    }
+}
+
+#[test]
+fn pick_is_right_of_place() {
+    for category in ["towel", "pants", "shorts", "curtains", "cloth_sleeveless", "socks"] {
+        let v = generate_view(category, 3, &config()).unwrap();
+        let prompts = [Affordance::new("pick").unwrap(), Affordance::new("place").unwrap()];
+        let g = plugin(Some(category)).ground(&v.frame, &prompts).unwrap();
+        let (pick, place) = (g[0].heatmap.argmax(), g[1].heatmap.argmax());
+        assert!(pick[0] > place[0], "{category}: pick at {pick:?} is not right of place at {place:?}");
+    }
+}
+
+#[test]
+fn bad_configuration_and_prompts_are_errors() {
+    let e = HeuristicPlugin::from_config(&PluginConfig { category: Some("tshirt".into()), ..Default::default() })
+        .err()
+        .unwrap();
+    let text = e.to_string();
+    assert!(text.contains("tshirt") && text.contains("short_T-shirt"), "{text}");
+    let v = generate_view("towel", 1, &config()).unwrap();
+    let e = plugin(Some("towel")).ground(&v.frame, &[Affordance::new("grasp_sleve").unwrap()]).unwrap_err();
+    assert!(e.to_string().contains("did you mean `grasp_sleeve`"), "{e}");
+    // A prompt of the vocabulary that the category has no part for: no map, no confidence.
+    let g = plugin(Some("towel")).ground(&v.frame, &[Affordance::new("grasp_sleeve").unwrap()]).unwrap();
+    assert_eq!(g[0].confidence, 0.0);
+    assert_eq!(g[0].heatmap.max(), 0.0);
+    // A tiny image is refused, not a panic.
+    let tiny = Frame::rgb_only(0, image::RgbImage::new(8, 8));
+    assert!(matches!(plugin(Some("towel")).ground(&tiny, &[]), Err(GroundingError::BadFrame { .. })));
+}
+
+#[test]
+fn colour_only_frames_work_too() {
+    let mut v = generate_view("short_T-shirt", 2, &config()).unwrap();
+    v.frame.depth = None;
+    let prompts = [Affordance::new("grasp_sleeve").unwrap()];
+    let g = plugin(Some("short_T-shirt")).ground(&v.frame, &prompts).unwrap();
+    let am = g[0].heatmap.argmax();
+    let err = nearest([am[0] as f64, am[1] as f64], &v.annotations.points["grasp_sleeve"]);
+    assert!(err <= TOLERANCE_SIGMAS * v.annotations.sigma_px, "{err} px");
+}

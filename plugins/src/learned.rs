@@ -1,0 +1,283 @@
+//! The `os-agdo` and `ooal` grounding plugins: the adapter between the core
+//! [`GroundingPlugin`] contract and the tch networks of `models`. Per frame, the visual stage
+//! (DINOv2, merge, DefoSEM) and the ORB keypoints run once and are reused by every prompt
+//! asked of that frame (cache keyed on the frame id and its pixels); only the requested
+//! affordances go through the prompt learner, text encoder and decoder; OOAL's text features
+//! are computed once per model. OS-AGDO refines its maps with OEKFM (ORB on the grayscale
+//! 224x224 photo, not on the normalised tensor as the released code did) unless `no_oekfm`.
+//! Every libtorch or OpenCV failure comes back as a [`GroundingError`], never a panic.
+
+use crate::models::oekfm::{self, OrbParams};
+use crate::models::preprocess;
+use crate::models::{GroundingModel, ModelError, ModelKind, VisualFeatures};
+use agdo_core::{Affordance, Frame, Grounding, GroundingError, GroundingPlugin, Heatmap, PluginConfig, PluginRegistry};
+use std::sync::Mutex;
+use tch::{Device, Kind, Tensor};
+
+/// Register `os-agdo` and `ooal`.
+pub fn register(registry: &mut PluginRegistry) {
+    for kind in [ModelKind::OsAgdo, ModelKind::Ooal] {
+        registry.register(kind.name(), move |cfg| {
+            Ok(Box::new(LearnedPlugin::from_config(kind, cfg)?) as Box<dyn GroundingPlugin>)
+        });
+    }
+}
+
+/// Parse a device name: `cpu`, `cuda` or `cuda:N` (an error when CUDA is not available).
+pub fn parse_device(name: Option<&str>) -> Result<Device, String> {
+    match name.unwrap_or("cpu") {
+        "cpu" => Ok(Device::Cpu),
+        other => {
+            let index = match other.strip_prefix("cuda") {
+                Some("") => 0,
+                Some(rest) => rest
+                    .strip_prefix(':')
+                    .and_then(|n| n.parse::<usize>().ok())
+                    .ok_or_else(|| format!("unknown device `{other}`"))?,
+                None => return Err(format!("unknown device `{other}` (expected cpu, cuda or cuda:N)")),
+            };
+            if !tch::Cuda::is_available() || index >= tch::Cuda::device_count().max(0) as usize {
+                return Err(format!("device `{other}` is not available (CUDA devices: {})", tch::Cuda::device_count()));
+            }
+            Ok(Device::Cuda(index))
+        }
+    }
+}
+
+/// The answer for one prompt with both maps: the raw head output and, for OS-AGDO with OEKFM
+/// on, the refined one.
+#[derive(Debug, Clone)]
+pub struct StagedGrounding {
+    pub prompt: Affordance,
+    /// 224x224 raw heatmap (sigmoid of the head, before OEKFM).
+    pub raw: Heatmap,
+    /// 224x224 heatmap after OEKFM.
+    pub refined: Option<Heatmap>,
+}
+
+impl StagedGrounding {
+    /// The map the plugin answers with: refined when present.
+    pub fn answer(&self) -> &Heatmap {
+        self.refined.as_ref().unwrap_or(&self.raw)
+    }
+}
+
+/// What identifies a frame for the cache: its id, size and a hash of its pixels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct FrameKey {
+    id: u64,
+    width: u32,
+    height: u32,
+    pixels: u64,
+}
+
+impl FrameKey {
+    fn of(frame: &Frame) -> Self {
+        // FNV-1a over the pixels: cheap next to a forward pass, and catches a reused id.
+        let pixels = frame
+            .rgb
+            .as_raw()
+            .iter()
+            .fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3));
+        Self { id: frame.id, width: frame.rgb.width(), height: frame.rgb.height(), pixels }
+    }
+}
+
+struct FrameCache {
+    key: FrameKey,
+    visual: VisualFeatures,
+    keypoints: Option<Vec<[f32; 2]>>,
+}
+
+struct State {
+    model: GroundingModel,
+    frame: Option<FrameCache>,
+    /// OOAL text features of every channel (K, C), computed on first use.
+    ooal_text: Option<Tensor>,
+    fixed_keypoints: Option<Vec<[f32; 2]>>,
+}
+
+/// OS-AGDO or OOAL behind the grounding-plugin contract.
+pub struct LearnedPlugin {
+    kind: ModelKind,
+    vocabulary: Vec<Affordance>,
+    weights_hash: Option<String>,
+    use_oekfm: bool,
+    orb: OrbParams,
+    state: Mutex<State>,
+}
+
+impl LearnedPlugin {
+    /// Build from the typed plugin configuration (`weights` required; `precision`, `device`,
+    /// `no_oekfm`; option `orb_features` overrides the ORB keypoint budget).
+    pub fn from_config(kind: ModelKind, cfg: &PluginConfig) -> Result<Self, GroundingError> {
+        let plugin = kind.name().to_owned();
+        let path = cfg.weights.as_ref().ok_or_else(|| GroundingError::MissingConfig {
+            plugin: plugin.clone(),
+            what: "a weight file (--weights FILE.safetensors)".into(),
+        })?;
+        let weights_err =
+            |reason: String| GroundingError::Weights { plugin: plugin.clone(), path: path.clone(), reason };
+        let device = parse_device(cfg.device.as_deref())
+            .map_err(|reason| GroundingError::Backend { plugin: plugin.clone(), reason })?;
+        let model = GroundingModel::load(path, device, cfg.precision).map_err(|e| weights_err(e.to_string()))?;
+        if model.kind() != kind {
+            return Err(weights_err(format!("holds a `{}` model, not `{}`", model.kind().name(), kind.name())));
+        }
+        let mut orb = OrbParams::default();
+        if let Some(v) = cfg.options.get("orb_features") {
+            orb.features = v.parse().map_err(|_| GroundingError::Backend {
+                plugin: plugin.clone(),
+                reason: format!("option orb_features `{v}` is not a count"),
+            })?;
+        }
+        let mut plugin = Self::from_model(model, !cfg.no_oekfm).map_err(|e| weights_err(e.to_string()))?;
+        plugin.orb = orb;
+        Ok(plugin)
+    }
+
+    /// Wrap a model already in memory (e.g. a random one in tests, or one being trained).
+    pub fn from_model(model: GroundingModel, use_oekfm: bool) -> Result<Self, ModelError> {
+        let vocabulary = model
+            .affordances()
+            .iter()
+            .map(|a| Affordance::new(a).map_err(|e| ModelError::Config(format!("affordance name `{a}`: {e}"))))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Self {
+            kind: model.kind(),
+            vocabulary,
+            weights_hash: model.weights_hash().map(str::to_owned),
+            use_oekfm: use_oekfm && model.kind() == ModelKind::OsAgdo,
+            orb: OrbParams::default(),
+            state: Mutex::new(State { model, frame: None, ooal_text: None, fixed_keypoints: None }),
+        })
+    }
+
+    /// Use these keypoints for OEKFM instead of ORB (`None`: back to ORB).
+    pub fn set_fixed_keypoints(&self, keypoints: Option<Vec<[f32; 2]>>) {
+        if let Ok(mut state) = self.state.lock() {
+            state.fixed_keypoints = keypoints;
+            state.frame = None;
+        }
+    }
+
+    /// Whether OEKFM refines the answers.
+    pub fn uses_oekfm(&self) -> bool {
+        self.use_oekfm
+    }
+
+    fn backend(&self, e: impl std::fmt::Display) -> GroundingError {
+        GroundingError::Backend { plugin: self.kind.name().to_owned(), reason: e.to_string() }
+    }
+
+    /// Ground every prompt, returning the raw and the refined map of each.
+    #[tracing::instrument(skip_all, fields(plugin = self.kind.name(), frame = frame.id, prompts = prompts.len()))]
+    pub fn ground_stages(&self, frame: &Frame, prompts: &[Affordance]) -> Result<Vec<StagedGrounding>, GroundingError> {
+        self.check_prompts(prompts)?;
+        if frame.rgb.width() == 0 || frame.rgb.height() == 0 {
+            return Err(GroundingError::BadFrame {
+                plugin: self.kind.name().to_owned(),
+                reason: "the colour image is empty".into(),
+            });
+        }
+        if prompts.is_empty() {
+            return Ok(Vec::new());
+        }
+        let channels: Vec<i64> =
+            prompts.iter().filter_map(|p| self.vocabulary.iter().position(|v| v == p)).map(|i| i as i64).collect();
+        let mut state = self.state.lock().map_err(|_| self.backend("model state poisoned by an earlier failure"))?;
+        let _no_grad = tch::no_grad_guard();
+        let (raw, refined) = self.run(&mut state, frame, &channels).map_err(|e| self.backend(e))?;
+        let mut out = Vec::with_capacity(prompts.len());
+        for (i, prompt) in prompts.iter().enumerate() {
+            let raw_map = to_heatmap(&raw, i as i64).map_err(|e| self.backend(e))?;
+            let refined_map = match &refined {
+                Some(r) => Some(to_heatmap(r, i as i64).map_err(|e| self.backend(e))?),
+                None => None,
+            };
+            out.push(StagedGrounding { prompt: prompt.clone(), raw: raw_map, refined: refined_map });
+        }
+        Ok(out)
+    }
+
+    fn run(&self, state: &mut State, frame: &Frame, channels: &[i64]) -> Result<(Tensor, Option<Tensor>), ModelError> {
+        let key = FrameKey::of(frame);
+        if state.frame.as_ref().map(|c| c.key) != Some(key) {
+            let started = std::time::Instant::now();
+            let device = state.model.device();
+            let prepared = preprocess::prepare(&frame.rgb, device)?;
+            let visual = state.model.network().visual(&prepared.tensor, None)?;
+            let keypoints = match (&state.fixed_keypoints, self.use_oekfm) {
+                (_, false) => None,
+                (Some(fixed), true) => Some(fixed.clone()),
+                (None, true) => Some(oekfm::orb_keypoints(&prepared.rgb, &self.orb)?),
+            };
+            tracing::debug!(
+                ms = started.elapsed().as_secs_f64() * 1e3,
+                keypoints = keypoints.as_ref().map(Vec::len),
+                "visual stage"
+            );
+            state.frame = Some(FrameCache { key, visual, keypoints });
+        }
+        let started = std::time::Instant::now();
+        let model = &state.model;
+        let cache = state.frame.as_ref().ok_or_else(|| ModelError::Input("frame cache is empty".into()))?;
+        let net = model.network();
+        let text = match self.kind {
+            ModelKind::OsAgdo => net.text(channels, &cache.visual)?,
+            ModelKind::Ooal => {
+                if state.ooal_text.is_none() {
+                    let all: Vec<i64> = (0..net.config.n_affordances).collect();
+                    state.ooal_text = Some(net.text_features(&all)?);
+                }
+                let all = state.ooal_text.as_ref().ok_or_else(|| ModelError::Input("text cache is empty".into()))?;
+                let index = Tensor::f_from_slice(channels)?.f_to(all.device())?;
+                all.f_index_select(0, &index)?.f_unsqueeze(0)?
+            }
+        };
+        let decoded = net.decode(&text, &cache.visual)?;
+        let raw = net.heatmaps(&decoded, &cache.visual)?.f_select(0, 0)?;
+        let refined = match &cache.keypoints {
+            Some(kps) => Some(oekfm::refine(&raw, kps)?),
+            None => None,
+        };
+        tracing::debug!(ms = started.elapsed().as_secs_f64() * 1e3, prompts = channels.len(), "text, decoder and head");
+        Ok((raw, refined))
+    }
+}
+
+/// Channel `i` of (K, H, W) maps as a core heatmap.
+fn to_heatmap(maps: &Tensor, i: i64) -> Result<Heatmap, ModelError> {
+    let map = maps.f_select(0, i)?.f_to_kind(Kind::Float)?.f_to(Device::Cpu)?.f_contiguous()?;
+    let size = map.size();
+    let n = map.numel();
+    let mut data = vec![0f32; n];
+    map.f_copy_data(&mut data, n)?;
+    Heatmap::new(size[1] as usize, size[0] as usize, data).map_err(|e| ModelError::Input(e.to_string()))
+}
+
+impl GroundingPlugin for LearnedPlugin {
+    fn name(&self) -> &str {
+        self.kind.name()
+    }
+
+    fn vocabulary(&self) -> &[Affordance] {
+        &self.vocabulary
+    }
+
+    fn ground(&self, frame: &Frame, prompts: &[Affordance]) -> Result<Vec<Grounding>, GroundingError> {
+        Ok(self
+            .ground_stages(frame, prompts)?
+            .into_iter()
+            .map(|g| {
+                let heatmap = g.answer().clone();
+                let confidence = heatmap.max().clamp(0.0, 1.0);
+                Grounding { prompt: g.prompt, heatmap, confidence }
+            })
+            .collect())
+    }
+
+    fn weights_hash(&self) -> Option<String> {
+        self.weights_hash.clone()
+    }
+}

@@ -1,0 +1,174 @@
+//! The assembled grounding network of OS-AGDO (IROS 2025) or OOAL (CVPR 2024), split into
+//! stages that can be run and timed apart:
+//! `visual` (DINOv2, merge, and DefoSEM for OS-AGDO; once per frame), `text` (prompt learner
+//! and CLIP text transformer for the requested affordance channels only, then `lln_norm_2`),
+//! `decode` (the CLS-gated decoder) and `heatmaps` (the head, 224x224 raw maps). OEKFM is
+//! applied on top by the caller (`oekfm::refine`). No stage turns gradients off, so the same
+//! forward serves training.
+
+use super::ModelError;
+use super::clip_text::ClipText;
+use super::config::{ModelConfig, ModelKind};
+use super::decoder::{self, ClsGuidedDecoder};
+use super::defosem::DefoSem;
+use super::dinov2::DinoV2;
+use super::layers::{LayerNorm, TchResult};
+use super::merge::FeatureMerge;
+use super::prompt::PromptLearner;
+use super::tokenizer::ClipTokenizer;
+use tch::{Kind, Tensor, nn};
+
+/// Output of the visual stage for a batch of images.
+#[derive(Debug)]
+pub struct VisualFeatures {
+    /// Dense features (B, N, C): after DefoSEM for OS-AGDO.
+    pub dense: Tensor,
+    /// CLS feature (B, C).
+    pub cls: Tensor,
+}
+
+impl VisualFeatures {
+    /// A copy sharing storage (cheap), e.g. for a per-frame cache.
+    pub fn shallow_clone(&self) -> Self {
+        Self { dense: self.dense.shallow_clone(), cls: self.cls.shallow_clone() }
+    }
+}
+
+/// Every block of one model, with the end-of-text position of each affordance channel.
+#[derive(Debug)]
+pub struct GroundingNetwork {
+    pub config: ModelConfig,
+    pub dino: DinoV2,
+    pub merge: FeatureMerge,
+    pub sem: Option<DefoSem>,
+    pub prompt_learner: PromptLearner,
+    pub text_encoder: ClipText,
+    pub lln_norm_2: LayerNorm,
+    pub decoder: ClsGuidedDecoder,
+    /// End-of-text position per affordance channel, from the CLIP BPE tokens.
+    pub eot: Vec<i64>,
+}
+
+impl GroundingNetwork {
+    /// Create every variable under `root` with the upstream names; `affordances` (channel
+    /// order) give the end-of-text positions. With `unused_tensors`, also the stored but
+    /// unused upstream tensors (`mask_token`, decoder `self_attn` / `norm1`).
+    pub fn new(
+        root: &nn::Path,
+        cfg: &ModelConfig,
+        affordances: &[String],
+        tokenizer: &ClipTokenizer,
+        unused_tensors: bool,
+    ) -> Result<Self, ModelError> {
+        cfg.validate()?;
+        if affordances.len() as i64 != cfg.n_affordances {
+            return Err(ModelError::Config(format!(
+                "{} affordance names for {} channels",
+                affordances.len(),
+                cfg.n_affordances
+            )));
+        }
+        let eot = affordances
+            .iter()
+            .map(|a| tokenizer.eot_position(a, cfg.n_ctx, cfg.text.context_length))
+            .collect::<Result<Vec<_>, _>>()?;
+        let build = || -> TchResult<Self> {
+            Ok(Self {
+                config: cfg.clone(),
+                dino: DinoV2::new(&(root / "dino_model"), &cfg.dino, unused_tensors)?,
+                merge: FeatureMerge::new(root, cfg)?,
+                sem: match cfg.kind {
+                    ModelKind::OsAgdo => Some(DefoSem::new(&(root / "sem"), cfg)?),
+                    ModelKind::Ooal => None,
+                },
+                prompt_learner: PromptLearner::new(&(root / "prompt_learner"), cfg)?,
+                text_encoder: ClipText::new(&(root / "aff_text_encoder"), &cfg.text)?,
+                lln_norm_2: LayerNorm::new(&(root / "lln_norm_2"), cfg.dim, 1e-5)?,
+                decoder: ClsGuidedDecoder::new(&(root / "seg_decoder" / "decoder"), cfg, unused_tensors)?,
+                eot: Vec::new(),
+            })
+        };
+        let mut net = build()?;
+        net.eot = eot;
+        Ok(net)
+    }
+
+    /// Kind of the weights (Float or BFloat16).
+    pub fn kind(&self) -> Kind {
+        self.dino.kind()
+    }
+
+    /// Visual stage: normalised images (B, 3, 224, 224) -> dense and CLS features. `label`
+    /// (B, K, 224, 224) feeds DefoSEM (zeros when `None`, as at inference).
+    pub fn visual(&self, image: &Tensor, label: Option<&Tensor>) -> Result<VisualFeatures, ModelError> {
+        let blocks = self.dino.last_blocks(image, self.config.merge_layers)?;
+        let (dense, cls) = self.merge.forward(&blocks)?;
+        let dense = match &self.sem {
+            Some(sem) => sem.forward(&dense, label)?,
+            None => dense,
+        };
+        Ok(VisualFeatures { dense, cls })
+    }
+
+    fn check_channels(&self, channels: &[i64]) -> Result<(), ModelError> {
+        match channels.iter().find(|&&c| c < 0 || c >= self.config.n_affordances) {
+            Some(c) => {
+                Err(ModelError::Input(format!("affordance channel {c} outside 0..{}", self.config.n_affordances)))
+            }
+            None => Ok(()),
+        }
+    }
+
+    /// Text stage for affordance `channels`: (B, K, C) text features. OS-AGDO's prompts depend
+    /// on the image (Meta-Net of the mean DefoSEM feature); OOAL's do not (B rows repeat).
+    pub fn text(&self, channels: &[i64], visual: &VisualFeatures) -> Result<Tensor, ModelError> {
+        self.check_channels(channels)?;
+        let eot: Vec<i64> = channels.iter().map(|&c| self.eot[c as usize]).collect();
+        let b = visual.dense.size()[0];
+        match self.config.kind {
+            ModelKind::OsAgdo => {
+                let mut rows = Vec::new();
+                for i in 0..b {
+                    let feature = visual.dense.f_select(0, i)?.f_mean_dim([0i64].as_slice(), false, None::<Kind>)?;
+                    let prompts = self.prompt_learner.prompts(channels, Some(&feature))?;
+                    rows.push(self.lln_norm_2.forward(&self.text_encoder.forward(&prompts, &eot)?)?);
+                }
+                Ok(Tensor::f_stack(&rows, 0)?)
+            }
+            ModelKind::Ooal => {
+                let features = self.text_features(channels)?;
+                let k = features.size()[0];
+                Ok(features.f_unsqueeze(0)?.f_expand([b, k, self.config.dim], false)?)
+            }
+        }
+    }
+
+    /// OOAL text features (K, C) of `channels`, independent of the image.
+    pub fn text_features(&self, channels: &[i64]) -> Result<Tensor, ModelError> {
+        self.check_channels(channels)?;
+        if self.config.kind != ModelKind::Ooal {
+            return Err(ModelError::Config("OS-AGDO text features depend on the image".into()));
+        }
+        let eot: Vec<i64> = channels.iter().map(|&c| self.eot[c as usize]).collect();
+        let prompts = self.prompt_learner.prompts(channels, None)?;
+        self.lln_norm_2.forward(&self.text_encoder.forward(&prompts, &eot)?).map_err(Into::into)
+    }
+
+    /// Decoder stage: text features (B, K, C) -> decoded queries (B, K, C).
+    pub fn decode(&self, text: &Tensor, visual: &VisualFeatures) -> Result<Tensor, ModelError> {
+        self.decoder.forward(text, &visual.dense, &visual.cls)
+    }
+
+    /// Head: decoded queries -> raw heatmaps (B, K, 224, 224), f32 in (0, 1).
+    pub fn heatmaps(&self, decoded: &Tensor, visual: &VisualFeatures) -> Result<Tensor, ModelError> {
+        decoder::heatmaps(decoded, &visual.dense)
+    }
+
+    /// Every stage: images (B, 3, 224, 224) -> raw heatmaps of `channels`.
+    pub fn forward(&self, image: &Tensor, channels: &[i64], label: Option<&Tensor>) -> Result<Tensor, ModelError> {
+        let visual = self.visual(image, label)?;
+        let text = self.text(channels, &visual)?;
+        let decoded = self.decode(&text, &visual)?;
+        self.heatmaps(&decoded, &visual)
+    }
+}

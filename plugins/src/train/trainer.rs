@@ -1,0 +1,274 @@
+//! The training loop of the one-shot recipe (see the module above): one augmented one-shot
+//! example per iteration, BCE on all K maps, a Nesterov SGD step at the cosine learning rate,
+//! and at every evaluation point a checkpoint (`last.safetensors`) that is loaded back through
+//! the grounding plugin and scored on the test split, the best by KLD copied to
+//! `best.safetensors`. Every evaluation is appended to `train_log.jsonl` and written in full to
+//! `eval/iter_<n>.json`.
+
+use super::augment::{CropFlip, PreparedExample, example_for_iteration};
+use super::checkpoint::{self, TrainState};
+use super::optim::{LEARNING_RATE, NesterovSgd, cosine_lr};
+use super::{
+    BEST_CHECKPOINT, DEFAULT_ITERATIONS, EvalPoint, Init, LAST_CHECKPOINT, LOG_FILE, TrainError, TrainEvent,
+    TrainOptions, TrainSummary,
+};
+use crate::learned::LearnedPlugin;
+use crate::models::{GroundingModel, ModelKind, oekfm};
+use agdo_core::dataset::{CHANNELS, Dataset};
+use agdo_core::eval::{self, EvalReport};
+use agdo_core::vocab::AGDDO15_AFFORDANCES;
+use agdo_core::{PluginConfig, Precision};
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use tch::{Device, Reduction, Tensor};
+
+fn io_err(path: &Path, e: impl ToString) -> TrainError {
+    TrainError::Io { path: path.to_owned(), reason: e.to_string() }
+}
+
+fn device_name(device: Device) -> String {
+    match device {
+        Device::Cuda(i) => format!("cuda:{i}"),
+        _ => "cpu".to_owned(),
+    }
+}
+
+/// The starting model, the run state and the momentum buffers.
+fn start(opts: &TrainOptions) -> Result<(GroundingModel, TrainState, BTreeMap<String, Tensor>), TrainError> {
+    let fresh = |iterations: Option<u64>| -> Result<TrainState, TrainError> {
+        let total = iterations.unwrap_or(DEFAULT_ITERATIONS);
+        if total == 0 {
+            return Err(TrainError::Options("--iters must be at least 1".into()));
+        }
+        Ok(TrainState {
+            iter: 0,
+            total,
+            recipe: opts.recipe.unwrap_or_default(),
+            seed: opts.seed.unwrap_or(0),
+            best: None,
+        })
+    };
+    let (model, state, momentum) = match &opts.init {
+        Init::Weights(path) => {
+            (GroundingModel::load(path, opts.device, Precision::Fp32)?, fresh(opts.iterations)?, BTreeMap::new())
+        }
+        Init::Random(cfg) => {
+            let state = fresh(opts.iterations)?;
+            let names: Vec<String> = AGDDO15_AFFORDANCES.iter().map(|s| (*s).to_owned()).collect();
+            let cfg = crate::models::ModelConfig { kind: opts.kind, ..cfg.clone() };
+            (GroundingModel::random(&cfg, &names, opts.device, state.seed as i64)?, state, BTreeMap::new())
+        }
+        Init::Resume(path) => {
+            let loaded = checkpoint::load(path, opts.device)?;
+            let mut state = loaded.state;
+            let conflict = |what: &str, ours: String, theirs: String| {
+                TrainError::Options(format!(
+                    "{} was trained with {what} {theirs}; a resumed run keeps it (asked for {ours})",
+                    path.display()
+                ))
+            };
+            if let Some(r) = opts.recipe.filter(|r| *r != state.recipe) {
+                return Err(conflict("recipe", r.name().into(), state.recipe.name().into()));
+            }
+            if let Some(s) = opts.seed.filter(|s| *s != state.seed) {
+                return Err(conflict("seed", s.to_string(), state.seed.to_string()));
+            }
+            if let Some(total) = opts.iterations
+                && total != state.total
+            {
+                tracing::warn!(
+                    was = state.total,
+                    now = total,
+                    "resumed run changes its length: the cosine schedule moves"
+                );
+                state.total = total;
+            }
+            if state.iter >= state.total {
+                return Err(TrainError::Options(format!(
+                    "{} is at iteration {} of {}: nothing left to train (pass a larger --iters)",
+                    path.display(),
+                    state.iter,
+                    state.total
+                )));
+            }
+            (loaded.model, state, loaded.momentum)
+        }
+    };
+    if model.kind() != opts.kind {
+        return Err(TrainError::Options(format!(
+            "the starting weights are a `{}` model, not `{}`",
+            model.kind().name(),
+            opts.kind.name()
+        )));
+    }
+    if model.affordances().len() != CHANNELS {
+        return Err(TrainError::Options(format!(
+            "the model has {} affordance channels; AGDDO15 training data has {CHANNELS}",
+            model.affordances().len()
+        )));
+    }
+    Ok((model, state, momentum))
+}
+
+/// BCE between all K maps (after OEKFM for OS-AGDO) and the labels of one augmented example.
+fn loss_of(
+    model: &GroundingModel,
+    example: &PreparedExample,
+    cf: CropFlip,
+    state: &TrainState,
+    opts: &TrainOptions,
+) -> Result<Tensor, TrainError> {
+    let aug = example.augment(cf)?;
+    let channels: Vec<i64> = (0..model.config().n_affordances).collect();
+    let label = state.recipe.feeds_ground_truth().then_some(&aug.labels);
+    let heat = model.network().forward(&aug.image, &channels, label)?;
+    let pred = match model.kind() {
+        ModelKind::OsAgdo => oekfm::refine(&heat, &oekfm::orb_keypoints(&aug.rgb, &opts.orb)?)?,
+        ModelKind::Ooal => heat,
+    };
+    Ok(pred.f_binary_cross_entropy(&aug.labels, None::<Tensor>, Reduction::Mean)?)
+}
+
+/// Load a checkpoint through the plugin, as `agdo ground` would, and score the test split.
+fn evaluate(path: &Path, dataset: &Dataset, opts: &TrainOptions) -> Result<EvalReport, TrainError> {
+    let mut cfg =
+        PluginConfig { weights: Some(path.to_owned()), device: Some(device_name(opts.device)), ..Default::default() };
+    cfg.options.insert("orb_features".into(), opts.orb.features.to_string());
+    let plugin = LearnedPlugin::from_config(opts.kind, &cfg)?;
+    Ok(eval::evaluate_plugin(&plugin, dataset, |_| {})?)
+}
+
+struct Run<'a> {
+    opts: &'a TrainOptions,
+    dataset: Dataset,
+    log: std::fs::File,
+    last: PathBuf,
+    best_path: PathBuf,
+    best_written: bool,
+}
+
+impl Run<'_> {
+    /// Save, evaluate, keep the best; returns the evaluation point.
+    fn checkpoint_and_evaluate(
+        &mut self,
+        model: &GroundingModel,
+        state: &mut TrainState,
+        opt: &NesterovSgd,
+        train_loss: Option<f64>,
+        on_event: &mut dyn FnMut(TrainEvent<'_>),
+    ) -> Result<EvalPoint, TrainError> {
+        checkpoint::save(model, state, &opt.buffers, &self.last)?;
+        on_event(TrainEvent::Evaluating { iter: state.iter, images: self.dataset.test.len() });
+        let report = evaluate(&self.last, &self.dataset, self.opts)?;
+        let improved = state.iter > 0 && state.best.is_none_or(|(kld, _)| report.mean.kld < kld);
+        if improved {
+            state.best = Some((report.mean.kld, state.iter));
+            checkpoint::save(model, state, &opt.buffers, &self.last)?;
+            std::fs::copy(&self.last, &self.best_path).map_err(|e| io_err(&self.best_path, e))?;
+            self.best_written = true;
+        }
+        on_event(TrainEvent::Evaluated { iter: state.iter, report: &report, best: improved });
+        let point = EvalPoint {
+            iter: state.iter,
+            lr: cosine_lr(LEARNING_RATE, state.iter.max(1), state.total),
+            train_loss,
+            mean: report.mean,
+            best: improved,
+        };
+        let line = serde_json::to_string(&point).map_err(|e| io_err(&self.opts.out.join(LOG_FILE), e))?;
+        writeln!(self.log, "{line}").map_err(|e| io_err(&self.opts.out.join(LOG_FILE), e))?;
+        let eval_dir = self.opts.out.join("eval");
+        std::fs::create_dir_all(&eval_dir).map_err(|e| io_err(&eval_dir, e))?;
+        let full = eval_dir.join(format!("iter_{:06}.json", state.iter));
+        let text = serde_json::to_string_pretty(&report).map_err(|e| io_err(&full, e))?;
+        std::fs::write(&full, text).map_err(|e| io_err(&full, e))?;
+        Ok(point)
+    }
+}
+
+/// Train as `opts` says, reporting progress through `on_event`.
+#[tracing::instrument(skip_all, fields(model = opts.kind.name(), out = %opts.out.display()))]
+pub fn train(opts: &TrainOptions, mut on_event: impl FnMut(TrainEvent<'_>)) -> Result<TrainSummary, TrainError> {
+    std::fs::create_dir_all(&opts.out).map_err(|e| io_err(&opts.out, e))?;
+    let dataset = Dataset::open(&opts.data)?;
+    if dataset.one_shot.is_empty() {
+        return Err(TrainError::Options(format!("{}: no one-shot training examples", opts.data.display())));
+    }
+    let (model, mut state, momentum) = start(opts)?;
+    let prefixes = state.recipe.trainable_prefixes();
+    model.set_trainable(&prefixes)?;
+    let params: Vec<(String, Tensor)> =
+        model.variables_with_prefix(&prefixes).into_iter().filter(|(_, t)| t.requires_grad()).collect();
+    let parameters: i64 = params.iter().map(|(_, t)| t.numel() as i64).sum();
+    let examples = dataset
+        .one_shot
+        .iter()
+        .map(|entry| {
+            let ex = entry.load()?;
+            Ok(PreparedExample::new(ex.category.as_str(), &ex.rgb, &ex.heatmaps, opts.device)?)
+        })
+        .collect::<Result<Vec<_>, TrainError>>()?;
+    let mut opt = NesterovSgd { buffers: momentum, ..NesterovSgd::default() };
+    let log_path = opts.out.join(LOG_FILE);
+    let log =
+        std::fs::OpenOptions::new().create(true).append(true).open(&log_path).map_err(|e| io_err(&log_path, e))?;
+    let mut run = Run {
+        opts,
+        dataset,
+        log,
+        last: opts.out.join(LAST_CHECKPOINT),
+        best_path: opts.out.join(BEST_CHECKPOINT),
+        best_written: false,
+    };
+    let start_iter = state.iter;
+    on_event(TrainEvent::Started {
+        start: start_iter,
+        total: state.total,
+        trainable: params.len(),
+        parameters,
+        examples: examples.len(),
+    });
+    tracing::info!(start = start_iter, total = state.total, trainable = params.len(), parameters, "training");
+
+    let mut evaluations = Vec::new();
+    if start_iter == 0 && opts.eval_at_start {
+        evaluations.push(run.checkpoint_and_evaluate(&model, &mut state, &opt, None, &mut on_event)?);
+    }
+    let mut losses = Vec::new();
+    let mut since_eval = Vec::new();
+    let end = opts.stop_at.map_or(state.total, |s| s.clamp(start_iter, state.total));
+    for iter in start_iter + 1..=end {
+        let lr = cosine_lr(LEARNING_RATE, iter, state.total);
+        let example = &examples[example_for_iteration(state.seed, iter, examples.len())];
+        let loss = loss_of(&model, example, CropFlip::for_iteration(state.seed, iter), &state, opts)?;
+        NesterovSgd::zero_grad(&params)?;
+        loss.f_backward()?;
+        opt.step(&params, lr)?;
+        let value = loss.f_double_value(&[])?;
+        if !value.is_finite() {
+            return Err(TrainError::NonFiniteLoss { iter, loss: value });
+        }
+        state.iter = iter;
+        losses.push(value);
+        since_eval.push(value);
+        on_event(TrainEvent::Step { iter, total: state.total, loss: value, lr });
+        let due = opts.eval_every > 0 && iter % opts.eval_every == 0;
+        if due || iter == end {
+            let mean = since_eval.iter().sum::<f64>() / since_eval.len().max(1) as f64;
+            since_eval.clear();
+            evaluations.push(run.checkpoint_and_evaluate(&model, &mut state, &opt, Some(mean), &mut on_event)?);
+        }
+    }
+    let best_checkpoint = (run.best_written || run.best_path.is_file()).then(|| run.best_path.clone());
+    Ok(TrainSummary {
+        run_dir: opts.out.clone(),
+        start: start_iter,
+        total: state.total,
+        losses,
+        evaluations,
+        best: state.best,
+        last_checkpoint: run.last,
+        best_checkpoint,
+    })
+}

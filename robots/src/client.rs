@@ -1,0 +1,448 @@
+//! The planner's client of a dual-arm rig over the FR3 command plane. It declares the
+//! planner liveliness token (the drivers' deadman), checks every command against the safety
+//! envelope before anything is sent, sends it on the arm's command queryable and reads the
+//! immediate accept or reject (resending the same command id when no reply comes, which the
+//! drivers execute once), then awaits the outcome from the status stream with a deadline. A
+//! stale state stream or a vanished driver token fails the pending command with a typed error.
+
+use crate::plane::{
+    self, Action, ArmState, Command, CommandId, CommandReply, Lifecycle, PlaneError, RigKeys, StatusEvent, now_ms,
+};
+use crate::safety::{Refusal, SafetyEnvelope};
+use agdo_core::Arm;
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tokio::sync::watch;
+use zenoh::Session;
+use zenoh::query::ConsolidationMode;
+use zenoh::sample::SampleKind;
+
+/// Why a command did not end in success.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    #[error("{arm} arm: refused before sending: {0}", arm = .1)]
+    Refused(Refusal, Arm),
+    #[error("{arm} arm: command {id} rejected by the driver: {reason}")]
+    Rejected { arm: Arm, id: CommandId, reason: String },
+    #[error("{arm} arm: command {id} ended {status:?}: {reason} (errors: {errors:?})")]
+    Ended { arm: Arm, id: CommandId, status: Lifecycle, reason: String, errors: Vec<String> },
+    #[error("{arm} arm: no reply to command {id} after {attempts} attempts")]
+    NoReply { arm: Arm, id: CommandId, attempts: u32 },
+    #[error("{arm} arm: driver answered command {id} with an error: {reason}")]
+    ReplyError { arm: Arm, id: CommandId, reason: String },
+    #[error("{arm} arm: driver liveliness token vanished while command {id} was pending")]
+    DriverLost { arm: Arm, id: CommandId },
+    #[error("{arm} arm: state stream stale for {age_ms} ms while command {id} was pending")]
+    StateStale { arm: Arm, id: CommandId, age_ms: u64 },
+    #[error("{arm} arm: command {id} had no outcome by its deadline")]
+    DeadlineExceeded { arm: Arm, id: CommandId },
+    #[error("rig {rig}: {what} not ready within {timeout_ms} ms")]
+    NotReady { rig: String, what: String, timeout_ms: u64 },
+    #[error("zenoh {what}: {reason}")]
+    Zenoh { what: String, reason: String },
+    #[error(transparent)]
+    Plane(#[from] PlaneError),
+}
+
+impl ClientError {
+    /// The lifecycle status the driver reported, for commands that ended.
+    pub fn status(&self) -> Option<Lifecycle> {
+        match self {
+            ClientError::Rejected { .. } => Some(Lifecycle::Rejected),
+            ClientError::Ended { status, .. } => Some(*status),
+            _ => None,
+        }
+    }
+}
+
+fn zerr(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> ClientError {
+    let what = what.into();
+    move |e| ClientError::Zenoh { what, reason: e.to_string() }
+}
+
+/// How the client waits and checks.
+#[derive(Debug, Clone)]
+pub struct ClientOptions {
+    /// How long to wait for the immediate reply to one attempt.
+    pub reply_timeout: Duration,
+    /// How many times to resend a command (same id) whose reply did not come.
+    pub retries: u32,
+    /// State older than this fails a pending command.
+    pub state_stale_after: Duration,
+    /// How long `connect` waits for both drivers.
+    pub connect_timeout: Duration,
+    /// Time after a command's deadline to wait for the driver's own abort.
+    pub deadline_grace: Duration,
+    /// The envelope checked before sending.
+    pub envelope: SafetyEnvelope,
+}
+
+impl Default for ClientOptions {
+    fn default() -> Self {
+        Self {
+            reply_timeout: Duration::from_millis(1000),
+            retries: 2,
+            state_stale_after: Duration::from_millis(300),
+            connect_timeout: Duration::from_secs(10),
+            deadline_grace: Duration::from_millis(500),
+            envelope: SafetyEnvelope::default(),
+        }
+    }
+}
+
+/// A succeeded command.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Outcome {
+    pub event: StatusEvent,
+    /// From sending to the terminal event.
+    pub elapsed: Duration,
+}
+
+/// An accepted command still running.
+#[derive(Debug, Clone)]
+pub struct Ticket {
+    pub command: Command,
+    pub reply: CommandReply,
+    sent_at: Instant,
+}
+
+#[derive(Default)]
+struct ArmShared {
+    state: Mutex<Option<(ArmState, Instant)>>,
+    terminal: Mutex<HashMap<CommandId, StatusEvent>>,
+}
+
+/// The client of one arm.
+pub struct ArmClient {
+    arm: Arm,
+    rig: String,
+    querier: zenoh::query::Querier<'static>,
+    shared: Arc<ArmShared>,
+    events: watch::Receiver<u64>,
+    alive: watch::Receiver<bool>,
+    options: ClientOptions,
+    sent: Arc<AtomicU64>,
+    next_id: Arc<AtomicU64>,
+    id_prefix: String,
+    _status_sub: zenoh::pubsub::Subscriber<()>,
+    _state_sub: zenoh::pubsub::Subscriber<()>,
+    _alive_sub: zenoh::pubsub::Subscriber<()>,
+}
+
+impl ArmClient {
+    async fn declare(
+        session: &Session,
+        keys: &RigKeys,
+        arm: Arm,
+        options: &ClientOptions,
+        sent: Arc<AtomicU64>,
+        next_id: Arc<AtomicU64>,
+    ) -> Result<Self, ClientError> {
+        let shared = Arc::new(ArmShared::default());
+        let (events_tx, events) = watch::channel(0u64);
+        let (alive_tx, alive) = watch::channel(false);
+        let status_shared = shared.clone();
+        let status_sub = session
+            .declare_subscriber(keys.status(arm))
+            .callback(move |sample| match plane::decode::<StatusEvent>(sample.payload(), Some(sample.encoding())) {
+                Ok(event) => {
+                    if event.status.is_terminal()
+                        && let Ok(mut map) = status_shared.terminal.lock()
+                    {
+                        map.insert(event.command_id.clone(), event);
+                    }
+                    events_tx.send_modify(|n| *n += 1);
+                }
+                Err(e) => tracing::warn!(error = %e, "unreadable status event"),
+            })
+            .await
+            .map_err(zerr(format!("status subscriber of the {arm} arm")))?;
+        let state_shared = shared.clone();
+        let state_sub = session
+            .declare_subscriber(keys.state(arm))
+            .callback(move |sample| match plane::decode::<ArmState>(sample.payload(), Some(sample.encoding())) {
+                Ok(state) => {
+                    if let Ok(mut slot) = state_shared.state.lock()
+                        && slot.as_ref().is_none_or(|(old, _)| state.seq > old.seq || state.seq == 0)
+                    {
+                        *slot = Some((state, Instant::now()));
+                    }
+                }
+                Err(e) => tracing::warn!(error = %e, "unreadable arm state"),
+            })
+            .await
+            .map_err(zerr(format!("state subscriber of the {arm} arm")))?;
+        let alive_sub = session
+            .liveliness()
+            .declare_subscriber(keys.alive(arm))
+            .history(true)
+            .callback(move |sample| {
+                let _ = alive_tx.send(sample.kind() == SampleKind::Put);
+            })
+            .await
+            .map_err(zerr(format!("driver liveliness subscriber of the {arm} arm")))?;
+        let querier = session
+            .declare_querier(keys.cmd(arm))
+            .timeout(options.reply_timeout)
+            .consolidation(ConsolidationMode::None)
+            .await
+            .map_err(zerr(format!("command querier of the {arm} arm")))?;
+        let zid = session.zid().to_string();
+        Ok(Self {
+            arm,
+            rig: keys.rig().to_string(),
+            querier,
+            shared,
+            events,
+            alive,
+            options: options.clone(),
+            sent,
+            next_id,
+            id_prefix: format!("p{}", &zid[..zid.len().min(8)]),
+            _status_sub: status_sub,
+            _state_sub: state_sub,
+            _alive_sub: alive_sub,
+        })
+    }
+
+    async fn wait_ready(&mut self, until: Instant) -> Result<(), ClientError> {
+        let not_ready = |what: &str| ClientError::NotReady {
+            rig: self.rig.clone(),
+            what: format!("{} of the {} arm", what, self.arm),
+            timeout_ms: self.options.connect_timeout.as_millis() as u64,
+        };
+        let listener = self.querier.matching_listener().await.map_err(zerr("matching listener"))?;
+        let matching = self.querier.matching_status().await.map_err(zerr("matching status"))?.matching();
+        if !matching {
+            loop {
+                match tokio::time::timeout_at(until.into(), listener.recv_async()).await {
+                    Ok(Ok(status)) if status.matching() => break,
+                    Ok(Ok(_)) => continue,
+                    _ => return Err(not_ready("command queryable")),
+                }
+            }
+        }
+        let deadline = tokio::time::Instant::from(until);
+        if tokio::time::timeout_at(deadline, self.alive.wait_for(|a| *a)).await.is_err() {
+            return Err(not_ready("driver liveliness token"));
+        }
+        loop {
+            if self.state().is_some() {
+                return Ok(());
+            }
+            if tokio::time::timeout_at(deadline, tokio::time::sleep(Duration::from_millis(10))).await.is_err() {
+                return Err(not_ready("state stream"));
+            }
+        }
+    }
+
+    pub fn arm(&self) -> Arm {
+        self.arm
+    }
+
+    /// The newest state sample.
+    pub fn state(&self) -> Option<ArmState> {
+        self.shared.state.lock().ok().and_then(|s| s.as_ref().map(|(state, _)| state.clone()))
+    }
+
+    /// Age of the newest state sample.
+    pub fn state_age(&self) -> Option<Duration> {
+        self.shared.state.lock().ok().and_then(|s| s.as_ref().map(|(_, at)| at.elapsed()))
+    }
+
+    /// Whether the driver's liveliness token is present.
+    pub fn driver_alive(&self) -> bool {
+        *self.alive.borrow()
+    }
+
+    /// A fresh command id.
+    pub fn new_id(&self) -> CommandId {
+        let n = self.next_id.fetch_add(1, Ordering::Relaxed);
+        CommandId::generated(&self.id_prefix, self.arm, n)
+    }
+
+    /// A command to this arm that must finish within `timeout`.
+    pub fn command(&self, action: Action, timeout: Duration) -> Command {
+        let now = now_ms();
+        Command {
+            command_id: self.new_id(),
+            arm: self.arm,
+            issued_at_ms: now,
+            deadline_ms: now + timeout.as_millis() as u64,
+            action,
+        }
+    }
+
+    /// Check a command against the envelope (with the current state when there is one).
+    pub fn check(&self, command: &Command) -> Result<(), ClientError> {
+        let envelope = &self.options.envelope;
+        match self.state() {
+            Some(state) => envelope.check_with_state(command, &state).map(|_| ()),
+            None => envelope.check(command),
+        }
+        .map_err(|r| ClientError::Refused(r, self.arm))
+    }
+
+    /// Send a command and return the driver's acceptance; a reply lost on the way is retried
+    /// with the same id.
+    #[tracing::instrument(skip(self, command), fields(arm = %self.arm, id = %command.command_id, action = command.action.name()))]
+    pub async fn send(&self, command: Command) -> Result<Ticket, ClientError> {
+        if command.arm != self.arm {
+            return Err(ClientError::Rejected {
+                arm: self.arm,
+                id: command.command_id.clone(),
+                reason: format!("command addressed to the {} arm", command.arm),
+            });
+        }
+        self.check(&command)?;
+        let payload = plane::encode(&command)?;
+        let sent_at = Instant::now();
+        let attempts = self.options.retries + 1;
+        for attempt in 1..=attempts {
+            self.sent.fetch_add(1, Ordering::Relaxed);
+            let replies = self
+                .querier
+                .get()
+                .payload(payload.clone())
+                .encoding(plane::encoding_of::<Command>())
+                .await
+                .map_err(zerr("command query"))?;
+            let reply = tokio::time::timeout(self.options.reply_timeout, replies.recv_async()).await;
+            let Ok(Ok(reply)) = reply else {
+                tracing::warn!(attempt, "no reply to the command");
+                if attempt < attempts {
+                    // A query closed without replies returns at once; space out the retries.
+                    tokio::time::sleep(self.options.reply_timeout / 10).await;
+                }
+                continue;
+            };
+            let sample = reply.into_result().map_err(|e| ClientError::ReplyError {
+                arm: self.arm,
+                id: command.command_id.clone(),
+                reason: e.payload().try_to_string().map(|s| s.to_string()).unwrap_or_default(),
+            })?;
+            let answer: CommandReply = plane::decode(sample.payload(), Some(sample.encoding()))?;
+            if !answer.accepted {
+                return Err(ClientError::Rejected {
+                    arm: self.arm,
+                    id: command.command_id.clone(),
+                    reason: answer.reason.unwrap_or_default(),
+                });
+            }
+            return Ok(Ticket { command, reply: answer, sent_at });
+        }
+        Err(ClientError::NoReply { arm: self.arm, id: command.command_id.clone(), attempts })
+    }
+
+    /// Await the outcome of an accepted command until its deadline (plus a grace period).
+    #[tracing::instrument(skip(self, ticket), fields(arm = %self.arm, id = %ticket.command.command_id))]
+    pub async fn outcome(&self, ticket: &Ticket) -> Result<Outcome, ClientError> {
+        let id = &ticket.command.command_id;
+        let remaining = Duration::from_millis(ticket.command.deadline_ms.saturating_sub(now_ms()));
+        let until = Instant::now() + remaining + self.options.deadline_grace;
+        let mut events = self.events.clone();
+        let mut alive = self.alive.clone();
+        let tick = (self.options.state_stale_after / 4).max(Duration::from_millis(5));
+        loop {
+            events.borrow_and_update();
+            let done = self.shared.terminal.lock().ok().and_then(|m| m.get(id).cloned());
+            if let Some(event) = done {
+                if event.status == Lifecycle::Succeeded {
+                    return Ok(Outcome { event, elapsed: ticket.sent_at.elapsed() });
+                }
+                return Err(ClientError::Ended {
+                    arm: self.arm,
+                    id: id.clone(),
+                    status: event.status,
+                    reason: event.reason.unwrap_or_default(),
+                    errors: event.errors,
+                });
+            }
+            if !*alive.borrow_and_update() {
+                return Err(ClientError::DriverLost { arm: self.arm, id: id.clone() });
+            }
+            let age = self.state_age().unwrap_or(Duration::MAX);
+            if age > self.options.state_stale_after {
+                let age_ms = age.as_millis().min(u128::from(u64::MAX)) as u64;
+                return Err(ClientError::StateStale { arm: self.arm, id: id.clone(), age_ms });
+            }
+            if Instant::now() >= until {
+                return Err(ClientError::DeadlineExceeded { arm: self.arm, id: id.clone() });
+            }
+            tokio::select! {
+                _ = events.changed() => {}
+                _ = alive.changed() => {}
+                _ = tokio::time::sleep(tick) => {}
+            }
+        }
+    }
+
+    /// Send and await: the command's outcome within `timeout`.
+    pub async fn execute(&self, action: Action, timeout: Duration) -> Result<Outcome, ClientError> {
+        let command = self.command(action, timeout);
+        self.execute_command(command).await
+    }
+
+    /// Send and await a prepared command (e.g. a retry with the same id).
+    pub async fn execute_command(&self, command: Command) -> Result<Outcome, ClientError> {
+        let ticket = self.send(command).await?;
+        self.outcome(&ticket).await
+    }
+}
+
+/// The planner's client of one rig: both arms and the planner token.
+pub struct RigClient {
+    keys: RigKeys,
+    left: ArmClient,
+    right: ArmClient,
+    sent: Arc<AtomicU64>,
+    _token: zenoh::liveliness::LivelinessToken,
+}
+
+impl RigClient {
+    /// Declare the planner token and the per-arm plumbing, then wait (up to the connect
+    /// timeout) until both drivers are matched, alive and streaming state.
+    #[tracing::instrument(skip(session, options), fields(rig = keys.rig()))]
+    pub async fn connect(session: &Session, keys: RigKeys, options: ClientOptions) -> Result<Self, ClientError> {
+        let token =
+            session.liveliness().declare_token(keys.planner_alive()).await.map_err(zerr("planner liveliness token"))?;
+        let sent = Arc::new(AtomicU64::new(0));
+        let next_id = Arc::new(AtomicU64::new(1));
+        let mut left = ArmClient::declare(session, &keys, Arm::Left, &options, sent.clone(), next_id.clone()).await?;
+        let mut right = ArmClient::declare(session, &keys, Arm::Right, &options, sent.clone(), next_id).await?;
+        let until = Instant::now() + options.connect_timeout;
+        left.wait_ready(until).await?;
+        right.wait_ready(until).await?;
+        Ok(Self { keys, left, right, sent, _token: token })
+    }
+
+    pub fn keys(&self) -> &RigKeys {
+        &self.keys
+    }
+
+    pub fn arm(&self, arm: Arm) -> &ArmClient {
+        match arm {
+            Arm::Left => &self.left,
+            Arm::Right => &self.right,
+        }
+    }
+
+    /// Commands put on the wire so far (each attempt counts).
+    pub fn commands_sent(&self) -> u64 {
+        self.sent.load(Ordering::Relaxed)
+    }
+
+    /// Send and await a command on one arm.
+    pub async fn execute(&self, arm: Arm, action: Action, timeout: Duration) -> Result<Outcome, ClientError> {
+        self.arm(arm).execute(action, timeout).await
+    }
+
+    /// Stop both arms at once; every arm is tried, the first failure is returned.
+    pub async fn stop_all(&self) -> Result<(), ClientError> {
+        let timeout = Duration::from_secs(2);
+        let (l, r) = tokio::join!(self.left.execute(Action::Stop, timeout), self.right.execute(Action::Stop, timeout));
+        l.and(r).map(|_| ())
+    }
+}

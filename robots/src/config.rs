@@ -1,0 +1,304 @@
+//! Zenoh settings of the command plane: a JSON5 file (see `robots/zenoh.example.json5`) that
+//! selects the rig, the key prefix, the mode (peer, or client of a router), the endpoints,
+//! TLS files for a lab network and access control so that only the planner may send commands
+//! to the arms; it is turned into a `zenoh::Config` for one side of the wire. Also the
+//! loopback helper the tests and benchmarks use: two peer sessions on 127.0.0.1 with
+//! multicast scouting and gossip off, one listening on a free port, the other connecting.
+
+use crate::plane::{PlaneError, RigKeys};
+use crate::safety::SafetyEnvelope;
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+
+/// Why settings could not be read or turned into a Zenoh configuration.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("settings {path}: {source}")]
+    Read { path: String, source: std::io::Error },
+    #[error("settings {origin}: {reason}")]
+    Parse { origin: String, reason: String },
+    #[error("settings {origin}: `{field}` {reason}")]
+    Invalid { origin: String, field: &'static str, reason: String },
+    #[error("settings {origin}: {source}")]
+    Keys { origin: String, source: PlaneError },
+    #[error("zenoh configuration `{key}`: {reason}")]
+    Zenoh { key: String, reason: String },
+    #[error("opening the zenoh session: {0}")]
+    Open(String),
+    #[error("finding a free loopback port: {0}")]
+    Port(std::io::Error),
+}
+
+/// How the session joins the network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SessionMode {
+    #[default]
+    Peer,
+    Client,
+}
+
+/// Which side of the plane a configuration is for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    Planner,
+    Driver,
+}
+
+/// TLS files (PEM) for `tls/` endpoints; with `mutual`, both sides present certificates,
+/// whose common names the access control can match.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TlsSettings {
+    pub root_ca_certificate: PathBuf,
+    pub certificate: PathBuf,
+    pub private_key: PathBuf,
+    #[serde(default = "yes")]
+    pub mutual: bool,
+    #[serde(default = "yes")]
+    pub verify_name_on_connect: bool,
+}
+
+fn yes() -> bool {
+    true
+}
+
+/// Who counts as the planner for the drivers' access control: matched by TLS certificate
+/// common name or by Zenoh id. Everyone else may read state and status but not command.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AccessControl {
+    #[serde(default)]
+    pub planner_cert_common_names: Vec<String>,
+    #[serde(default)]
+    pub planner_zids: Vec<String>,
+}
+
+/// The settings file.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Settings {
+    #[serde(default = "default_prefix")]
+    pub prefix: String,
+    pub rig: String,
+    #[serde(default)]
+    pub mode: SessionMode,
+    #[serde(default)]
+    pub listen: Vec<String>,
+    #[serde(default)]
+    pub connect: Vec<String>,
+    /// Multicast scouting; keep it off on shared networks and in tests.
+    #[serde(default)]
+    pub multicast_scouting: bool,
+    #[serde(default)]
+    pub gossip: bool,
+    /// Fixed Zenoh id (hex) of this session, e.g. the planner's, for access control.
+    #[serde(default)]
+    pub zid: Option<String>,
+    #[serde(default)]
+    pub tls: Option<TlsSettings>,
+    #[serde(default)]
+    pub access_control: Option<AccessControl>,
+    /// The envelope the drivers enforce (and the client checks before sending).
+    #[serde(default)]
+    pub safety: SafetyEnvelope,
+}
+
+fn default_prefix() -> String {
+    "agdo".into()
+}
+
+impl Settings {
+    /// Read a JSON5 settings file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ConfigError::Read { path: path.display().to_string(), source })?;
+        Self::parse(&text, &path.display().to_string())
+    }
+
+    /// Parse JSON5 settings; `origin` names the source in errors.
+    pub fn parse(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let settings: Settings =
+            json5::from_str(text).map_err(|e| ConfigError::Parse { origin: origin.into(), reason: e.to_string() })?;
+        settings.keys().map_err(|source| ConfigError::Keys { origin: origin.into(), source })?;
+        let invalid =
+            |field, reason: &str| ConfigError::Invalid { origin: origin.into(), field, reason: reason.into() };
+        for endpoint in settings.listen.iter().chain(&settings.connect) {
+            if !endpoint.contains('/') {
+                return Err(invalid("listen/connect", &format!("endpoint `{endpoint}` must look like tcp/HOST:PORT")));
+            }
+            if endpoint.starts_with("tls/") && settings.tls.is_none() {
+                return Err(invalid("tls", &format!("is required by endpoint `{endpoint}`")));
+            }
+        }
+        if settings.mode == SessionMode::Client && settings.connect.is_empty() {
+            return Err(invalid("connect", "must name the router in client mode"));
+        }
+        if let Some(acl) = &settings.access_control
+            && acl.planner_cert_common_names.is_empty()
+            && acl.planner_zids.is_empty()
+        {
+            return Err(invalid("access_control", "must name the planner by certificate common name or zid"));
+        }
+        Ok(settings)
+    }
+
+    /// The key expressions of the configured rig.
+    pub fn keys(&self) -> Result<RigKeys, PlaneError> {
+        RigKeys::new(&self.prefix, &self.rig)
+    }
+
+    /// The Zenoh configuration for one side; access control applies on the driver side.
+    pub fn to_zenoh(&self, role: Role) -> Result<zenoh::Config, ConfigError> {
+        let mut config = zenoh::Config::default();
+        let mode = match self.mode {
+            SessionMode::Peer => "peer",
+            SessionMode::Client => "client",
+        };
+        let json = |v: serde_json::Value| v.to_string();
+        insert(&mut config, "mode", &json(mode.into()))?;
+        insert(&mut config, "scouting/multicast/enabled", &json(self.multicast_scouting.into()))?;
+        insert(&mut config, "scouting/gossip/enabled", &json(self.gossip.into()))?;
+        insert(&mut config, "listen/endpoints", &json(self.listen.clone().into()))?;
+        insert(&mut config, "connect/endpoints", &json(self.connect.clone().into()))?;
+        if let Some(zid) = &self.zid {
+            insert(&mut config, "id", &json(zid.clone().into()))?;
+        }
+        if let Some(tls) = &self.tls {
+            let path = |p: &PathBuf| json(p.display().to_string().into());
+            insert(&mut config, "transport/link/tls/root_ca_certificate", &path(&tls.root_ca_certificate))?;
+            insert(&mut config, "transport/link/tls/listen_certificate", &path(&tls.certificate))?;
+            insert(&mut config, "transport/link/tls/listen_private_key", &path(&tls.private_key))?;
+            insert(&mut config, "transport/link/tls/connect_certificate", &path(&tls.certificate))?;
+            insert(&mut config, "transport/link/tls/connect_private_key", &path(&tls.private_key))?;
+            insert(&mut config, "transport/link/tls/enable_mtls", &json(tls.mutual.into()))?;
+            insert(&mut config, "transport/link/tls/verify_name_on_connect", &json(tls.verify_name_on_connect.into()))?;
+        }
+        if let (Role::Driver, Some(acl)) = (role, &self.access_control) {
+            let keys =
+                self.keys().map_err(|e| ConfigError::Zenoh { key: "access_control".into(), reason: e.to_string() })?;
+            insert(&mut config, "access_control", &access_control_json(acl, &keys).to_string())?;
+        }
+        Ok(config)
+    }
+}
+
+/// The drivers' access-control policy: everyone may publish, subscribe, reply and use
+/// liveliness; only the planner may query, and only the rig's command keys.
+fn access_control_json(acl: &AccessControl, keys: &RigKeys) -> serde_json::Value {
+    let mut planner = serde_json::Map::new();
+    planner.insert("id".into(), "planner".into());
+    if !acl.planner_cert_common_names.is_empty() {
+        planner.insert("cert_common_names".into(), acl.planner_cert_common_names.clone().into());
+    }
+    if !acl.planner_zids.is_empty() {
+        planner.insert("zids".into(), acl.planner_zids.clone().into());
+    }
+    serde_json::json!({
+        "enabled": true,
+        "default_permission": "deny",
+        "rules": [
+            {
+                "id": "plane",
+                "messages": ["put", "delete", "declare_subscriber", "declare_queryable", "reply",
+                             "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
+                "flows": ["ingress", "egress"],
+                "permission": "allow",
+                "key_exprs": ["**"],
+            },
+            {
+                "id": "command",
+                "messages": ["query"],
+                "flows": ["ingress"],
+                "permission": "allow",
+                "key_exprs": [keys.all_cmd()],
+            },
+        ],
+        "subjects": [{ "id": "everyone" }, serde_json::Value::Object(planner)],
+        "policies": [
+            { "rules": ["plane"], "subjects": ["everyone"] },
+            { "rules": ["command"], "subjects": ["planner"] },
+        ],
+    })
+}
+
+fn insert(config: &mut zenoh::Config, key: &str, value: &str) -> Result<(), ConfigError> {
+    config.insert_json5(key, value).map_err(|e| ConfigError::Zenoh { key: key.into(), reason: e.to_string() })
+}
+
+/// Open a session.
+pub async fn open(config: zenoh::Config) -> Result<zenoh::Session, ConfigError> {
+    zenoh::open(config).await.map_err(|e| ConfigError::Open(e.to_string()))
+}
+
+/// A free TCP port on 127.0.0.1 (bound and released; tests only).
+pub fn free_loopback_port() -> Result<u16, ConfigError> {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").map_err(ConfigError::Port)?;
+    listener.local_addr().map(|a| a.port()).map_err(ConfigError::Port)
+}
+
+/// Loopback settings for a rig: peer mode, scouting and gossip off, only 127.0.0.1.
+pub fn loopback_settings(rig: &str, listen: Option<u16>, connect: Option<u16>) -> Settings {
+    Settings {
+        prefix: default_prefix(),
+        rig: rig.into(),
+        mode: SessionMode::Peer,
+        listen: listen.map(|p| vec![format!("tcp/127.0.0.1:{p}")]).unwrap_or_default(),
+        connect: connect.map(|p| vec![format!("tcp/127.0.0.1:{p}")]).unwrap_or_default(),
+        multicast_scouting: false,
+        gossip: false,
+        zid: None,
+        tls: None,
+        access_control: None,
+        safety: SafetyEnvelope::default(),
+    }
+}
+
+/// Two connected peer sessions on 127.0.0.1: `listener` listens on `port`, `connector`
+/// connects to it.
+pub struct LoopbackPair {
+    pub listener: zenoh::Session,
+    pub connector: zenoh::Session,
+    pub port: u16,
+}
+
+impl LoopbackPair {
+    /// Open the pair (the listener first).
+    pub async fn open() -> Result<Self, ConfigError> {
+        let port = free_loopback_port()?;
+        let listener = open(loopback_settings("loopback", Some(port), None).to_zenoh(Role::Planner)?).await?;
+        let connector = open(loopback_settings("loopback", None, Some(port)).to_zenoh(Role::Planner)?).await?;
+        Ok(Self { listener, connector, port })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn example_file_parses_and_converts() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("zenoh.example.json5");
+        let settings = Settings::load(&path).expect("example settings");
+        assert_eq!(settings.mode, SessionMode::Client);
+        assert!(settings.tls.is_some());
+        let driver = settings.to_zenoh(Role::Driver).expect("driver config");
+        let acl = driver.get_json("access_control/enabled").unwrap();
+        assert_eq!(acl, "true");
+        let planner = settings.to_zenoh(Role::Planner).unwrap();
+        assert_eq!(planner.get_json("access_control/enabled").unwrap(), "false");
+        assert!(planner.get_json("transport/link/tls/root_ca_certificate").unwrap().contains("ca.pem"));
+    }
+
+    #[test]
+    fn bad_settings_name_the_field() {
+        let err = Settings::parse("{ rig: 'cell', mode: 'client' }", "inline").unwrap_err();
+        assert!(err.to_string().contains("`connect`"), "{err}");
+        let err = Settings::parse("{ rig: 'cell', listen: ['tls/0.0.0.0:7447'] }", "inline").unwrap_err();
+        assert!(err.to_string().contains("`tls`"), "{err}");
+        let err = Settings::parse("{ rig: 'cell', colour: 1 }", "inline").unwrap_err();
+        assert!(err.to_string().contains("colour"), "{err}");
+        let err = Settings::parse("{ rig: 'ce ll' }", "inline").unwrap_err();
+        assert!(err.to_string().contains("rig name"), "{err}");
+    }
+}

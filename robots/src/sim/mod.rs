@@ -1,0 +1,597 @@
+//! Simulated pair of FR3s serving the command plane, in process (`SimRig::spawn`) or as
+//! `agdo sim-arms`. Each arm answers commands on its queryable with an immediate accept or
+//! reject after the same checks a real driver makes (safety envelope and inverse kinematics,
+//! robot mode, a live planner token, one motion at a time, idempotent command ids), moves
+//! over minimum-jerk profiles within the scaled FR3 joint limits (`arm`), models the gripper,
+//! publishes lifecycle events and the state stream, aborts motions whose deadline passed or
+//! whose planner token vanished, and takes injected faults for tests.
+
+pub mod arm;
+
+use crate::kinematics::{Joints, START_POSE};
+use crate::plane::{
+    self, Action, ArmState, Command, CommandId, CommandReply, Lifecycle, PlaneError, RigKeys, RobotMode, StatusEvent,
+    error_flag, now_ms,
+};
+use crate::safety::SafetyEnvelope;
+use agdo_core::Arm;
+use arm::{GRIPPER_MAX_WIDTH, GripperEvent, GripperTask, Motion, MotionEvent, SimArm};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tokio::sync::mpsc;
+use zenoh::Session;
+use zenoh::qos::CongestionControl;
+use zenoh::sample::SampleKind;
+
+/// Why the simulated rig could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    #[error("declaring {what} on `{key}`: {reason}")]
+    Declare { what: &'static str, key: String, reason: String },
+    #[error("bad simulator options: {0}")]
+    Options(String),
+}
+
+/// How the simulated rig behaves.
+#[derive(Debug, Clone)]
+pub struct SimOptions {
+    /// Simulated seconds per wall-clock second (1 = real time; tests run faster).
+    pub speedup: f64,
+    /// State stream rate (Hz), 30 to 100 on real arms.
+    pub state_rate_hz: f64,
+    /// The envelope every command is checked against.
+    pub envelope: SafetyEnvelope,
+    /// Joints of both arms at start.
+    pub start_q: Joints,
+    /// Height of a flat surface below the TCPs that pushes back (for force guards).
+    pub surface_z: Option<f64>,
+    /// How long to ask for the planner token before refusing a motion without one.
+    pub planner_check: Duration,
+}
+
+impl Default for SimOptions {
+    fn default() -> Self {
+        Self {
+            speedup: 1.0,
+            state_rate_hz: 50.0,
+            envelope: SafetyEnvelope::default(),
+            start_q: START_POSE,
+            surface_z: None,
+            planner_check: Duration::from_millis(300),
+        }
+    }
+}
+
+/// A fault to inject into one simulated arm.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Fault {
+    /// Refuse the next command with this reason.
+    RefuseNext(String),
+    /// The next motion stops in a Cartesian reflex at this fraction of its duration.
+    ReflexMidMotion(f64),
+    /// Hold every reply this long before sending it.
+    DelayReplies(Duration),
+    /// Execute the next command but lose its reply.
+    DropNextReply,
+    /// Stop publishing state (the driver hangs but its token stays).
+    FreezeState,
+    /// Halt and vanish: token, queryable and streams are undeclared.
+    Die,
+}
+
+enum Control {
+    Die,
+    Object(Option<f64>),
+    Shutdown,
+}
+
+/// Faults waiting to strike, shared with the arm task so an injection takes effect at once.
+#[derive(Debug, Default)]
+struct FaultPlan {
+    refuse_next: Option<String>,
+    reflex_at: Option<f64>,
+    reply_delay: Option<Duration>,
+    drop_next_reply: bool,
+    frozen: bool,
+}
+
+type Faults = Arc<Mutex<FaultPlan>>;
+
+type Executions = Arc<Mutex<HashMap<(Arm, CommandId), u32>>>;
+
+/// A running simulated rig; dropping it leaves the arms running until `shutdown`.
+pub struct SimRig {
+    controls: Vec<(Arm, mpsc::UnboundedSender<Control>, Faults)>,
+    tasks: Vec<tokio::task::JoinHandle<()>>,
+    executions: Executions,
+}
+
+impl SimRig {
+    /// Serve both arms of `keys` on `session`.
+    pub async fn spawn(session: &Session, keys: RigKeys, options: SimOptions) -> Result<Self, SimError> {
+        if !(options.speedup > 0.0 && options.speedup.is_finite()) {
+            return Err(SimError::Options(format!("speedup must be positive, got {}", options.speedup)));
+        }
+        if !(1.0..=1000.0).contains(&options.state_rate_hz) {
+            return Err(SimError::Options(format!("state rate must be 1 to 1000 Hz, got {}", options.state_rate_hz)));
+        }
+        let executions: Executions = Arc::default();
+        let mut controls = Vec::new();
+        let mut tasks = Vec::new();
+        for arm in Arm::BOTH {
+            let (tx, rx) = mpsc::unbounded_channel();
+            let faults = Faults::default();
+            let task = ArmTask::declare(session, &keys, arm, &options, executions.clone(), faults.clone()).await?;
+            tasks.push(tokio::spawn(task.run(rx)));
+            controls.push((arm, tx, faults));
+        }
+        tracing::info!(rig = keys.rig(), "simulated rig serving");
+        Ok(Self { controls, tasks, executions })
+    }
+
+    fn send(&self, arm: Arm, control: Control) {
+        if let Some((_, tx, _)) = self.controls.iter().find(|(a, _, _)| *a == arm) {
+            // A closed channel means the arm already died; nothing left to control.
+            let _ = tx.send(control);
+        }
+    }
+
+    /// Inject a fault into one arm; it applies to the next command or motion step.
+    pub fn inject(&self, arm: Arm, fault: Fault) {
+        if fault == Fault::Die {
+            self.send(arm, Control::Die);
+            return;
+        }
+        let Some((_, _, faults)) = self.controls.iter().find(|(a, _, _)| *a == arm) else { return };
+        if let Ok(mut plan) = faults.lock() {
+            match fault {
+                Fault::RefuseNext(reason) => plan.refuse_next = Some(reason),
+                Fault::ReflexMidMotion(at) => plan.reflex_at = Some(at.clamp(0.0, 1.0)),
+                Fault::DelayReplies(d) => plan.reply_delay = Some(d),
+                Fault::DropNextReply => plan.drop_next_reply = true,
+                Fault::FreezeState => plan.frozen = true,
+                Fault::Die => {}
+            }
+        }
+    }
+
+    /// Put an object of this width between the fingers of an arm (or take it away).
+    pub fn place_object(&self, arm: Arm, width: Option<f64>) {
+        self.send(arm, Control::Object(width));
+    }
+
+    /// How many times a command id was executed on an arm.
+    pub fn executions(&self, arm: Arm, id: &CommandId) -> u32 {
+        self.executions.lock().map(|m| m.get(&(arm, id.clone())).copied().unwrap_or(0)).unwrap_or(0)
+    }
+
+    /// Stop both arms and undeclare everything.
+    pub async fn shutdown(self) {
+        for arm in Arm::BOTH {
+            self.send(arm, Control::Shutdown);
+        }
+        for task in self.tasks {
+            let _ = task.await;
+        }
+    }
+}
+
+struct ArmTask {
+    arm: Arm,
+    session: Session,
+    planner_key: String,
+    options: SimOptions,
+    sim: SimArm,
+    queryable: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
+    status_pub: zenoh::pubsub::Publisher<'static>,
+    state_pub: zenoh::pubsub::Publisher<'static>,
+    planner_sub: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    token: zenoh::liveliness::LivelinessToken,
+    planner_alive: bool,
+    seen: HashMap<CommandId, StatusEvent>,
+    executions: Executions,
+    motion_cmd: Option<Command>,
+    gripper_cmd: Option<Command>,
+    seq: u64,
+    faults: Faults,
+}
+
+fn declare_err<'a>(what: &'static str, key: &'a str) -> impl FnOnce(zenoh::Error) -> SimError + 'a {
+    move |e| SimError::Declare { what, key: key.to_string(), reason: e.to_string() }
+}
+
+impl ArmTask {
+    async fn declare(
+        session: &Session,
+        keys: &RigKeys,
+        arm: Arm,
+        options: &SimOptions,
+        executions: Executions,
+        faults: Faults,
+    ) -> Result<Self, SimError> {
+        let (cmd, status, state, alive, planner) =
+            (keys.cmd(arm), keys.status(arm), keys.state(arm), keys.alive(arm), keys.planner_alive());
+        let queryable =
+            session.declare_queryable(cmd.clone()).await.map_err(declare_err("the command queryable", &cmd))?;
+        let status_pub = session
+            .declare_publisher(status.clone())
+            .encoding(plane::encoding_of::<StatusEvent>())
+            .congestion_control(CongestionControl::Block)
+            .await
+            .map_err(declare_err("the status publisher", &status))?;
+        let state_pub = session
+            .declare_publisher(state.clone())
+            .encoding(plane::encoding_of::<ArmState>())
+            .express(true)
+            .await
+            .map_err(declare_err("the state publisher", &state))?;
+        let planner_sub = session
+            .liveliness()
+            .declare_subscriber(planner.clone())
+            .history(true)
+            .await
+            .map_err(declare_err("the planner liveliness subscriber", &planner))?;
+        let token =
+            session.liveliness().declare_token(alive.clone()).await.map_err(declare_err("the driver token", &alive))?;
+        let mut sim = SimArm::new(options.envelope.kinematics(), options.start_q);
+        sim.surface_z = options.surface_z;
+        Ok(Self {
+            arm,
+            session: session.clone(),
+            planner_key: planner,
+            options: options.clone(),
+            sim,
+            queryable,
+            status_pub,
+            state_pub,
+            planner_sub,
+            token,
+            planner_alive: false,
+            seen: HashMap::new(),
+            executions,
+            motion_cmd: None,
+            gripper_cmd: None,
+            seq: 0,
+            faults,
+        })
+    }
+
+    async fn run(mut self, mut controls: mpsc::UnboundedReceiver<Control>) {
+        let period = Duration::from_secs_f64(1.0 / self.options.state_rate_hz);
+        let mut ticker = tokio::time::interval(period);
+        ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut last = Instant::now();
+        loop {
+            tokio::select! {
+                query = self.queryable.recv_async() => match query {
+                    Ok(query) => self.on_query(query).await,
+                    Err(_) => break,
+                },
+                sample = self.planner_sub.recv_async() => match sample {
+                    Ok(sample) => {
+                        self.planner_alive = sample.kind() == SampleKind::Put;
+                        tracing::debug!(arm = %self.arm, alive = self.planner_alive, "planner liveliness");
+                    }
+                    Err(_) => break,
+                },
+                control = controls.recv() => match control {
+                    Some(Control::Die) => {
+                        tracing::warn!(arm = %self.arm, "simulated driver dies");
+                        break;
+                    }
+                    Some(Control::Object(width)) => self.sim.object_width = width,
+                    Some(Control::Shutdown) | None => break,
+                },
+                _ = ticker.tick() => {
+                    let now = Instant::now();
+                    let dt = now.duration_since(last).as_secs_f64() * self.options.speedup;
+                    last = now;
+                    self.step(dt).await;
+                }
+            }
+        }
+        self.sim.halt();
+        let _ = self.token.undeclare().await;
+        let _ = self.queryable.undeclare().await;
+    }
+
+    fn plan<T>(&self, f: impl FnOnce(&mut FaultPlan) -> T) -> Option<T> {
+        self.faults.lock().ok().map(|mut plan| f(&mut plan))
+    }
+
+    async fn on_query(&mut self, query: zenoh::query::Query) {
+        let parsed: Result<Command, PlaneError> = match query.payload() {
+            Some(payload) => plane::decode(payload, query.encoding()),
+            None => Err(PlaneError::BadPose("command query without payload")),
+        };
+        let reply = match parsed {
+            Ok(cmd) => self.on_command(cmd).await,
+            Err(e) => {
+                tracing::warn!(arm = %self.arm, error = %e, "unreadable command");
+                let _ = query.reply_err(e.to_string()).await;
+                return;
+            }
+        };
+        if self.plan(|p| std::mem::take(&mut p.drop_next_reply)).unwrap_or(false) {
+            tracing::warn!(arm = %self.arm, id = %reply.command_id, "dropping the reply (injected fault)");
+            return;
+        }
+        let payload = match plane::encode(&reply) {
+            Ok(p) => p,
+            Err(e) => {
+                let _ = query.reply_err(e.to_string()).await;
+                return;
+            }
+        };
+        let key = query.key_expr().clone();
+        let encoding = plane::encoding_of::<CommandReply>();
+        match self.plan(|p| p.reply_delay).flatten() {
+            Some(delay) => {
+                tokio::spawn(async move {
+                    tokio::time::sleep(delay).await;
+                    let _ = query.reply(key, payload).encoding(encoding).await;
+                });
+            }
+            None => {
+                if let Err(e) = query.reply(key, payload).encoding(encoding).await {
+                    tracing::warn!(arm = %self.arm, error = %e, "reply failed");
+                }
+            }
+        }
+    }
+
+    fn state(&self) -> ArmState {
+        ArmState {
+            arm: self.arm,
+            seq: self.seq,
+            stamp_ms: now_ms(),
+            mode: self.sim.mode,
+            q: self.sim.q,
+            dq: self.sim.dq,
+            tcp: self.sim.tcp(),
+            gripper: self.sim.gripper_state(),
+            errors: self.sim.errors.clone(),
+            active_command: self.motion_cmd.as_ref().or(self.gripper_cmd.as_ref()).map(|c| c.command_id.clone()),
+        }
+    }
+
+    async fn publish(&mut self, id: &CommandId, status: Lifecycle, reason: Option<String>, guard: Option<usize>) {
+        let event = StatusEvent {
+            command_id: id.clone(),
+            arm: self.arm,
+            status,
+            stamp_ms: now_ms(),
+            errors: self.sim.errors.clone(),
+            reason,
+            guard_triggered: guard,
+        };
+        tracing::debug!(arm = %self.arm, id = %id, ?status, "status");
+        match plane::encode(&event) {
+            Ok(payload) => {
+                if let Err(e) = self.status_pub.put(payload).await {
+                    tracing::warn!(arm = %self.arm, error = %e, "status publish failed");
+                }
+            }
+            Err(e) => tracing::warn!(arm = %self.arm, error = %e, "status encode failed"),
+        }
+        self.seen.insert(id.clone(), event);
+    }
+
+    async fn planner_present(&mut self) -> bool {
+        if self.planner_alive {
+            return true;
+        }
+        // The token may still be on its way; ask for it once.
+        let replies = self.session.liveliness().get(self.planner_key.clone()).timeout(self.options.planner_check).await;
+        if let Ok(replies) = replies
+            && let Ok(reply) = tokio::time::timeout(self.options.planner_check, replies.recv_async()).await
+        {
+            self.planner_alive = reply.is_ok_and(|r| r.result().is_ok());
+        }
+        self.planner_alive
+    }
+
+    async fn reject(&mut self, cmd: &Command, reason: String) -> CommandReply {
+        tracing::info!(arm = %self.arm, id = %cmd.command_id, %reason, "command rejected");
+        self.publish(&cmd.command_id, Lifecycle::Rejected, Some(reason.clone()), None).await;
+        CommandReply {
+            command_id: cmd.command_id.clone(),
+            arm: self.arm,
+            accepted: false,
+            reason: Some(reason),
+            duplicate: false,
+            last_status: Some(Lifecycle::Rejected),
+        }
+    }
+
+    fn accepted(&self, cmd: &Command) -> CommandReply {
+        CommandReply {
+            command_id: cmd.command_id.clone(),
+            arm: self.arm,
+            accepted: true,
+            reason: None,
+            duplicate: false,
+            last_status: Some(Lifecycle::Accepted),
+        }
+    }
+
+    async fn on_command(&mut self, cmd: Command) -> CommandReply {
+        if let Some(last) = self.seen.get(&cmd.command_id).cloned() {
+            tracing::info!(arm = %self.arm, id = %cmd.command_id, "repeated command id, not executed again");
+            if last.status.is_terminal()
+                && let Ok(payload) = plane::encode(&last)
+            {
+                let _ = self.status_pub.put(payload).await;
+            }
+            return CommandReply {
+                command_id: cmd.command_id,
+                arm: self.arm,
+                accepted: last.status != Lifecycle::Rejected,
+                reason: last.reason.clone(),
+                duplicate: true,
+                last_status: Some(last.status),
+            };
+        }
+        if cmd.arm != self.arm {
+            return self.reject(&cmd, format!("command for the {} arm sent to the {} arm", cmd.arm, self.arm)).await;
+        }
+        if let Some(reason) = self.plan(|p| p.refuse_next.take()).flatten() {
+            return self.reject(&cmd, reason).await;
+        }
+        match &cmd.action {
+            Action::Stop => {
+                if let Some(active) = self.motion_cmd.take() {
+                    self.sim.halt();
+                    let reason = format!("stopped by {}", cmd.command_id);
+                    self.publish(&active.command_id, Lifecycle::Canceled, Some(reason), None).await;
+                }
+                return self.finish_now(&cmd).await;
+            }
+            Action::GripperStop => {
+                if let Some(active) = self.gripper_cmd.take() {
+                    self.sim.gripper = None;
+                    let reason = format!("stopped by {}", cmd.command_id);
+                    self.publish(&active.command_id, Lifecycle::Canceled, Some(reason), None).await;
+                }
+                return self.finish_now(&cmd).await;
+            }
+            Action::RecoverErrors => {
+                if self.motion_cmd.is_some() {
+                    return self.reject(&cmd, "cannot recover errors while moving".into()).await;
+                }
+                self.sim.recover();
+                return self.finish_now(&cmd).await;
+            }
+            _ => {}
+        }
+        if cmd.action.moves_arm() {
+            if self.sim.mode == RobotMode::Reflex {
+                let errors = self.sim.errors.join(", ");
+                return self.reject(&cmd, format!("arm is in reflex ({errors}); send recover_errors first")).await;
+            }
+            if let Some(active) = &self.motion_cmd {
+                let reason = format!("arm is busy with {}; send stop first", active.command_id);
+                return self.reject(&cmd, reason).await;
+            }
+            if !self.planner_present().await {
+                return self.reject(&cmd, "no planner liveliness token; motions are refused".into()).await;
+            }
+        } else if let Some(active) = &self.gripper_cmd {
+            let reason = format!("gripper is busy with {}; send gripper_stop first", active.command_id);
+            return self.reject(&cmd, reason).await;
+        }
+        let goals = match self.options.envelope.check_with_state(&cmd, &self.state()) {
+            Ok(goals) => goals,
+            Err(refusal) => return self.reject(&cmd, refusal.to_string()).await,
+        };
+        if let Ok(mut m) = self.executions.lock() {
+            *m.entry((self.arm, cmd.command_id.clone())).or_default() += 1;
+        }
+        let reply = self.accepted(&cmd);
+        self.publish(&cmd.command_id, Lifecycle::Accepted, None, None).await;
+        match &cmd.action {
+            Action::MoveCartesian { dynamics, guards, .. }
+            | Action::MoveCartesianWaypoints { dynamics, guards, .. }
+            | Action::MoveJoints { dynamics, guards, .. } => {
+                self.sim.motion = Some(Motion::plan(self.sim.q, &goals, dynamics, guards));
+                self.sim.mode = RobotMode::Move;
+                self.motion_cmd = Some(cmd.clone());
+            }
+            Action::GripperHoming => {
+                self.sim.gripper = Some(GripperTask::Move { target: GRIPPER_MAX_WIDTH, speed: 0.1 });
+                self.gripper_cmd = Some(cmd.clone());
+            }
+            Action::GripperMove { width, speed } => {
+                self.sim.gripper = Some(GripperTask::Move { target: *width, speed: *speed });
+                self.gripper_cmd = Some(cmd.clone());
+            }
+            Action::GripperGrasp { width, speed, epsilon_inner, epsilon_outer, .. } => {
+                self.sim.gripper = Some(GripperTask::Grasp {
+                    target: *width,
+                    speed: *speed,
+                    epsilon_inner: *epsilon_inner,
+                    epsilon_outer: *epsilon_outer,
+                });
+                self.gripper_cmd = Some(cmd.clone());
+            }
+            Action::Stop | Action::GripperStop | Action::RecoverErrors => {}
+        }
+        self.publish(&cmd.command_id, Lifecycle::Executing, None, None).await;
+        reply
+    }
+
+    async fn finish_now(&mut self, cmd: &Command) -> CommandReply {
+        if let Ok(mut m) = self.executions.lock() {
+            *m.entry((self.arm, cmd.command_id.clone())).or_default() += 1;
+        }
+        self.publish(&cmd.command_id, Lifecycle::Accepted, None, None).await;
+        self.publish(&cmd.command_id, Lifecycle::Succeeded, None, None).await;
+        let mut reply = self.accepted(cmd);
+        reply.last_status = Some(Lifecycle::Succeeded);
+        reply
+    }
+
+    async fn step(&mut self, dt: f64) {
+        let now = now_ms();
+        // Terminal events go out after the state sample that shows their end.
+        let mut ended: Vec<(CommandId, Lifecycle, Option<String>, Option<usize>)> = Vec::new();
+        if let Some(cmd) = self.motion_cmd.clone() {
+            let progress = self.sim.motion.as_ref().map(|m| m.progress()).unwrap_or(1.0);
+            let reflex = self.plan(|p| p.reflex_at.is_some_and(|at| progress >= at)).unwrap_or(false);
+            let end = if reflex {
+                self.plan(|p| p.reflex_at = None);
+                self.sim.reflex(error_flag::CARTESIAN_REFLEX);
+                Some((Lifecycle::Aborted, Some("cartesian reflex during the motion".to_string()), None))
+            } else if now > cmd.deadline_ms {
+                self.sim.halt();
+                Some((Lifecycle::Aborted, Some("deadline passed".to_string()), None))
+            } else if !self.planner_alive {
+                self.sim.halt();
+                Some((Lifecycle::Aborted, Some("planner liveliness token vanished; arm halted".to_string()), None))
+            } else {
+                match self.sim.step_motion(dt) {
+                    MotionEvent::Running => None,
+                    MotionEvent::Finished => Some((Lifecycle::Succeeded, None, None)),
+                    MotionEvent::Guard(i) => {
+                        Some((Lifecycle::Succeeded, Some(format!("force guard {i} fired")), Some(i)))
+                    }
+                }
+            };
+            if let Some((status, reason, guard)) = end {
+                self.motion_cmd = None;
+                ended.push((cmd.command_id, status, reason, guard));
+            }
+        }
+        if let Some(cmd) = self.gripper_cmd.clone() {
+            let end = if now > cmd.deadline_ms {
+                self.sim.gripper = None;
+                Some((Lifecycle::Aborted, Some("deadline passed".to_string())))
+            } else {
+                match self.sim.step_gripper(dt) {
+                    GripperEvent::Running => None,
+                    GripperEvent::Finished => Some((Lifecycle::Succeeded, None)),
+                    GripperEvent::GraspMissed(w) => {
+                        Some((Lifecycle::Aborted, Some(format!("grasp closed at {w:.4} m, outside the tolerance"))))
+                    }
+                }
+            };
+            if let Some((status, reason)) = end {
+                self.gripper_cmd = None;
+                ended.push((cmd.command_id, status, reason, None));
+            }
+        }
+        if !self.plan(|p| p.frozen).unwrap_or(false) {
+            self.seq += 1;
+            match plane::encode(&self.state()) {
+                Ok(payload) => {
+                    let _ = self.state_pub.put(payload).await;
+                }
+                Err(e) => tracing::warn!(arm = %self.arm, error = %e, "state encode failed"),
+            }
+        }
+        for (id, status, reason, guard) in ended {
+            self.publish(&id, status, reason, guard).await;
+        }
+    }
+}

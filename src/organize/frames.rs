@@ -1,0 +1,134 @@
+//! Frame sources of `agdo organize`: a frame directory re-read at every grounding (so a
+//! process that rewrites it supplies the newest view), or the newest message on a Zenoh key
+//! from the camera node. Each frame used is copied into the run directory for replay.
+
+use agdo_core::planner::{FrameError, FrameSource};
+use agdo_core::Frame;
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// Saves each frame that differs from the previous one under `<run>/frames/<id>/`, so the
+/// run can be replayed (a still scene is stored once).
+#[derive(Default)]
+struct Keeper {
+    dir: Option<PathBuf>,
+    last: Option<(image::RgbImage, Option<Vec<f32>>)>,
+}
+
+impl Keeper {
+    fn new(dir: Option<PathBuf>) -> Self {
+        Self { dir, last: None }
+    }
+
+    fn keep(&mut self, frame: &Frame) -> Result<(), FrameError> {
+        let Some(dir) = &self.dir else { return Ok(()) };
+        let content = (frame.rgb.clone(), frame.depth.as_ref().map(|d| d.data.clone()));
+        if self.last.as_ref() == Some(&content) {
+            return Ok(());
+        }
+        let d = dir.join("frames").join(frame.id.to_string());
+        frame.save_dir(&d).map_err(|e| FrameError(format!("saving frame to {}: {e}", d.display())))?;
+        self.last = Some(content);
+        Ok(())
+    }
+}
+
+/// A frame directory, re-read for every grounding.
+pub struct DirFrames {
+    dir: PathBuf,
+    next_id: u64,
+    keeper: Keeper,
+}
+
+impl DirFrames {
+    /// Check the directory holds a complete RGB-D frame now, so a bad one fails before any
+    /// motion.
+    pub fn open(dir: PathBuf, keep_in: Option<PathBuf>) -> Result<Self, agdo_core::FrameReadError> {
+        Frame::load_dir(&dir, 0, true)?;
+        Ok(Self { dir, next_id: 0, keeper: Keeper::new(keep_in) })
+    }
+}
+
+impl FrameSource for DirFrames {
+    fn next_frame(&mut self) -> Result<Frame, FrameError> {
+        let frame = Frame::load_dir(&self.dir, self.next_id, true).map_err(|e| FrameError(e.to_string()))?;
+        self.next_id += 1;
+        self.keeper.keep(&frame)?;
+        Ok(frame)
+    }
+}
+
+/// Recorded frames of a run directory (`frames/<id>/`): frame k is the stored frame with the
+/// largest id not above k, as it was when recorded.
+pub struct RecordedFrames {
+    dirs: Vec<(u64, PathBuf)>,
+    next: u64,
+    keeper: Keeper,
+}
+
+impl RecordedFrames {
+    pub fn open(run_dir: &std::path::Path, keep_in: Option<PathBuf>) -> std::io::Result<Self> {
+        let mut dirs: Vec<(u64, PathBuf)> = std::fs::read_dir(run_dir.join("frames"))?
+            .filter_map(|e| e.ok())
+            .filter_map(|e| e.file_name().to_str().and_then(|n| n.parse::<u64>().ok()).map(|id| (id, e.path())))
+            .collect();
+        dirs.sort();
+        Ok(Self { dirs, next: 0, keeper: Keeper::new(keep_in) })
+    }
+}
+
+impl FrameSource for RecordedFrames {
+    fn next_frame(&mut self) -> Result<Frame, FrameError> {
+        let id = self.next;
+        let (_, dir) = self
+            .dirs
+            .iter()
+            .rev()
+            .find(|(k, _)| *k <= id)
+            .ok_or_else(|| FrameError(format!("the run directory holds no frame for id {id}")))?;
+        self.next += 1;
+        let frame = Frame::load_dir(dir, id, true).map_err(|e| FrameError(e.to_string()))?;
+        self.keeper.keep(&frame)?;
+        Ok(frame)
+    }
+}
+
+/// The newest RGB-D message on a Zenoh key.
+pub struct CameraFrames {
+    rt: tokio::runtime::Runtime,
+    subscriber: agdo_robots::camera::FrameSubscriber,
+    _session: zenoh::Session,
+    next_id: u64,
+    keeper: Keeper,
+    timeout: Duration,
+}
+
+impl CameraFrames {
+    pub fn open(key: &str, settings: Option<&std::path::Path>, keep_in: Option<PathBuf>) -> anyhow::Result<Self> {
+        let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+        let config = match settings {
+            Some(p) => agdo_robots::Settings::load(p)?.to_zenoh(agdo_robots::Role::Planner)?,
+            None => zenoh::Config::default(),
+        };
+        let (session, subscriber) = rt.block_on(async {
+            let session = agdo_robots::config::open(config).await?;
+            let sub = agdo_robots::camera::FrameSubscriber::declare(&session, key).await?;
+            anyhow::Ok((session, sub))
+        })?;
+        Ok(Self { rt, subscriber, _session: session, next_id: 0, keeper: Keeper::new(keep_in), timeout: Duration::from_secs(5) })
+    }
+}
+
+impl FrameSource for CameraFrames {
+    fn next_frame(&mut self) -> Result<Frame, FrameError> {
+        let mut frame =
+            self.rt.block_on(self.subscriber.latest_frame(self.timeout)).map_err(|e| FrameError(e.to_string()))?;
+        frame.id = self.next_id;
+        self.next_id += 1;
+        if frame.depth.is_none() || frame.intrinsics.is_none() {
+            return Err(FrameError("camera frame without depth or intrinsics".into()));
+        }
+        self.keeper.keep(&frame)?;
+        Ok(frame)
+    }
+}

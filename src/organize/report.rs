@@ -1,0 +1,143 @@
+//! The self-contained HTML report of a run: the steps as a timeline with their overlay
+//! pictures (embedded as data URIs), decisions, grasp points and command outcomes, built from
+//! the run record so that it can be regenerated from any run directory.
+
+use base64::Engine;
+use html_escape::encode_text;
+use serde_json::Value;
+use std::fmt::Write;
+use std::path::Path;
+
+/// Write `report.html` into `run_dir` from `events`; returns its path.
+pub fn write(run_dir: &Path, events: &[Value]) -> std::io::Result<std::path::PathBuf> {
+    let html = render(run_dir, events);
+    let path = run_dir.join("report.html");
+    std::fs::write(&path, html)?;
+    Ok(path)
+}
+
+fn field<'a>(v: &'a Value, k: &str) -> &'a str {
+    v.get(k).and_then(Value::as_str).unwrap_or("")
+}
+
+fn image_tag(run_dir: &Path, rel: &str) -> String {
+    match std::fs::read(run_dir.join(rel)) {
+        Ok(bytes) => format!(
+            "<img alt=\"{}\" src=\"data:image/png;base64,{}\">",
+            encode_text(rel),
+            base64::engine::general_purpose::STANDARD.encode(bytes)
+        ),
+        Err(_) => String::new(),
+    }
+}
+
+/// The report as HTML text.
+pub fn render(run_dir: &Path, events: &[Value]) -> String {
+    let started = events.iter().find(|e| e["event"] == "run_started").cloned().unwrap_or(Value::Null);
+    let finished = events.iter().rev().find(|e| e["event"] == "run_finished").cloned().unwrap_or(Value::Null);
+    let outcome = field(&finished, "outcome");
+    let mut body = String::new();
+    let _ = write!(
+        body,
+        "<h1>agdo run: {}</h1><table class=\"meta\">\
+         <tr><th>plugin</th><td>{}</td></tr><tr><th>weights</th><td><code>{}</code></td></tr>\
+         <tr><th>strategy</th><td>{}</td></tr><tr><th>robot</th><td>{}</td></tr>\
+         <tr><th>outcome</th><td class=\"{}\">{} {}</td></tr></table>",
+        encode_text(field(&started, "category")),
+        encode_text(field(&started, "plugin")),
+        encode_text(started.get("weights_hash").and_then(Value::as_str).unwrap_or("none")),
+        encode_text(field(&started, "strategy")),
+        encode_text(field(&started, "executor")),
+        encode_text(outcome),
+        encode_text(outcome),
+        encode_text(if outcome == "succeeded" { field(&finished, "plan") } else { field(&finished, "reason") }),
+    );
+    body.push_str("<ol class=\"timeline\">");
+    for e in events {
+        match e["event"].as_str().unwrap_or("") {
+            "plan_started" => {
+                let _ = write!(body, "<li class=\"plan\">plan <b>{}</b> started</li>", encode_text(field(e, "plan")));
+            }
+            "plan_abandoned" => {
+                let _ = write!(
+                    body,
+                    "<li class=\"plan bad\">plan <b>{}</b> abandoned: {}</li>",
+                    encode_text(field(e, "plan")),
+                    encode_text(field(e, "reason"))
+                );
+            }
+            "step" => {
+                let conf = e.get("confidence").and_then(Value::as_f64).map(|c| format!("{c:.3}")).unwrap_or("-".into());
+                let _ = write!(
+                    body,
+                    "<li class=\"step {}\"><h2>{} <small>{} &middot; arms {} &middot; attempt {}</small></h2>\
+                     <p>confidence {} (minimum {}) &rarr; <b>{}</b> {}</p>",
+                    encode_text(field(e, "decision")),
+                    encode_text(field(e, "step")),
+                    encode_text(field(e, "prompt")),
+                    encode_text(field(e, "arms")),
+                    e["attempt"],
+                    conf,
+                    e["min_confidence"],
+                    encode_text(field(e, "decision")),
+                    encode_text(field(e, "reason")),
+                );
+                if let Some(rel) = e.get("overlay").and_then(Value::as_str) {
+                    body.push_str(&image_tag(run_dir, rel));
+                }
+                body.push_str("</li>");
+            }
+            "step_executed" => {
+                let detail = &e["detail"];
+                let _ = write!(
+                    body,
+                    "<li class=\"exec {}\">{} <b>{}</b> {}",
+                    encode_text(field(e, "outcome")),
+                    encode_text(field(e, "step")),
+                    encode_text(field(e, "outcome")),
+                    encode_text(field(e, "reason")),
+                );
+                if let Some(rel) = detail.get("overlay").and_then(Value::as_str) {
+                    body.push_str(&image_tag(run_dir, rel));
+                }
+                if let Some(grasps) = detail.get("grasps").and_then(Value::as_object) {
+                    body.push_str("<table><tr><th>arm</th><th>pixel</th><th>world point (m)</th></tr>");
+                    for (arm, g) in grasps {
+                        let _ = write!(
+                            body,
+                            "<tr><td>{}</td><td>{}</td><td>{}</td></tr>",
+                            encode_text(arm),
+                            encode_text(&g["pixel"].to_string()),
+                            encode_text(&g["point_world"].to_string())
+                        );
+                    }
+                    body.push_str("</table>");
+                }
+                body.push_str("</li>");
+            }
+            "command" => {
+                let _ = write!(
+                    body,
+                    "<li class=\"cmd {}\"><code>{}</code> {} arm: {} &rarr; {}</li>",
+                    encode_text(field(e, "outcome")),
+                    encode_text(field(e, "command_id")),
+                    encode_text(field(e, "arm")),
+                    encode_text(field(e, "kind")),
+                    encode_text(field(e, "outcome")),
+                );
+            }
+            _ => {}
+        }
+    }
+    body.push_str("</ol>");
+    format!(
+        "<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>agdo run</title><style>\
+         body{{font-family:sans-serif;max-width:960px;margin:2em auto;color:#222}}\
+         .timeline{{list-style:none;padding:0}} .timeline li{{border-left:4px solid #999;margin:.6em 0;padding:.3em .8em}}\
+         li.proceed,li.done,li.succeeded{{border-color:#2a2}} li.retry,li.skip{{border-color:#c90}}\
+         li.abandon_plan,li.bad,li.failed,li.infeasible,li.aborted,li.rejected{{border-color:#c22}}\
+         img{{max-width:100%;display:block;margin:.4em 0}} td.succeeded{{color:#2a2}} td.failed{{color:#c22}}\
+         table{{border-collapse:collapse}} td,th{{padding:.1em .6em;text-align:left}} h2 small{{color:#666;font-weight:normal}}\
+         </style></head><body>{body}</body></html>\n"
+    )
+}

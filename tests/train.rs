@@ -1,0 +1,345 @@
+//! Training, evaluation and comparison tests: a short `agdo train` of a tiny OS-AGDO on a
+//! small synthetic data set lowers its loss and writes checkpoints that `agdo ground` and
+//! `agdo eval` load; a paused run resumed from its checkpoint ends with the same weights as an
+//! uninterrupted one; `--recipe fixed` trains DefoSEM and the Meta-Net while `published`
+//! leaves them alone; `agdo eval` JSON agrees with the metrics computed directly; and
+//! `agdo compare` of the heuristic against the trained model writes its report.
+#![allow(clippy::unwrap_used)]
+
+use crate::common::{agdo, text};
+use agdo_core::dataset::Dataset;
+use agdo_core::synth::{SynthConfig, write_dataset};
+use agdo_core::vocab::AGDDO15_AFFORDANCES;
+use agdo_core::{Frame, GroundingPlugin, PluginConfig, metrics};
+use agdo_plugins::learned::LearnedPlugin;
+use agdo_plugins::models::weights::WeightFile;
+use agdo_plugins::models::{GroundingModel, ModelConfig, ModelKind};
+use agdo_plugins::tch::{Device, Kind, Tensor};
+use agdo_plugins::train::{self, Init, Recipe, TrainOptions, checkpoint};
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+/// Iterations of the shared short run, and its evaluation period.
+const SHORT_ITERS: u64 = 24;
+const SHORT_EVAL_EVERY: u64 = 12;
+
+struct Fixture {
+    _dir: tempfile::TempDir,
+    root: PathBuf,
+}
+
+impl Fixture {
+    fn data(&self) -> PathBuf {
+        self.root.join("data")
+    }
+    fn run_dir(&self) -> PathBuf {
+        self.root.join("run")
+    }
+    fn best(&self) -> PathBuf {
+        self.run_dir().join(train::BEST_CHECKPOINT)
+    }
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// A small synthetic data set (3 categories, 2 test views each, 160x120) and one short
+/// `agdo train` run of a tiny OS-AGDO on it, made once.
+fn fixture() -> &'static Fixture {
+    static FIXTURE: OnceLock<Fixture> = OnceLock::new();
+    FIXTURE.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().to_owned();
+        let config = SynthConfig {
+            seed: 5,
+            per_category: 2,
+            width: 160,
+            height: 120,
+            categories: ["short_T-shirt", "towel", "pants"].iter().map(|c| (*c).to_owned()).collect(),
+        };
+        write_dataset(&root.join("data"), &config, |_| {}).unwrap();
+        let f = Fixture { _dir: dir, root };
+        let iters = SHORT_ITERS.to_string();
+        let every = SHORT_EVAL_EVERY.to_string();
+        let out = agdo(&[
+            "train",
+            "--plugin",
+            "os-agdo",
+            "--init",
+            "random:tiny",
+            "--data",
+            s(&f.data()),
+            "--out",
+            s(&f.run_dir()),
+            "--iters",
+            &iters,
+            "--eval-every",
+            &every,
+            "--seed",
+            "3",
+        ]);
+        let (stdout, stderr) = text(&out);
+        assert!(out.status.success(), "agdo train failed:\n{stdout}\n{stderr}");
+        assert!(stdout.contains("best: KLD"), "{stdout}");
+        f
+    })
+}
+
+fn log_lines(run_dir: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run_dir.join(train::LOG_FILE))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+fn tensor_of(file: &WeightFile, name: &str) -> Tensor {
+    file.tensor(name).unwrap().to_kind(Kind::Float)
+}
+
+fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+    (a - b).abs().max().double_value(&[])
+}
+
+#[test]
+fn short_run_lowers_the_loss_and_its_checkpoint_grounds() {
+    let f = fixture();
+    let log = log_lines(&f.run_dir());
+    // The starting weights, then iterations 12 and 24.
+    let iters: Vec<u64> = log.iter().map(|l| l["iter"].as_u64().unwrap()).collect();
+    assert_eq!(iters, vec![0, SHORT_EVAL_EVERY, SHORT_ITERS]);
+    let first = log[1]["train_loss"].as_f64().unwrap();
+    let second = log[2]["train_loss"].as_f64().unwrap();
+    assert!(second < 0.7 * first, "mean BCE of iterations 13..24 ({second}) not well below 1..12 ({first})");
+    let best_iter = log.iter().filter(|l| l["best"] == true).map(|l| l["iter"].as_u64().unwrap()).max().unwrap();
+    assert!(best_iter > 0, "the starting weights never count as best");
+
+    // The best checkpoint is a training checkpoint at the best iteration, and grounds.
+    let state = checkpoint::read_state(&f.best()).unwrap().unwrap();
+    assert_eq!((state.iter, state.total, state.recipe, state.seed), (best_iter, SHORT_ITERS, Recipe::Published, 3));
+    let photo = Dataset::open(&f.data()).unwrap().test[0].image.clone();
+    let raw = f.root.join("ground.npy");
+    let out = agdo(&[
+        "ground",
+        "--plugin",
+        "os-agdo",
+        "--weights",
+        s(&f.best()),
+        "--image",
+        s(&photo),
+        "--prompt",
+        "grasp_sleeve",
+        "--raw-out",
+        s(&raw),
+    ]);
+    let (stdout, stderr) = text(&out);
+    assert!(out.status.success(), "agdo ground failed:\n{stdout}\n{stderr}");
+    let map = agdo_core::Heatmap::read_npy(&raw).unwrap();
+    assert_eq!((map.width(), map.height()), (224, 224));
+
+    // The CLI resumes the last checkpoint from its iteration.
+    let resumed = f.root.join("resumed");
+    let last = f.run_dir().join(train::LAST_CHECKPOINT);
+    let out = agdo(&[
+        "train",
+        "--plugin",
+        "os-agdo",
+        "--resume",
+        s(&last),
+        "--iters",
+        "28",
+        "--data",
+        s(&f.data()),
+        "--out",
+        s(&resumed),
+        "--eval-every",
+        "0",
+    ]);
+    let (stdout, stderr) = text(&out);
+    assert!(out.status.success(), "agdo train --resume failed:\n{stdout}\n{stderr}");
+    assert!(stdout.contains(&format!("from iteration {SHORT_ITERS} of 28")), "{stdout}");
+    assert!(stdout.contains("trained iterations 25..28 of 28"), "{stdout}");
+    let state = checkpoint::read_state(&resumed.join(train::LAST_CHECKPOINT)).unwrap().unwrap();
+    assert_eq!(state.iter, 28);
+    // A conflicting recipe is refused with the reason.
+    let out = agdo(&[
+        "train",
+        "--plugin",
+        "os-agdo",
+        "--resume",
+        s(&last),
+        "--iters",
+        "28",
+        "--recipe",
+        "fixed",
+        "--data",
+        s(&f.data()),
+        "--out",
+        s(&resumed),
+    ]);
+    let (_, stderr) = text(&out);
+    assert!(!out.status.success() && stderr.contains("recipe published"), "{stderr}");
+}
+
+fn options(f: &Fixture, kind: ModelKind, init: Init, out: PathBuf, iters: u64, recipe: Option<Recipe>) -> TrainOptions {
+    let mut o = TrainOptions::new(kind, init, f.data(), out);
+    o.iterations = Some(iters);
+    o.eval_every = 0;
+    o.eval_at_start = false;
+    o.recipe = recipe;
+    o.seed = Some(11);
+    o
+}
+
+#[test]
+fn resumed_run_matches_an_uninterrupted_one() {
+    let f = fixture();
+    let dir = tempfile::tempdir().unwrap();
+    // One saved random model for both runs: the libtorch generator is shared by every test
+    // thread, so two random initialisations need not match.
+    let names: Vec<String> = AGDDO15_AFFORDANCES.iter().map(|a| (*a).to_owned()).collect();
+    let init_path = dir.path().join("init.safetensors");
+    GroundingModel::random(&ModelConfig::tiny(ModelKind::Ooal), &names, Device::Cpu, 17)
+        .unwrap()
+        .save(&init_path)
+        .unwrap();
+    let init = || Init::Weights(init_path.clone());
+    let straight = train::train(&options(f, ModelKind::Ooal, init(), dir.path().join("a"), 12, None), |_| {}).unwrap();
+    assert_eq!((straight.start, straight.losses.len()), (0, 12));
+
+    let mut paused = options(f, ModelKind::Ooal, init(), dir.path().join("b"), 12, None);
+    paused.stop_at = Some(6);
+    let first_leg = train::train(&paused, |_| {}).unwrap();
+    assert_eq!(first_leg.losses.len(), 6);
+    let ckpt = dir.path().join("b").join(train::LAST_CHECKPOINT);
+    assert_eq!(checkpoint::read_state(&ckpt).unwrap().unwrap().iter, 6);
+    let mut resume = options(f, ModelKind::Ooal, Init::Resume(ckpt), dir.path().join("b"), 12, None);
+    resume.seed = None;
+    resume.iterations = None;
+    let second_leg = train::train(&resume, |_| {}).unwrap();
+    assert_eq!((second_leg.start, second_leg.total, second_leg.losses.len()), (6, 12, 6));
+    for (i, (a, b)) in first_leg.losses.iter().chain(&second_leg.losses).zip(&straight.losses).enumerate() {
+        assert!((a - b).abs() < 1e-5, "loss of iteration {} differs: {a} vs {b}", i + 1);
+    }
+    let a = WeightFile::open(&straight.last_checkpoint).unwrap();
+    let b = WeightFile::open(&second_leg.last_checkpoint).unwrap();
+    for name in ["embedder.fc1.weight", "prompt_learner.ctx", "seg_decoder.decoder.layers.1.linear2.weight"] {
+        let d = max_diff(&tensor_of(&a, name), &tensor_of(&b, name));
+        assert!(d < 1e-5, "{name} differs by {d} after resuming");
+        let m = format!("{}{name}", checkpoint::MOMENTUM_PREFIX);
+        assert!(max_diff(&tensor_of(&a, &m), &tensor_of(&b, &m)) < 1e-5, "{m} differs after resuming");
+    }
+}
+
+#[test]
+fn fixed_recipe_trains_defosem_and_meta_net_and_published_does_not() {
+    let f = fixture();
+    let dir = tempfile::tempdir().unwrap();
+    let names: Vec<String> = AGDDO15_AFFORDANCES.iter().map(|a| (*a).to_owned()).collect();
+    let model = GroundingModel::random(&ModelConfig::tiny(ModelKind::OsAgdo), &names, Device::Cpu, 21).unwrap();
+    let init_path = dir.path().join("init.safetensors");
+    model.save(&init_path).unwrap();
+    let before = WeightFile::open(&init_path).unwrap();
+    let frozen_upstream =
+        ["sem.channel_att.0.weight", "sem.spatial_att.0.weight", "prompt_learner.meta_net.linear1.weight"];
+    let trained_always = ["embedder.fc1.weight", "prompt_learner.ctx", "merge_weight", "linear_cls.weight"];
+    let never = ["dino_model.blocks.0.attn.qkv.weight", "aff_text_encoder.transformer.resblocks.0.mlp.c_fc.weight"];
+    for recipe in [Recipe::Published, Recipe::Fixed] {
+        let out = dir.path().join(recipe.name());
+        let opts = options(f, ModelKind::OsAgdo, Init::Weights(init_path.clone()), out, 3, Some(recipe));
+        let summary = train::train(&opts, |_| {}).unwrap();
+        let after = WeightFile::open(&summary.last_checkpoint).unwrap();
+        let moved = |name: &str| max_diff(&tensor_of(&before, name), &tensor_of(&after, name));
+        for name in trained_always {
+            assert!(moved(name) > 0.0, "{}: {name} did not train", recipe.name());
+        }
+        for name in never {
+            assert_eq!(moved(name), 0.0, "{}: frozen {name} moved", recipe.name());
+        }
+        for name in frozen_upstream {
+            match recipe {
+                Recipe::Published => assert_eq!(moved(name), 0.0, "published: {name} moved"),
+                Recipe::Fixed => assert!(moved(name) > 0.0, "fixed: {name} did not train"),
+            }
+        }
+    }
+}
+
+#[test]
+fn eval_json_matches_metrics_computed_directly() {
+    let f = fixture();
+    let out_dir = f.root.join("eval");
+    let out =
+        agdo(&["eval", "--plugin", "os-agdo", "--weights", s(&f.best()), "--data", s(&f.data()), "--out", s(&out_dir)]);
+    let (stdout, stderr) = text(&out);
+    assert!(out.status.success(), "agdo eval failed:\n{stdout}\n{stderr}");
+    assert!(stdout.contains("-- per affordance") && stdout.contains("-- per object"), "{stdout}");
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("eval.json")).unwrap()).unwrap();
+
+    let dataset = Dataset::open(&f.data()).unwrap();
+    let cfg = PluginConfig { weights: Some(f.best()), ..Default::default() };
+    let plugin = LearnedPlugin::from_config(ModelKind::OsAgdo, &cfg).unwrap();
+    let samples = report["samples"].as_array().unwrap();
+    assert_eq!(samples.len(), dataset.test.len());
+    let mut klds = Vec::new();
+    for (i, entry) in dataset.test.iter().enumerate() {
+        let sample = entry.load().unwrap();
+        let map = plugin
+            .ground(&Frame::rgb_only(i as u64, sample.rgb.clone()), std::slice::from_ref(&entry.affordance))
+            .unwrap();
+        let want = metrics::evaluate(&map[0].heatmap, &sample.gt).unwrap();
+        let got = samples
+            .iter()
+            .find(|s| s["image"].as_str() == entry.image.to_str() && s["affordance"] == entry.affordance.as_str())
+            .unwrap_or_else(|| panic!("{} missing from eval.json", entry.image.display()));
+        for (key, v) in [("kld", want.kld), ("sim", want.sim), ("nss", want.nss)] {
+            let g = got[key].as_f64().unwrap();
+            assert!((g - v).abs() < 1e-9, "{} {key}: eval.json {g}, direct {v}", entry.image.display());
+        }
+        klds.push(want.kld);
+    }
+    let mean = klds.iter().sum::<f64>() / klds.len() as f64;
+    assert!((report["mean"]["kld"].as_f64().unwrap() - mean).abs() < 1e-9);
+    let per_object_total: u64 =
+        report["per_object"].as_object().unwrap().values().map(|g| g["count"].as_u64().unwrap()).sum();
+    assert_eq!(per_object_total as usize, klds.len());
+    // The training log scored the same checkpoint the same way.
+    let best_kld = checkpoint::read_state(&f.best()).unwrap().unwrap().best.unwrap().0;
+    assert!((best_kld - mean).abs() < 1e-9, "training recorded {best_kld}, eval {mean}");
+    for sub in ["best", "worst"] {
+        let n = std::fs::read_dir(out_dir.join(sub)).unwrap().count();
+        assert_eq!(n, 4, "{sub} overlays");
+    }
+}
+
+#[test]
+fn compare_writes_a_self_contained_report() {
+    let f = fixture();
+    let out_dir = f.root.join("compare");
+    let b = format!("os-agdo:{}", s(&f.best()));
+    let out = agdo(&["compare", "--a", "heuristic:", "--b", &b, "--data", s(&f.data()), "--out", s(&out_dir)]);
+    let (stdout, stderr) = text(&out);
+    assert!(out.status.success(), "agdo compare failed:\n{stdout}\n{stderr}");
+    let dataset = Dataset::open(&f.data()).unwrap();
+    let pairs = std::fs::read_dir(out_dir.join("pairs")).unwrap().count();
+    assert_eq!(pairs, dataset.test.len());
+    let md = std::fs::read_to_string(out_dir.join("report.md")).unwrap();
+    let html = std::fs::read_to_string(out_dir.join("report.html")).unwrap();
+    for category in ["short_T-shirt", "towel", "pants"] {
+        assert!(md.contains(&format!("| {category} |")), "report.md lacks the {category} row");
+        assert!(html.contains(&format!("<td>{category}</td>")), "report.html lacks the {category} row");
+    }
+    assert!(md.contains("ΔKLD") && md.contains("## Per object category"));
+    assert_eq!(html.matches("src=\"data:image/jpeg;base64,").count(), dataset.test.len());
+    assert!(!html.contains("src=\"pairs/") && !html.contains("src=\"http"), "report.html must be self-contained");
+    // B's side equals a plain `agdo eval` of the same checkpoint; the delta row is B - A.
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out_dir.join("compare.json")).unwrap()).unwrap();
+    let (ka, kb) =
+        (json["a"]["report"]["mean"]["kld"].as_f64().unwrap(), json["b"]["report"]["mean"]["kld"].as_f64().unwrap());
+    let best_kld = checkpoint::read_state(&f.best()).unwrap().unwrap().best.unwrap().0;
+    assert!((kb - best_kld).abs() < 1e-9, "compare B {kb} vs training eval {best_kld}");
+    assert_eq!(json["a"]["report"]["plugin"], "heuristic");
+    assert!(md.contains(&format!("{:+.4}", kb - ka)), "report.md lacks the KLD delta {:+.4}", kb - ka);
+}
