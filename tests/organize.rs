@@ -219,3 +219,47 @@ fn replay_with_another_plugin_reports_the_differences() {
     assert!(!out.status.success());
     assert!(stdout.contains("differences from"), "{stdout}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn organize_reads_frames_from_a_camera_key() {
+    let dir = tempfile::tempdir().unwrap();
+    synth_scene(dir.path(), "socks");
+    let scene = dir.path().join("socks");
+    let port = agdo_robots::config::free_loopback_port().unwrap();
+    let settings = agdo_robots::config::loopback_settings("cam", Some(port), None);
+    let session = agdo_robots::config::open(settings.to_zenoh(agdo_robots::Role::Driver).unwrap()).await.unwrap();
+    let publisher =
+        agdo_robots::camera::FileFramePublisher::spawn(&session, "lab/camera/rgbd", &scene.join("frame"), 20.0)
+            .await
+            .unwrap();
+    let settings_file = dir.path().join("zenoh.json5");
+    std::fs::write(&settings_file, format!("{{ rig: \"cam\", mode: \"peer\", connect: [\"tcp/127.0.0.1:{port}\"] }}"))
+        .unwrap();
+    let args: Vec<String> = [
+        "organize",
+        "--category",
+        "socks",
+        "--camera",
+        "lab/camera/rgbd",
+        "--zenoh",
+        settings_file.to_str().unwrap(),
+        "--calibration",
+        scene.join("calibration.yaml").to_str().unwrap(),
+        "--dry-run",
+        "--out",
+        dir.path().join("run").to_str().unwrap(),
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    let out = std::thread::spawn(move || agdo(&args.iter().map(String::as_str).collect::<Vec<_>>())).join().unwrap();
+    let (stdout, stderr) = text(&out);
+    assert!(out.status.success(), "{stdout}{stderr}");
+    // The frames it grounded on came over Zenoh and equal the published directory.
+    let sent = agdo_core::Frame::load_dir(&scene.join("frame"), 0, true).unwrap();
+    let got = agdo_core::Frame::load_dir(&dir.path().join("run/frames/0"), 0, true).unwrap();
+    assert_eq!(sent.rgb, got.rgb);
+    assert_eq!(sent.depth, got.depth);
+    publisher.stop().await;
+    session.close().await.unwrap();
+}

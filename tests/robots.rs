@@ -281,12 +281,14 @@ fn delayed_replies_still_succeed_and_missing_planner_halts_the_arm() {
 #[test]
 fn only_the_planner_may_command_under_access_control() {
     run(Duration::from_secs(20), async {
-        let port = config::free_loopback_port().unwrap();
         let planner_zid = "a1b2c3d4e5f60718";
-        let mut driver = config::loopback_settings("test-cell", Some(port), None);
-        driver.access_control =
-            Some(config::AccessControl { planner_cert_common_names: vec![], planner_zids: vec![planner_zid.into()] });
-        let driver_session = config::open(driver.to_zenoh(Role::Driver).unwrap()).await.unwrap();
+        let driver = |port| {
+            let mut settings = config::loopback_settings("test-cell", Some(port), None);
+            let planner_zids = vec![planner_zid.into()];
+            settings.access_control = Some(config::AccessControl { planner_cert_common_names: vec![], planner_zids });
+            settings
+        };
+        let (driver_session, port) = config::open_on_free_port(driver, Role::Driver).await.unwrap();
         let rig = SimRig::spawn(&driver_session, keys(), fast_sim()).await.unwrap();
 
         let mut planner = config::loopback_settings("test-cell", None, Some(port));

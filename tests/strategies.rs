@@ -86,7 +86,7 @@ fn rejects_unknown_key_naming_step_and_key() {
 #[test]
 fn rejects_duplicate_step_id() {
     let e = load_bad("duplicate_id");
-    assert_eq!(e.kind, StrategyErrorKind::DuplicateStep("pick_right".into()));
+    assert_eq!(*e.kind, StrategyErrorKind::DuplicateStep("pick_right".into()));
     assert!(e.to_string().contains("step `pick_right`: duplicate step id `pick_right`"), "{e}");
 }
 
@@ -100,7 +100,7 @@ fn rejects_edge_to_missing_step() {
 #[test]
 fn rejects_cycle_and_names_it() {
     let e = load_bad("cycle");
-    let StrategyErrorKind::Cycle { plan, cycle } = &e.kind else { panic!("expected a cycle, got {e}") };
+    let StrategyErrorKind::Cycle { plan, cycle } = &*e.kind else { panic!("expected a cycle, got {e}") };
     assert_eq!(plan, "fold");
     assert_eq!(cycle.first(), cycle.last());
     let mut members: Vec<&str> = cycle[..cycle.len() - 1].iter().map(String::as_str).collect();
@@ -121,20 +121,20 @@ fn rejects_prompt_outside_vocabulary_with_suggestion() {
 #[test]
 fn rejects_bimanual_step_with_one_region() {
     let e = load_bad("bimanual_one_region");
-    assert_eq!(e.kind, StrategyErrorKind::BimanualOneRegion(1));
+    assert_eq!(*e.kind, StrategyErrorKind::BimanualOneRegion(1));
     assert_eq!(e.step.as_deref(), Some("pick_right"));
 }
 
 #[test]
 fn rejects_empty_plan() {
     let e = load_bad("empty_plan");
-    assert_eq!(e.kind, StrategyErrorKind::EmptyPlan("fold".into()));
+    assert_eq!(*e.kind, StrategyErrorKind::EmptyPlan("fold".into()));
 }
 
 #[test]
 fn rejects_malformed_yaml_with_location() {
     let e = load_bad("malformed");
-    let StrategyErrorKind::Schema(msg) = &e.kind else { panic!("expected a syntax error, got {e}") };
+    let StrategyErrorKind::Schema(msg) = &*e.kind else { panic!("expected a syntax error, got {e}") };
     assert!(msg.contains("line"), "{msg}");
 }
 

@@ -1,5 +1,7 @@
 //! The integration tests of agdo, one binary with a module per area.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 mod assign;
 mod common;
 mod data;

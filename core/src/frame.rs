@@ -54,6 +54,27 @@ impl DepthImage {
         Self::new(width, height, mm.iter().map(|&d| f32::from(d) / 1000.0).collect())
     }
 
+    /// Depth in millimetres as a D400 writes it (0 where missing; clamped to 65.535 m).
+    pub fn to_millimetres(&self) -> Vec<u16> {
+        self.data
+            .iter()
+            .map(|&m| if m.is_finite() && m > 0.0 { (m * 1000.0).round().clamp(0.0, 65535.0) as u16 } else { 0 })
+            .collect()
+    }
+
+    /// The depth as a 16-bit grey PNG in millimetres (the frame-directory and wire format).
+    pub fn to_png_mm(&self) -> Result<Vec<u8>, image::ImageError> {
+        let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(self.width, self.height, self.to_millimetres())
+            .ok_or_else(|| {
+                image::ImageError::Parameter(image::error::ParameterError::from_kind(
+                    image::error::ParameterErrorKind::DimensionMismatch,
+                ))
+            })?;
+        let mut out = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut out, image::ImageFormat::Png)?;
+        Ok(out.into_inner())
+    }
+
     /// Depth at a pixel in metres, `None` where missing or outside.
     pub fn at(&self, x: u32, y: u32) -> Option<f32> {
         if x >= self.width || y >= self.height {
@@ -157,14 +178,7 @@ impl Frame {
         std::fs::create_dir_all(dir)?;
         self.rgb.save(dir.join(RGB_FILE)).map_err(to_io)?;
         if let Some(d) = &self.depth {
-            let mm: Vec<u16> = d
-                .data
-                .iter()
-                .map(|&m| if m.is_finite() && m > 0.0 { (m * 1000.0).round().clamp(0.0, 65535.0) as u16 } else { 0 })
-                .collect();
-            let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(d.width, d.height, mm)
-                .ok_or_else(|| std::io::Error::other("depth buffer size"))?;
-            img.save(dir.join(DEPTH_FILE)).map_err(to_io)?;
+            std::fs::write(dir.join(DEPTH_FILE), d.to_png_mm().map_err(to_io)?)?;
         }
         if let Some(i) = &self.intrinsics {
             let text = serde_json::to_string_pretty(i).map_err(std::io::Error::other)?;

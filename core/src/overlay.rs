@@ -47,8 +47,8 @@ pub fn heatmap_overlay(photo: &RgbImage, heatmap: &Heatmap, alpha: f32) -> RgbIm
         let v = heat.get(x as usize, y as usize);
         let c = jet(v);
         let a = alpha * (0.35 + 0.65 * v);
-        for k in 0..3 {
-            px.0[k] = (f32::from(px.0[k]) * (1.0 - a) + f32::from(c[k]) * a).round() as u8;
+        for (value, colour) in px.0.iter_mut().zip(c) {
+            *value = (f32::from(*value) * (1.0 - a) + f32::from(colour) * a).round() as u8;
         }
     }
     out

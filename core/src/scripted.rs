@@ -115,7 +115,7 @@ impl ScriptedPlugin {
                     None => {
                         let mut map = Heatmap::zeros(w, h);
                         for b in &spec.blobs {
-                            if !(b.sigma > 0.0) || !(0.0..=1.0).contains(&b.peak) {
+                            if b.sigma.is_nan() || b.sigma <= 0.0 || !(0.0..=1.0).contains(&b.peak) {
                                 return Err(at("blob sigma must be > 0 and peak in [0, 1]"));
                             }
                             map.add_gaussian_max(b.x, b.y, b.sigma, b.peak);

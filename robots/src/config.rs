@@ -263,13 +263,30 @@ pub struct LoopbackPair {
 }
 
 impl LoopbackPair {
-    /// Open the pair (the listener first).
+    /// Open the pair (the listener first, on a free port).
     pub async fn open() -> Result<Self, ConfigError> {
-        let port = free_loopback_port()?;
-        let listener = open(loopback_settings("loopback", Some(port), None).to_zenoh(Role::Planner)?).await?;
+        let (listener, port) =
+            open_on_free_port(|port| loopback_settings("loopback", Some(port), None), Role::Planner).await?;
         let connector = open(loopback_settings("loopback", None, Some(port)).to_zenoh(Role::Planner)?).await?;
         Ok(Self { listener, connector, port })
     }
+}
+
+/// Open a listening session on a free loopback port, trying again with another port when a
+/// concurrent process took the one picked (tests only).
+pub async fn open_on_free_port(
+    settings: impl Fn(u16) -> Settings,
+    role: Role,
+) -> Result<(zenoh::Session, u16), ConfigError> {
+    let mut last = None;
+    for _ in 0..5 {
+        let port = free_loopback_port()?;
+        match open(settings(port).to_zenoh(role)?).await {
+            Ok(session) => return Ok((session, port)),
+            Err(e) => last = Some(e),
+        }
+    }
+    Err(last.unwrap_or_else(|| ConfigError::Open("no free port".into())))
 }
 
 #[cfg(test)]

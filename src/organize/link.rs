@@ -96,10 +96,10 @@ impl RobotLink {
 
     /// Stop both arms; errors are logged, not returned (this runs on the failure path).
     pub fn stop_all(&self) {
-        if let Ok(client) = self.client() {
-            if let Err(e) = self.rt.block_on(client.stop_all()) {
-                tracing::error!(error = %e, "stopping the arms failed");
-            }
+        if let Ok(client) = self.client()
+            && let Err(e) = self.rt.block_on(client.stop_all())
+        {
+            tracing::error!(error = %e, "stopping the arms failed");
         }
     }
 

@@ -60,7 +60,7 @@ pub enum StrategyErrorKind {
 pub struct StrategyError {
     pub file: PathBuf,
     pub step: Option<String>,
-    pub kind: StrategyErrorKind,
+    pub kind: Box<StrategyErrorKind>,
 }
 
 impl fmt::Display for StrategyError {
@@ -134,7 +134,7 @@ impl Strategy {
                     return Err(StrategyError {
                         file: self.source.clone(),
                         step: Some(step.id.to_string()),
-                        kind: StrategyErrorKind::UnknownPrompt {
+                        kind: Box::new(StrategyErrorKind::UnknownPrompt {
                             prompt: step.prompt.to_string(),
                             plugin: plugin.to_owned(),
                             suggestion: crate::vocab::nearest(
@@ -142,7 +142,7 @@ impl Strategy {
                                 vocabulary.iter().map(|a| a.as_str()),
                             )
                             .map(str::to_owned),
-                        },
+                        }),
                     });
                 }
             }
@@ -219,14 +219,14 @@ pub fn load_file(path: &Path) -> Result<Strategy, StrategyError> {
     let text = std::fs::read_to_string(path).map_err(|e| StrategyError {
         file: path.to_owned(),
         step: None,
-        kind: StrategyErrorKind::Io(e.to_string()),
+        kind: Box::new(StrategyErrorKind::Io(e.to_string())),
     })?;
     parse(&text, path)
 }
 
 /// Parse and validate strategy text; `source` names it in errors.
 pub fn parse(text: &str, source: &Path) -> Result<Strategy, StrategyError> {
-    let err = |step: Option<String>, kind| StrategyError { file: source.to_owned(), step, kind };
+    let err = |step: Option<String>, kind| StrategyError { file: source.to_owned(), step, kind: Box::new(kind) };
     let value: serde_yaml::Value =
         serde_yaml::from_str(text).map_err(|e| err(None, StrategyErrorKind::Schema(e.to_string())))?;
     let file: StrategyFile = serde_path_to_error::deserialize(value.clone()).map_err(|e| {
@@ -248,7 +248,11 @@ fn step_at_path(value: &serde_yaml::Value, path: &str) -> Option<String> {
 }
 
 fn validate(file: StrategyFile, source: &Path) -> Result<Strategy, StrategyError> {
-    let err = |step: Option<&str>, kind| StrategyError { file: source.to_owned(), step: step.map(str::to_owned), kind };
+    let err = |step: Option<&str>, kind| StrategyError {
+        file: source.to_owned(),
+        step: step.map(str::to_owned),
+        kind: Box::new(kind),
+    };
     let category = Category::new(&file.category).map_err(|e| err(None, StrategyErrorKind::BadId(e.to_string())))?;
     if file.plans.is_empty() {
         return Err(err(None, StrategyErrorKind::NoPlans));
@@ -435,7 +439,7 @@ impl StrategySource {
                 let entries = std::fs::read_dir(dir).map_err(|e| StrategyError {
                     file: dir.clone(),
                     step: None,
-                    kind: StrategyErrorKind::Io(e.to_string()),
+                    kind: Box::new(StrategyErrorKind::Io(e.to_string())),
                 })?;
                 let mut out: Vec<String> = entries
                     .filter_map(|e| e.ok().map(|e| e.path()))
@@ -457,7 +461,7 @@ impl StrategySource {
                     StrategyError {
                         file: source.clone(),
                         step: None,
-                        kind: StrategyErrorKind::Io("no embedded strategy for this category".into()),
+                        kind: Box::new(StrategyErrorKind::Io("no embedded strategy for this category".into())),
                     }
                 })?;
                 parse(text, &source)?
@@ -468,10 +472,10 @@ impl StrategySource {
             return Err(StrategyError {
                 file: strategy.source.clone(),
                 step: None,
-                kind: StrategyErrorKind::WrongCategory {
+                kind: Box::new(StrategyErrorKind::WrongCategory {
                     found: strategy.category.to_string(),
                     expected: category.to_owned(),
-                },
+                }),
             });
         }
         Ok(strategy)
@@ -519,7 +523,7 @@ plans:
 ",
         )
         .unwrap_err();
-        match e.kind {
+        match *e.kind {
             StrategyErrorKind::Cycle { cycle, .. } => {
                 assert_eq!(cycle.len(), 4);
                 assert_eq!(cycle.first(), cycle.last());

@@ -35,6 +35,7 @@ class ArmDriver:
         self.gripper_cmd = None
         self.gripper_future = None
         self.motion_result: list = []
+        self.gripper_seen = (0.0, False)
         self.seq = 0
         self.last_state_ok = time.monotonic()
         self.planner_alive = lambda: True
@@ -200,7 +201,7 @@ class ArmDriver:
                 try:
                     if self.gripper_future.wait(0):
                         ok = self.gripper_future.get()
-                        reason = None if ok else f"{cmd['action']['type']} did not succeed (width {self.gripper.width:.4f} m)"
+                        reason = None if ok else f"{cmd['action']['type']} did not succeed"
                         ended.append((cmd, "succeeded" if ok else "aborted", reason, None))
                     elif now > cmd["deadline_ms"]:
                         self.gripper.stop()
@@ -224,10 +225,15 @@ class ArmDriver:
     def state_message(self, q, tcp, state):
         from .kinematics import matrix_pose
 
-        try:
-            width, grasped = float(self.gripper.width), bool(self.gripper.is_grasped)
-        except Exception:
-            width, grasped = 0.0, False
+        # The gripper is read only while it runs no command: a read racing an in-flight
+        # command on the same connection can swallow the command's answer.
+        if self.gripper_cmd is None:
+            try:
+                g = self.gripper.state
+                self.gripper_seen = (float(g.width), bool(g.is_grasped))
+            except Exception as e:
+                log.warning("%s: gripper state unreadable: %s", self.arm, e)
+        width, grasped = self.gripper_seen
         active = self.motion_cmd or self.gripper_cmd
         return {
             "arm": self.arm,

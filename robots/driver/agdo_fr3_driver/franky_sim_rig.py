@@ -15,6 +15,7 @@ import zenoh
 
 from . import settings as settings_mod
 from .driver import RigDriver
+from .kinematics import START_POSE
 from .plane import RigKeys
 from .safety import Envelope
 
@@ -40,7 +41,8 @@ def main(argv=None):
 
     cfg = settings_mod.check({"rig": args.rig, "prefix": args.prefix, "listen": [args.listen]}, "command line")
     with MujocoSimulator(enable_visualization=False) as sim:
-        robots = [sim.add_robot(), sim.add_robot()]
+        # Bases 1.6 m apart (left at +y): robots added at the same place would collide.
+        robots = [sim.add_robot(initial_q=START_POSE, position=(0.0, y, 0.0)) for y in (0.8, -0.8)]
         with franky_sim.SimulationServer(sim) as server:
             server.run_async()
             arms = {

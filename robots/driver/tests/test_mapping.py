@@ -108,7 +108,7 @@ class Future:
 
 
 class FakeGripper:
-    width, is_grasped = 0.08, False
+    state = types.SimpleNamespace(width=0.08, is_grasped=False)
 
     def __init__(self):
         self.calls = []

@@ -254,16 +254,7 @@ pub fn encode_request(request_id: u64, frame: &Frame, prompts: &[Affordance]) ->
     let what = "grounding request";
     let rgb = png(what, |c| frame.rgb.write_to(c, image::ImageFormat::Png))?;
     let depth = match &frame.depth {
-        Some(d) => {
-            let mm: Vec<u16> = d
-                .data
-                .iter()
-                .map(|&m| if m.is_finite() && m > 0.0 { (m * 1000.0).round().clamp(0.0, 65535.0) as u16 } else { 0 })
-                .collect();
-            let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(d.width, d.height, mm)
-                .ok_or_else(|| malformed(what)("depth buffer does not match its size".into()))?;
-            png(what, |c| img.write_to(c, image::ImageFormat::Png))?
-        }
+        Some(d) => d.to_png_mm().map_err(|e| malformed(what)(format!("depth image: {e}")))?,
         None => Vec::new(),
     };
     let header = RequestHeader {
