@@ -50,7 +50,9 @@ fn every_command_carries_its_provenance() {
     assert!(!cmds.is_empty());
     for c in &cmds {
         let p = &c["provenance"];
-        for field in ["step", "prompt", "plugin", "weights_hash", "heatmap_file", "peak_pixel", "depth_m", "point_world"] {
+        for field in
+            ["step", "prompt", "plugin", "weights_hash", "heatmap_file", "peak_pixel", "depth_m", "point_world"]
+        {
             assert!(!p[field].is_null(), "command {} lacks `{field}`: {p}", c["command_id"]);
         }
         assert!(p["calibration"]["sha256"].as_str().unwrap().starts_with("sha256:"));
@@ -154,16 +156,28 @@ fn frame_without_depth_and_missing_calibration_are_refused() {
     let frame = scene.join("frame");
     let calibration = scene.join("calibration.yaml");
     let missing = agdo(&[
-        "organize", "--category", "towel", "--frame", frame.to_str().unwrap(),
-        "--calibration", "/nonexistent/calibration.yaml", "--dry-run",
+        "organize",
+        "--category",
+        "towel",
+        "--frame",
+        frame.to_str().unwrap(),
+        "--calibration",
+        "/nonexistent/calibration.yaml",
+        "--dry-run",
     ]);
     let (_, stderr) = text(&missing);
     assert!(!missing.status.success());
     assert!(stderr.contains("/nonexistent/calibration.yaml"), "{stderr}");
     std::fs::remove_file(frame.join("depth.png")).unwrap();
     let no_depth = agdo(&[
-        "organize", "--category", "towel", "--frame", frame.to_str().unwrap(),
-        "--calibration", calibration.to_str().unwrap(), "--dry-run",
+        "organize",
+        "--category",
+        "towel",
+        "--frame",
+        frame.to_str().unwrap(),
+        "--calibration",
+        calibration.to_str().unwrap(),
+        "--dry-run",
     ]);
     let (_, stderr) = text(&no_depth);
     assert!(!no_depth.status.success());

@@ -90,8 +90,11 @@ fn dress_skips_optional_sleeves_and_retries_shoulders() {
         ])
     );
     // The retry grounds a new frame.
-    let frames: Vec<u64> =
-        events.iter().filter(|e| e["event"] == "step" && e["step"] == "grasp_shoulders").map(|e| e["frame"].as_u64().unwrap()).collect();
+    let frames: Vec<u64> = events
+        .iter()
+        .filter(|e| e["event"] == "step" && e["step"] == "grasp_shoulders")
+        .map(|e| e["frame"].as_u64().unwrap())
+        .collect();
     assert_eq!(frames.len(), 2);
     assert!(frames[1] > frames[0]);
     check_golden("dress_optional", &events);
@@ -129,10 +132,7 @@ fn prompts_outside_the_plugin_vocabulary_are_refused_before_grounding() {
 #[test]
 fn plan_command_writes_record_and_heatmaps() {
     let dir = tempfile::tempdir().unwrap();
-    let out = agdo_in(
-        &repo("."),
-        &["plan", "--category", "towel", "--out", dir.path().to_str().unwrap()],
-    );
+    let out = agdo_in(&repo("."), &["plan", "--category", "towel", "--out", dir.path().to_str().unwrap()]);
     let (stdout, stderr) = text(&out);
     assert!(out.status.success(), "{stdout}{stderr}");
     assert!(stdout.contains("outcome: succeeded with plan quarter_fold"), "{stdout}");

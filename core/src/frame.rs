@@ -64,12 +64,13 @@ impl DepthImage {
 
     /// The depth as a 16-bit grey PNG in millimetres (the frame-directory and wire format).
     pub fn to_png_mm(&self) -> Result<Vec<u8>, image::ImageError> {
-        let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(self.width, self.height, self.to_millimetres())
-            .ok_or_else(|| {
-                image::ImageError::Parameter(image::error::ParameterError::from_kind(
-                    image::error::ParameterErrorKind::DimensionMismatch,
-                ))
-            })?;
+        let img =
+            image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(self.width, self.height, self.to_millimetres())
+                .ok_or_else(|| {
+                    image::ImageError::Parameter(image::error::ParameterError::from_kind(
+                        image::error::ParameterErrorKind::DimensionMismatch,
+                    ))
+                })?;
         let mut out = std::io::Cursor::new(Vec::new());
         img.write_to(&mut out, image::ImageFormat::Png)?;
         Ok(out.into_inner())

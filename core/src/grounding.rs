@@ -95,8 +95,7 @@ pub trait GroundingPlugin: Send + Sync {
                 return Err(GroundingError::UnknownPrompt {
                     plugin: self.name().to_owned(),
                     prompt: p.to_string(),
-                    suggestion: crate::vocab::nearest(p.as_str(), vocab.iter().map(|a| a.as_str()))
-                        .map(str::to_owned),
+                    suggestion: crate::vocab::nearest(p.as_str(), vocab.iter().map(|a| a.as_str())).map(str::to_owned),
                 });
             }
         }

@@ -196,12 +196,9 @@ impl Heatmap {
             npyz::DType::Plain(t) if t.type_char() == npyz::TypeChar::Float && t.size_field() == 4 => {
                 npy.into_vec::<f32>().map_err(|e| err(e.to_string()))?
             }
-            npyz::DType::Plain(t) if t.type_char() == npyz::TypeChar::Float && t.size_field() == 8 => npy
-                .into_vec::<f64>()
-                .map_err(|e| err(e.to_string()))?
-                .into_iter()
-                .map(|v| v as f32)
-                .collect(),
+            npyz::DType::Plain(t) if t.type_char() == npyz::TypeChar::Float && t.size_field() == 8 => {
+                npy.into_vec::<f64>().map_err(|e| err(e.to_string()))?.into_iter().map(|v| v as f32).collect()
+            }
             other => return Err(err(format!("expected float32 or float64, got {}", other.descr()))),
         };
         Self::new(w as usize, h as usize, data).map_err(|e| err(e.to_string()))

@@ -260,13 +260,17 @@ impl<'a> Planner<'a> {
                     tracing::info!(plan = %plan.id, %reason, "plan abandoned");
                     match executor.plan_abandoned(plan, &reason) {
                         Ok(detail) => {
-                            record.emit("plan_abandoned", json!({"plan": plan.id, "reason": reason, "detail": detail}))?;
+                            record
+                                .emit("plan_abandoned", json!({"plan": plan.id, "reason": reason, "detail": detail}))?;
                             reasons.push(format!("plan {}: {reason}", plan.id));
                         }
                         Err(e) => {
                             executor.stop_all(&e.reason);
                             let reason = format!("plan {}: putting down held cloth: {e}", plan.id);
-                            record.emit("run_finished", json!({"outcome": "failed", "plan": plan.id, "reason": reason}))?;
+                            record.emit(
+                                "run_finished",
+                                json!({"outcome": "failed", "plan": plan.id, "reason": reason}),
+                            )?;
                             summary.reason = Some(reason);
                             return Ok(summary);
                         }
@@ -412,7 +416,14 @@ impl<'a> Planner<'a> {
                                 json!({"plan": plan.id, "step": step.id, "outcome": "failed", "reason": e.reason,
                                        "detail": e.detail, "timings_ms": {"execute": exec_ms}}),
                             )?;
-                            summary.steps.push(report(plan, step, conf, "failed", json!(e.reason), ground_ms + exec_ms));
+                            summary.steps.push(report(
+                                plan,
+                                step,
+                                conf,
+                                "failed",
+                                json!(e.reason),
+                                ground_ms + exec_ms,
+                            ));
                             return Ok(PlanEnd::Failed(format!("step `{}`: {e}", step.id)));
                         }
                     }

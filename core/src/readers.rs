@@ -3,10 +3,10 @@
 
 use crate::{DepthImage, Intrinsics};
 
-pub use crate::strategy::parse as parse_strategy;
-pub use crate::{geometry::parse_calibration, grasp::parse_problem as parse_assign_problem};
 pub use crate::dataset::{Dataset, decode_heatmap_stack};
+pub use crate::strategy::parse as parse_strategy;
 pub use crate::synth::{parse_annotations, read_annotations};
+pub use crate::{geometry::parse_calibration, grasp::parse_problem as parse_assign_problem};
 
 /// Decode a colour image (PNG or JPEG) to 8-bit RGB.
 pub fn decode_rgb(bytes: &[u8]) -> Result<image::RgbImage, String> {

@@ -108,7 +108,11 @@ impl ScriptedPlugin {
                     Some(f) => {
                         let map = Heatmap::read_npy(&dir.join(f)).map_err(|e| at(&e.to_string()))?;
                         if map.width() != w || map.height() != h {
-                            return Err(at(&format!("heatmap is {}x{}, script size is {w}x{h}", map.width(), map.height())));
+                            return Err(at(&format!(
+                                "heatmap is {}x{}, script size is {w}x{h}",
+                                map.width(),
+                                map.height()
+                            )));
                         }
                         map
                     }
@@ -159,10 +163,10 @@ impl GroundingPlugin for ScriptedPlugin {
 
     fn ground(&self, _frame: &Frame, prompts: &[Affordance]) -> Result<Vec<Grounding>, GroundingError> {
         self.check_prompts(prompts)?;
-        let mut calls = self.calls.lock().map_err(|_| GroundingError::Backend {
-            plugin: NAME.into(),
-            reason: "call counter poisoned".into(),
-        })?;
+        let mut calls = self
+            .calls
+            .lock()
+            .map_err(|_| GroundingError::Backend { plugin: NAME.into(), reason: "call counter poisoned".into() })?;
         Ok(prompts
             .iter()
             .map(|p| {

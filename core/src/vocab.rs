@@ -41,10 +41,7 @@ pub const AGDDO15_CATEGORIES: [&str; 15] = [
 
 /// The AGDDO15 affordances as validated ids.
 pub fn agddo15_affordances() -> Vec<crate::Affordance> {
-    AGDDO15_AFFORDANCES
-        .iter()
-        .map(|a| crate::Affordance::new_unchecked(a))
-        .collect()
+    AGDDO15_AFFORDANCES.iter().map(|a| crate::Affordance::new_unchecked(a)).collect()
 }
 
 /// The prompt text for an affordance: underscores become spaces (`grasp_sleeve` -> `grasp sleeve`).

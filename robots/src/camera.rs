@@ -88,8 +88,7 @@ pub fn encode_frame(frame: &Frame, seq: u64, stamp_ms: u64) -> Result<Vec<u8>, C
     out.extend_from_slice(&(json.len() as u32).to_le_bytes());
     out.extend_from_slice(&json);
     out.extend_from_slice(frame.rgb.as_raw());
-    for &d in &depth.data {
-        let mm = if d.is_finite() && d > 0.0 { (d * 1000.0).round().min(f32::from(u16::MAX)) as u16 } else { 0 };
+    for mm in depth.to_millimetres() {
         out.extend_from_slice(&mm.to_le_bytes());
     }
     Ok(out)

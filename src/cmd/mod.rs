@@ -1,16 +1,16 @@
 //! One module per subcommand.
 
 pub mod assign;
+pub mod compare;
 pub mod demo;
+pub mod eval;
+pub mod ground;
+pub mod metrics;
 pub mod organize;
 pub mod plan;
 pub mod replay;
+pub mod serve;
+pub mod sim_arms;
 pub mod strategies;
 pub mod synth;
-pub mod metrics;
-pub mod ground;
-pub mod sim_arms;
-pub mod serve;
 pub mod train;
-pub mod eval;
-pub mod compare;

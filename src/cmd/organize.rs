@@ -180,7 +180,13 @@ pub fn cell_limits(calibration: &Calibration) -> (SafetyEnvelope, GraspParams) {
     // Two Franka Hands turned across the cloth fit 0.12 m apart.
     let params =
         GraspParams { table_clearance: 0.004, region_radius_px: 10.0, min_separation: 0.12, ..GraspParams::default() };
-    let base_z = calibration.world_from_base.left.translation.vector.z.max(calibration.world_from_base.right.translation.vector.z);
+    let base_z = calibration
+        .world_from_base
+        .left
+        .translation
+        .vector
+        .z
+        .max(calibration.world_from_base.right.translation.vector.z);
     let envelope = SafetyEnvelope { table_floor_z: params.table_z - base_z + 0.003, ..SafetyEnvelope::default() };
     (envelope, params)
 }
@@ -216,15 +222,14 @@ pub fn organize(args: &OrganizeArgs, category: &str, recorded: Option<&Path>) ->
     if args.confirm && !std::io::stdin().is_terminal() {
         bail!("--confirm needs a terminal to ask on");
     }
-    let (plugin, fallback) =
-        make_plugin(
-            &args.plugin,
-            args.weights.as_deref(),
-            args.script.as_deref(),
-            args.precision,
-            category,
-            &args.plugin_options,
-        )?;
+    let (plugin, fallback) = make_plugin(
+        &args.plugin,
+        args.weights.as_deref(),
+        args.script.as_deref(),
+        args.precision,
+        category,
+        &args.plugin_options,
+    )?;
     strategy.check_vocabulary(plugin.name(), plugin.vocabulary())?;
     std::fs::create_dir_all(run_dir.join("heatmaps")).with_context(|| format!("creating {}", run_dir.display()))?;
     std::fs::copy(&args.calibration, run_dir.join("calibration.yaml")).context("copying the calibration")?;
@@ -257,7 +262,11 @@ pub fn organize(args: &OrganizeArgs, category: &str, recorded: Option<&Path>) ->
                "calibration": file_ref(&args.calibration), "dry_run": args.dry_run,
                "robot": format!("{:?}", args.robot).to_lowercase(), "grasp_params": params}),
     )?;
-    let tag = run_dir.file_name().and_then(|n| n.to_str()).unwrap_or("run").replace(|c: char| !c.is_ascii_alphanumeric() && c != '-', "_");
+    let tag = run_dir
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("run")
+        .replace(|c: char| !c.is_ascii_alphanumeric() && c != '-', "_");
     let mut executor = OrganizeExecutor::new(
         &calibration,
         file_ref(&args.calibration),
@@ -287,7 +296,10 @@ pub fn organize(args: &OrganizeArgs, category: &str, recorded: Option<&Path>) ->
 pub fn print_summary(r: &RunResult) {
     let s = &r.summary;
     println!("\n{} with plugin {}", s.category, s.plugin);
-    println!("{:<20} {:<16} {:<11} {:<34} {:<10} {:>8}", "step", "prompt", "arms", "grasp points (world, m)", "outcome", "ms");
+    println!(
+        "{:<20} {:<16} {:<11} {:<34} {:<10} {:>8}",
+        "step", "prompt", "arms", "grasp points (world, m)", "outcome", "ms"
+    );
     for step in &s.steps {
         let grasps = step.detail.get("grasps").and_then(|g| g.as_object());
         let arms = grasps.map(|g| g.keys().cloned().collect::<Vec<_>>().join("+")).unwrap_or_else(|| step.arms.clone());
@@ -303,7 +315,10 @@ pub fn print_summary(r: &RunResult) {
                     .join(" ")
             })
             .unwrap_or_default();
-        println!("{:<20} {:<16} {:<11} {:<34} {:<10} {:>8.0}", step.step, step.prompt, arms, points, step.outcome, step.millis);
+        println!(
+            "{:<20} {:<16} {:<11} {:<34} {:<10} {:>8.0}",
+            step.step, step.prompt, arms, points, step.outcome, step.millis
+        );
     }
     match (&s.outcome, &s.plan, &s.reason) {
         (RunOutcome::Succeeded, Some(p), _) => println!("outcome: succeeded with plan {p}"),

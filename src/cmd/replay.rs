@@ -45,16 +45,19 @@ pub fn decisions(events: &[Value]) -> Vec<String> {
             "plan_abandoned" => out.push(format!("plan_abandoned {} ({})", e["plan"], e["reason"])),
             "step" => out.push(format!(
                 "step {} attempt {} frame {} -> {} (confidence {}, peak {})",
-                e["step"], e["attempt"], e["frame"], e["decision"], round3(&e["confidence"]), e["heatmap"]["peak"]
+                e["step"],
+                e["attempt"],
+                e["frame"],
+                e["decision"],
+                round3(&e["confidence"]),
+                e["heatmap"]["peak"]
             )),
             "step_executed" => {
                 let d = &e["detail"];
                 let grasps: Vec<String> = d["grasps"]
                     .as_object()
                     .map(|g| {
-                        g.iter()
-                            .map(|(arm, g)| format!("{arm}@{} {}", g["pixel"], round3(&g["point_world"])))
-                            .collect()
+                        g.iter().map(|(arm, g)| format!("{arm}@{} {}", g["pixel"], round3(&g["point_world"]))).collect()
                     })
                     .unwrap_or_default();
                 let commands: Vec<String> = d["commands"]
@@ -144,4 +147,3 @@ pub fn run(args: ReplayArgs) -> Result<ExitCode> {
         Ok(ExitCode::FAILURE)
     }
 }
-

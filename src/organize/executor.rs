@@ -119,7 +119,10 @@ impl<'a> OrganizeExecutor<'a> {
         for (arm, g) in &plan.grasps {
             if let Some(c) = plan.candidates.get(g.candidate) {
                 let color = if *arm == Arm::Left { overlay::LEFT_COLOR } else { overlay::RIGHT_COLOR };
-                overlay::draw_marker(&mut img, &Marker { pixel: at(c.pixel), color, shape: MarkerShape::Cross, size: 8 });
+                overlay::draw_marker(
+                    &mut img,
+                    &Marker { pixel: at(c.pixel), color, shape: MarkerShape::Cross, size: 8 },
+                );
             }
         }
         let rel = format!("overlays/{}-{}.png", ctx.step.id, ctx.attempt);
@@ -262,12 +265,18 @@ impl StepExecutor for OrganizeExecutor<'_> {
                 "step {} ({}): {}",
                 ctx.step.id,
                 ctx.step.prompt,
-                grasps_json.iter().map(|(a, g)| format!("{a} arm at pixel {}", g["pixel"])).collect::<Vec<_>>().join(", ")
+                grasps_json
+                    .iter()
+                    .map(|(a, g)| format!("{a} arm at pixel {}", g["pixel"]))
+                    .collect::<Vec<_>>()
+                    .join(", ")
             );
             let path = overlay.as_ref().map(|o| self.run_dir.join(o)).unwrap_or_default();
             match confirm(ctx.step.id.as_str(), &path, &summary) {
                 Confirmation::Approve => {}
-                Confirmation::Reground => return Ok(StepOutcome::Reground { reason: "operator asked to re-ground".into() }),
+                Confirmation::Reground => {
+                    return Ok(StepOutcome::Reground { reason: "operator asked to re-ground".into() });
+                }
                 Confirmation::Skip => return Ok(StepOutcome::Skipped { reason: "operator skipped the step".into() }),
                 Confirmation::Abort => return Err(ExecError::new("operator aborted the run")),
             }
@@ -280,7 +289,13 @@ impl StepExecutor for OrganizeExecutor<'_> {
             let mut batch = Vec::new();
             for p in phase {
                 let id = self.command_id(p.arm, &ctx.step.id, p.phase)?;
-                let cmd = Command { command_id: id.clone(), arm: p.arm, issued_at_ms: 0, deadline_ms: u64::MAX, action: p.action };
+                let cmd = Command {
+                    command_id: id.clone(),
+                    arm: p.arm,
+                    issued_at_ms: 0,
+                    deadline_ms: u64::MAX,
+                    action: p.action,
+                };
                 if let Err(refusal) = self.envelope.check(&cmd) {
                     return Ok(StepOutcome::Infeasible {
                         reason: format!("{} arm, {} motion: refused by the safety envelope: {refusal}", p.arm, p.phase),
@@ -336,7 +351,10 @@ impl StepExecutor for OrganizeExecutor<'_> {
         // Where the arms are now, and who holds what.
         for (arm, g) in &plan.grasps {
             let retreat = self.calibration.world_from_base.get(*arm) * Point3::from(g.retreat);
-            let p = self.link.and_then(|l| l.tcp_world(*arm, self.calibration)).unwrap_or([retreat.x, retreat.y, retreat.z]);
+            let p = self
+                .link
+                .and_then(|l| l.tcp_world(*arm, self.calibration))
+                .unwrap_or([retreat.x, retreat.y, retreat.z]);
             match arm {
                 Arm::Left => self.tcp.left = p,
                 Arm::Right => self.tcp.right = p,
@@ -384,7 +402,10 @@ impl StepExecutor for OrganizeExecutor<'_> {
             self.commands_planned += batch.len() as u64;
             sent.extend(batch.iter().map(|(a, act)| json!({"arm": a, "kind": act.name(), "phase": "put_down"})));
             if let Some(link) = self.link {
-                for (arm, r) in link.execute_parallel(batch, Duration::from_secs(30)).map_err(|e| ExecError::new(format!("{e:#}")))? {
+                for (arm, r) in link
+                    .execute_parallel(batch, Duration::from_secs(30))
+                    .map_err(|e| ExecError::new(format!("{e:#}")))?
+                {
                     r.map_err(|e| ExecError::new(format!("{arm} arm: {e}")))?;
                 }
             }

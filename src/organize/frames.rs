@@ -2,8 +2,8 @@
 //! process that rewrites it supplies the newest view), or the newest message on a Zenoh key
 //! from the camera node. Each frame used is copied into the run directory for replay.
 
-use agdo_core::planner::{FrameError, FrameSource};
 use agdo_core::Frame;
+use agdo_core::planner::{FrameError, FrameSource};
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -115,7 +115,14 @@ impl CameraFrames {
             let sub = agdo_robots::camera::FrameSubscriber::declare(&session, key).await?;
             anyhow::Ok((session, sub))
         })?;
-        Ok(Self { rt, subscriber, _session: session, next_id: 0, keeper: Keeper::new(keep_in), timeout: Duration::from_secs(5) })
+        Ok(Self {
+            rt,
+            subscriber,
+            _session: session,
+            next_id: 0,
+            keeper: Keeper::new(keep_in),
+            timeout: Duration::from_secs(5),
+        })
     }
 }
 

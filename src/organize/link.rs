@@ -87,9 +87,9 @@ impl RobotLink {
     ) -> Result<Vec<(Arm, Result<Outcome, agdo_robots::ClientError>)>> {
         let client = self.client()?;
         Ok(self.rt.block_on(async {
-            let futures = actions.into_iter().map(|(arm, action)| async move {
-                (arm, client.execute(arm, action, timeout).await)
-            });
+            let futures = actions
+                .into_iter()
+                .map(|(arm, action)| async move { (arm, client.execute(arm, action, timeout).await) });
             futures::future::join_all(futures).await
         }))
     }

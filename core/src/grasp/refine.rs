@@ -133,7 +133,13 @@ fn left_right(pairs: &[Pair]) -> Option<(usize, usize)> {
 /// one"; one behind the other it lets the near arm work in front of the far one without the
 /// arms crossing. Returns (index of the constrained pair, unit normal pointing to its side, a
 /// point of the line).
-fn ordering_line(problem: &AssignProblem, left: &Pair, right: &Pair, l: usize, r: usize) -> Option<(usize, [f64; 2], [f64; 2])> {
+fn ordering_line(
+    problem: &AssignProblem,
+    left: &Pair,
+    right: &Pair,
+    l: usize,
+    r: usize,
+) -> Option<(usize, [f64; 2], [f64; 2])> {
     let cl = problem.candidates.get(left.candidate)?.point;
     let cr = problem.candidates.get(right.candidate)?.point;
     let bl = problem.arms.get(Arm::Left)?.base;

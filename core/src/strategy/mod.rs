@@ -162,7 +162,11 @@ impl Strategy {
                 let style = if s.optional { ", style=dashed" } else { "" };
                 out.push_str(&format!(
                     "    \"{}\" [label=\"{}\\n{} / {:?} / {} region(s)\"{style}];\n",
-                    s.id, s.prompt, arms_name(s.arms), s.action, s.regions
+                    s.id,
+                    s.prompt,
+                    arms_name(s.arms),
+                    s.action,
+                    s.regions
                 ));
             }
             out.push_str("  }\n");
@@ -188,7 +192,10 @@ impl Strategy {
                 let (open, close) = if s.optional { ("([", "])") } else { ("[", "]") };
                 out.push_str(&format!(
                     "    {}{open}\"{}<br/>{} / {} region(s)\"{close}\n",
-                    node(&s.id), s.prompt, arms_name(s.arms), s.regions
+                    node(&s.id),
+                    s.prompt,
+                    arms_name(s.arms),
+                    s.regions
                 ));
             }
             out.push_str("  end\n");
@@ -350,7 +357,11 @@ fn validate(file: StrategyFile, source: &Path) -> Result<Strategy, StrategyError
                 {
                     return Err(err(
                         Some(s.id.as_str()),
-                        StrategyErrorKind::ContinuesArms(c.to_string(), arms_name(held).into(), arms_name(s.arms).into()),
+                        StrategyErrorKind::ContinuesArms(
+                            c.to_string(),
+                            arms_name(held).into(),
+                            arms_name(s.arms).into(),
+                        ),
                     ));
                 }
             }
@@ -457,13 +468,12 @@ impl StrategySource {
         let strategy = match self {
             Self::Embedded => {
                 let source = PathBuf::from(format!("strategies/{category}.yaml"));
-                let text = EMBEDDED.iter().find(|(c, _)| *c == category).map(|(_, t)| *t).ok_or_else(|| {
-                    StrategyError {
+                let text =
+                    EMBEDDED.iter().find(|(c, _)| *c == category).map(|(_, t)| *t).ok_or_else(|| StrategyError {
                         file: source.clone(),
                         step: None,
                         kind: Box::new(StrategyErrorKind::Io("no embedded strategy for this category".into())),
-                    }
-                })?;
+                    })?;
                 parse(text, &source)?
             }
             Self::Dir(dir) => load_file(&dir.join(format!("{category}.yaml")))?,
