@@ -277,3 +277,48 @@ async fn organize_reads_frames_from_a_camera_key() {
     publisher.stop().await;
     session.close().await.unwrap();
 }
+
+#[test]
+fn confirm_pauses_each_step_for_the_operator() {
+    // `script` gives the run a terminal; the answers: re-ground the first step, approve it,
+    // then abort at the second.
+    let dir = tempfile::tempdir().unwrap();
+    synth_scene(dir.path(), "tissue");
+    let scene = dir.path().join("tissue");
+    let run = dir.path().join("run");
+    let command = format!(
+        "{} organize --category tissue --frame {} --calibration {} --confirm --dry-run --out {}",
+        env!("CARGO_BIN_EXE_agdo"),
+        scene.join("frame").display(),
+        scene.join("calibration.yaml").display(),
+        run.display()
+    );
+    let mut child = std::process::Command::new("script")
+        .args(["-qec", &command, "/dev/null"])
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("script(1) from util-linux");
+    use std::io::Write;
+    child.stdin.take().unwrap().write_all(b"r\na\nb\n").unwrap();
+    let out = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("[a]pprove, [r]e-ground, [s]kip, a[b]ort?"), "{stdout}");
+    let events = record::read_jsonl(&run.join("record.jsonl")).unwrap();
+    let outcomes: Vec<(String, String)> = events
+        .iter()
+        .filter(|e| e["event"] == "step_executed")
+        .map(|e| (e["step"].as_str().unwrap().to_owned(), e["outcome"].as_str().unwrap().to_owned()))
+        .collect();
+    let expected: Vec<(String, String)> =
+        [("pull_sheet", "reground"), ("pull_sheet", "done"), ("place_sheet", "failed")]
+            .iter()
+            .map(|(a, b)| (a.to_string(), b.to_string()))
+            .collect();
+    assert_eq!(outcomes, expected);
+    let last = events.last().unwrap();
+    assert_eq!(last["outcome"], "failed");
+    assert!(last["reason"].as_str().unwrap().contains("operator aborted the run"), "{last}");
+    assert!(run.join("overlays/pull_sheet-0.png").exists(), "the overlay is written before asking");
+    assert!(run.join("heatmaps/pull_sheet-1.npy").exists(), "the re-grounding keeps its own heatmap");
+}

@@ -329,6 +329,8 @@ impl<'a> Planner<'a> {
                 continue;
             }
             let mut attempt = 0;
+            // Re-groundings an operator asked for: numbered like attempts, not counted as retries.
+            let mut regrounds = 0;
             loop {
                 let t_frame = Instant::now();
                 let frame = match frames.next_frame() {
@@ -344,7 +346,7 @@ impl<'a> Planner<'a> {
                 let ground_ms = ms(t_ground);
                 let heatmap_file = self.save_heatmap(step, attempt, &grounding)?;
                 let low = grounding.confidence < step.min_confidence;
-                let can_retry = attempt < step.retries;
+                let can_retry = attempt < step.retries + regrounds;
                 let (decision, reason) = if !low {
                     (Decision::Proceed, None)
                 } else {
@@ -400,6 +402,8 @@ impl<'a> Planner<'a> {
                                 json!({"plan": plan.id, "step": step.id, "outcome": "reground", "reason": reason,
                                        "timings_ms": {"execute": exec_ms}}),
                             )?;
+                            attempt += 1;
+                            regrounds += 1;
                             continue;
                         }
                         Ok(StepOutcome::Skipped { reason }) => {
