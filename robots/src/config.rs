@@ -25,6 +25,8 @@ pub enum ConfigError {
     Zenoh { key: String, reason: String },
     #[error("opening the zenoh session: {0}")]
     Open(String),
+    #[error("endpoint `{0}` needs TLS, which this build lacks: build with `--features tls`")]
+    NoTls(String),
     #[error("finding a free loopback port: {0}")]
     Port(std::io::Error),
 }
@@ -228,6 +230,15 @@ fn insert(config: &mut zenoh::Config, key: &str, value: &str) -> Result<(), Conf
 
 /// Open a session.
 pub async fn open(config: zenoh::Config) -> Result<zenoh::Session, ConfigError> {
+    if !cfg!(feature = "tls") {
+        for key in ["listen/endpoints", "connect/endpoints"] {
+            let endpoints: Vec<String> =
+                config.get_json(key).ok().and_then(|text| serde_json::from_str(&text).ok()).unwrap_or_default();
+            if let Some(endpoint) = endpoints.into_iter().find(|e| e.starts_with("tls/")) {
+                return Err(ConfigError::NoTls(endpoint));
+            }
+        }
+    }
     zenoh::open(config).await.map_err(|e| ConfigError::Open(e.to_string()))
 }
 
@@ -305,6 +316,16 @@ mod tests {
         let planner = settings.to_zenoh(Role::Planner).unwrap();
         assert_eq!(planner.get_json("access_control/enabled").unwrap(), "false");
         assert!(planner.get_json("transport/link/tls/root_ca_certificate").unwrap().contains("ca.pem"));
+    }
+
+    #[cfg(not(feature = "tls"))]
+    #[tokio::test]
+    async fn tls_endpoint_without_tls_build_is_refused_before_opening() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("zenoh.example.json5");
+        let settings = Settings::load(&path).unwrap();
+        let err = open(settings.to_zenoh(Role::Planner).unwrap()).await.unwrap_err();
+        assert!(matches!(err, ConfigError::NoTls(ref e) if e.starts_with("tls/")), "{err}");
+        assert!(err.to_string().contains("--features tls"), "{err}");
     }
 
     #[test]

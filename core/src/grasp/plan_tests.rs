@@ -10,14 +10,8 @@ use crate::geometry::{PerArm, parse_calibration};
 use crate::strategy::Arms;
 use crate::{Arm, DepthImage, Frame, Heatmap, Intrinsics};
 
-const CALIBRATION: &str = r#"
-camera:
-  intrinsics: {width: 640, height: 480, fx: 615.0, fy: 615.0, ppx: 320.0, ppy: 240.0}
-  T_world_camera: {x: 0.45, y: 0.0, z: 0.9, qx: 0.7071067811865476, qy: -0.7071067811865476, qz: 0.0, qw: 0.0}
-arms:
-  left:  {T_world_base: {x: 0.0, y: 0.3, z: 0.0, qx: 0.0, qy: 0.0, qz: 0.0, qw: 1.0}}
-  right: {T_world_base: {x: 0.0, y: -0.3, z: 0.0, qx: 0.0, qy: 0.0, qz: 0.0, qw: 1.0}}
-"#;
+/// The example cell: camera 0.9 m above the table, arm bases 0.6 m apart.
+const CALIBRATION: &str = include_str!("../../../examples/calibration.yaml");
 
 const TCP: PerArm<[f64; 3]> = PerArm { left: [0.4, 0.25, 0.3], right: [0.4, -0.25, 0.3] };
 

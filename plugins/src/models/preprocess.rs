@@ -37,26 +37,40 @@ pub fn prepare(rgb: &image::RgbImage, device: Device) -> Result<PreparedImage, M
         (x, rgb.clone())
     } else {
         let x = x.f_internal_upsample_bilinear2d_aa([INPUT_SIZE, INPUT_SIZE], false, None, None)?;
-        let bytes = x
-            .f_round()?
-            .f_clamp(0.0, 255.0)?
-            .f_to_kind(Kind::Uint8)?
-            .f_squeeze_dim(0)?
-            .f_permute([1, 2, 0])?
-            .f_contiguous()?
-            .f_to(Device::Cpu)?;
-        let n = (INPUT_SIZE * INPUT_SIZE * 3) as usize;
-        let mut data = vec![0u8; n];
-        bytes.f_copy_data(&mut data, n)?;
-        let side = INPUT_SIZE as u32;
-        let resized = image::RgbImage::from_raw(side, side, data)
-            .ok_or_else(|| ModelError::Input("resized image buffer has the wrong size".into()))?;
+        let resized = to_rgb(&x)?;
         (x, resized)
     };
+    let tensor = normalize(&x)?;
+    Ok(PreparedImage { tensor, rgb })
+}
+
+/// A `[1, 3, H, W]` tensor of 0..255 pixel values as an 8-bit RGB image (rounded, clamped).
+pub(crate) fn to_rgb(x: &Tensor) -> Result<image::RgbImage, ModelError> {
+    let (h, w) = match x.size().as_slice() {
+        [1, 3, h, w] => (*h, *w),
+        other => return Err(ModelError::Input(format!("expected a [1, 3, H, W] pixel tensor, got {other:?}"))),
+    };
+    let bytes = x
+        .f_round()?
+        .f_clamp(0.0, 255.0)?
+        .f_to_kind(Kind::Uint8)?
+        .f_squeeze_dim(0)?
+        .f_permute([1, 2, 0])?
+        .f_contiguous()?
+        .f_to(Device::Cpu)?;
+    let n = (h * w * 3) as usize;
+    let mut data = vec![0u8; n];
+    bytes.f_copy_data(&mut data, n)?;
+    image::RgbImage::from_raw(w as u32, h as u32, data)
+        .ok_or_else(|| ModelError::Input("image buffer has the wrong size".into()))
+}
+
+/// ImageNet normalisation of a `[1, 3, H, W]` tensor of 0..255 pixel values.
+pub(crate) fn normalize(x: &Tensor) -> Result<Tensor, ModelError> {
+    let device = x.device();
     let mean = Tensor::f_from_slice(&IMAGENET_MEAN)?.f_reshape([1, 3, 1, 1])?.f_to(device)?;
     let std = Tensor::f_from_slice(&IMAGENET_STD)?.f_reshape([1, 3, 1, 1])?.f_to(device)?;
-    let tensor = x.f_div_scalar(255.0)?.f_sub(&mean)?.f_div(&std)?;
-    Ok(PreparedImage { tensor, rgb })
+    Ok(x.f_div_scalar(255.0)?.f_sub(&mean)?.f_div(&std)?)
 }
 
 #[cfg(test)]

@@ -10,7 +10,7 @@
 
 use crate::models::ModelError;
 use crate::models::config::INPUT_SIZE;
-use crate::models::preprocess::{IMAGENET_MEAN, IMAGENET_STD};
+use crate::models::preprocess::{normalize, to_rgb};
 use agdo_core::Heatmap;
 use tch::{Device, Kind, Tensor};
 
@@ -154,23 +154,8 @@ impl PreparedExample {
         };
         let pixels = crop(&self.pixels)?;
         let labels = crop(&self.labels)?.f_contiguous()?;
-        let bytes = pixels
-            .f_round()?
-            .f_clamp(0.0, 255.0)?
-            .f_to_kind(Kind::Uint8)?
-            .f_squeeze_dim(0)?
-            .f_permute([1, 2, 0])?
-            .f_contiguous()?
-            .f_to(Device::Cpu)?;
-        let n = (CROP * CROP * 3) as usize;
-        let mut data = vec![0u8; n];
-        bytes.f_copy_data(&mut data, n)?;
-        let rgb = image::RgbImage::from_raw(CROP as u32, CROP as u32, data)
-            .ok_or_else(|| ModelError::Input("cropped image buffer has the wrong size".into()))?;
-        let device = pixels.device();
-        let mean = Tensor::f_from_slice(&IMAGENET_MEAN)?.f_reshape([1, 3, 1, 1])?.f_to(device)?;
-        let std = Tensor::f_from_slice(&IMAGENET_STD)?.f_reshape([1, 3, 1, 1])?.f_to(device)?;
-        let image = pixels.f_div_scalar(255.0)?.f_sub(&mean)?.f_div(&std)?;
+        let rgb = to_rgb(&pixels)?;
+        let image = normalize(&pixels)?;
         Ok(Augmented { image, rgb, labels })
     }
 }
