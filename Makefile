@@ -19,7 +19,9 @@ run: build
 
 test: setup
 	$(CARGO) test --release --workspace
+	$(CARGO) test --release -p agdo-robots --features tls --test tls
 
 lint: setup
 	$(CARGO) fmt --all -- --check
 	$(CARGO) clippy --release --workspace --all-targets -- -D warnings
+	$(CARGO) clippy --release -p agdo-robots --features tls --all-targets -- -D warnings
