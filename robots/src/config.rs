@@ -231,15 +231,25 @@ fn insert(config: &mut zenoh::Config, key: &str, value: &str) -> Result<(), Conf
 /// Open a session.
 pub async fn open(config: zenoh::Config) -> Result<zenoh::Session, ConfigError> {
     if !cfg!(feature = "tls") {
-        for key in ["listen/endpoints", "connect/endpoints"] {
-            let endpoints: Vec<String> =
-                config.get_json(key).ok().and_then(|text| serde_json::from_str(&text).ok()).unwrap_or_default();
-            if let Some(endpoint) = endpoints.into_iter().find(|e| e.starts_with("tls/")) {
-                return Err(ConfigError::NoTls(endpoint));
-            }
+        let endpoints = ["listen/endpoints", "connect/endpoints"]
+            .into_iter()
+            .filter_map(|key| config.get_json(key).ok())
+            .filter_map(|text| serde_json::from_str::<serde_json::Value>(&text).ok());
+        if let Some(endpoint) = endpoints.flat_map(|v| tls_endpoint(&v)).next() {
+            return Err(ConfigError::NoTls(endpoint));
         }
     }
     zenoh::open(config).await.map_err(|e| ConfigError::Open(e.to_string()))
+}
+
+/// The first `tls/` endpoint in a list of endpoints, or in a per-mode map of such lists.
+fn tls_endpoint(value: &serde_json::Value) -> Option<String> {
+    match value {
+        serde_json::Value::String(e) if e.starts_with("tls/") => Some(e.clone()),
+        serde_json::Value::Array(items) => items.iter().find_map(tls_endpoint),
+        serde_json::Value::Object(modes) => modes.values().find_map(tls_endpoint),
+        _ => None,
+    }
 }
 
 /// A free TCP port on 127.0.0.1 (bound and released; tests only).
@@ -326,6 +336,12 @@ mod tests {
         let err = open(settings.to_zenoh(Role::Planner).unwrap()).await.unwrap_err();
         assert!(matches!(err, ConfigError::NoTls(ref e) if e.starts_with("tls/")), "{err}");
         assert!(err.to_string().contains("--features tls"), "{err}");
+        // Endpoints given per mode, as zenoh also accepts them, are looked into as well.
+        let mut config = zenoh::Config::default();
+        config
+            .insert_json5("listen/endpoints", r#"{ peer: ["tcp/127.0.0.1:0"], router: ["tls/127.0.0.1:0"] }"#)
+            .unwrap();
+        assert!(matches!(open(config).await.unwrap_err(), ConfigError::NoTls(_)));
     }
 
     #[test]
