@@ -46,6 +46,9 @@ enum Command {
     Eval(cmd::eval::EvalArgs),
     /// Run two plugins on the same test images: side-by-side pictures and a report.
     Compare(cmd::compare::CompareArgs),
+    /// Benchmarks: grounding speed and memory (`ground`), organizing success (`task`).
+    #[command(subcommand)]
+    Bench(cmd::bench::BenchCmd),
 }
 
 fn main() -> ExitCode {
@@ -71,6 +74,7 @@ fn main() -> ExitCode {
         Command::Train(a) => cmd::train::run(*a),
         Command::Eval(a) => cmd::eval::run(a),
         Command::Compare(a) => cmd::compare::run(a),
+        Command::Bench(c) => cmd::bench::run(c),
     };
     match result {
         Ok(code) => code,
