@@ -34,3 +34,10 @@ plans:
         action: place
         continues: grasp_shoulders
         description: Fold the top half down onto the hem.
+goal:
+  description: Sleeves on the body, then folded in half from the shoulders onto the hem.
+  ideal:
+    - { line: right_side, moving: outside }
+    - { line: left_side, moving: outside }
+    - { line: horizontal_centre, moving: top }
+  success: { coverage_max: 0.55, iou_min: 0.45, layers_median_min: 2, area_change_max: 0.05 }

@@ -101,6 +101,33 @@ impl Frame {
     pub fn rgb_only(id: u64, rgb: image::RgbImage) -> Self {
         Self { id, rgb, depth: None, intrinsics: None }
     }
+
+    /// The view turned a quarter turn clockwise (what was at the top is at the right), with
+    /// its depth and intrinsics turned alike: pixel (x, y) goes to (H - 1 - y, x).
+    pub fn rotated_cw(&self) -> Self {
+        let (w, h) = (self.rgb.width(), self.rgb.height());
+        let rgb = image::imageops::rotate90(&self.rgb);
+        let depth = self.depth.as_ref().map(|d| {
+            let mut data = vec![0.0; d.data.len()];
+            for y in 0..d.height {
+                for x in 0..d.width {
+                    let (nx, ny) = (d.height - 1 - y, x);
+                    data[(ny * d.height + nx) as usize] = d.data[(y * d.width + x) as usize];
+                }
+            }
+            DepthImage { width: d.height, height: d.width, data }
+        });
+        let intrinsics = self.intrinsics.map(|i| Intrinsics {
+            width: i.height,
+            height: i.width,
+            fx: i.fy,
+            fy: i.fx,
+            ppx: f64::from(h) - 1.0 - i.ppy,
+            ppy: i.ppx,
+        });
+        debug_assert_eq!(rgb.dimensions(), (h, w));
+        Self { id: self.id, rgb, depth, intrinsics }
+    }
 }
 
 /// Why a frame could not be read.

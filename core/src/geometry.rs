@@ -84,6 +84,33 @@ pub struct ArmCalibrationSpec {
     pub world_from_base: TransformSpec,
 }
 
+/// A horizontal rail of the cell that things are hung on (`hang`, `clip` actions): its axis
+/// runs along world x through `centre`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RailSpec {
+    /// Centre of the rail's axis in the world (m).
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    /// Length along world x (m).
+    pub length: f64,
+    /// Radius of the bar (m).
+    pub radius: f64,
+}
+
+/// What the cell holds besides the arms and the camera (optional block `cell:`).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CellSpec {
+    /// Height of the table surface in the world (m); 0 when absent.
+    #[serde(default)]
+    pub table_z: f64,
+    /// Rails to hang things on.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub rails: Vec<RailSpec>,
+}
+
 /// The calibration file (YAML) as written on disk.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -92,6 +119,8 @@ pub struct CalibrationFile {
     pub description: Option<String>,
     pub camera: CameraCalibrationSpec,
     pub arms: PerArm<ArmCalibrationSpec>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cell: Option<CellSpec>,
 }
 
 /// A validated calibration of the cell.
@@ -103,6 +132,8 @@ pub struct Calibration {
     pub world_from_camera: Isometry3<f64>,
     /// Each arm's base frame to world.
     pub world_from_base: PerArm<Isometry3<f64>>,
+    /// Table height and fixtures (a default cell when the file has no `cell:` block).
+    pub cell: CellSpec,
 }
 
 /// Why a calibration file was rejected; every variant names the file and the field.
@@ -159,7 +190,25 @@ impl Calibration {
                 ),
             ));
         }
-        Ok(Self { intrinsics: spec.camera.intrinsics, world_from_camera, world_from_base: PerArm { left, right } })
+        let cell = spec.cell.clone().unwrap_or_default();
+        if !cell.table_z.is_finite() {
+            return Err(invalid("cell.table_z", format!("must be finite, got {}", cell.table_z)));
+        }
+        for (i, r) in cell.rails.iter().enumerate() {
+            let finite = [r.x, r.y, r.z, r.length, r.radius].iter().all(|v| v.is_finite());
+            if !finite || r.length <= 0.0 || r.radius <= 0.0 || r.z <= cell.table_z {
+                return Err(invalid(
+                    &format!("cell.rails[{i}]"),
+                    format!("needs a finite centre above the table and a positive length and radius, got {r:?}"),
+                ));
+            }
+        }
+        Ok(Self {
+            intrinsics: spec.camera.intrinsics,
+            world_from_camera,
+            world_from_base: PerArm { left, right },
+            cell,
+        })
     }
 
     /// A point of the camera optical frame in the world.

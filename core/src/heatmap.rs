@@ -36,6 +36,19 @@ pub struct HeatmapSummary {
 }
 
 impl Heatmap {
+    /// The map turned a quarter turn counter-clockwise (undoes [`crate::Frame::rotated_cw`]):
+    /// cell (x, y) goes to (y, W - 1 - x).
+    pub fn rotated_ccw(&self) -> Self {
+        let (w, h) = (self.width(), self.height());
+        let mut data = vec![0.0; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                data[(w - 1 - x) * h + y] = self.get(x, y);
+            }
+        }
+        Self::new(h, w, data).unwrap_or_else(|_| self.clone())
+    }
+
     /// Build from row-major data, checking size and finiteness.
     pub fn new(width: usize, height: usize, data: Vec<f32>) -> Result<Self, HeatmapError> {
         let expected = width * height;

@@ -19,10 +19,12 @@ pub mod overlay;
 pub mod planner;
 pub mod readers;
 pub mod record;
+pub mod score;
 pub mod scripted;
 pub mod strategy;
 pub mod synth;
 pub mod vocab;
+pub mod world;
 
 pub use frame::{DepthImage, Frame, FrameReadError, Intrinsics};
 pub use grounding::{Grounding, GroundingError, GroundingPlugin, PluginConfig, PluginRegistry, Precision};

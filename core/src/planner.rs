@@ -11,9 +11,41 @@ use serde_json::{Value, json};
 use std::path::PathBuf;
 use std::time::Instant;
 
+/// What the planner asks of the next frame. A step is grounded only on a frame taken after
+/// the previous step's last motion ended (`not_before_ms`, Unix milliseconds of the planner's
+/// clock, which the camera's is kept in sync with) and, where the source can tell, with the
+/// scene at rest: the cloth settled and the arms still. On a real cell that is a camera frame
+/// stamped after the motion ended plus a short dwell for the cloth; the simulated cell also
+/// says whether its cloth has settled. A source that cannot give such a frame within
+/// `timeout` fails with an error that says what it had.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct FrameRequest {
+    pub not_before_ms: Option<u64>,
+    pub timeout: Option<std::time::Duration>,
+}
+
+/// When and in what state a frame was taken, where its source knows.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct Capture {
+    /// Capture time, Unix milliseconds.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub stamp_ms: Option<u64>,
+    /// The cloth's fastest vertex was below the settling speed (simulated cells).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub settled: Option<bool>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub arms_still: Option<bool>,
+    /// How long the source waited for a frame that met the request (ms).
+    pub waited_ms: f64,
+}
+
 /// A source of frames; the planner takes a new one for every grounding.
 pub trait FrameSource {
-    fn next_frame(&mut self) -> Result<Frame, FrameError>;
+    fn next_frame(&mut self, request: &FrameRequest) -> Result<Frame, FrameError>;
+    /// When and in what state the last frame was taken, if the source knows.
+    fn last_capture(&self) -> Option<Capture> {
+        None
+    }
 }
 
 /// Why no frame could be had.
@@ -33,7 +65,7 @@ impl StaticFrames {
 }
 
 impl FrameSource for StaticFrames {
-    fn next_frame(&mut self) -> Result<Frame, FrameError> {
+    fn next_frame(&mut self, _request: &FrameRequest) -> Result<Frame, FrameError> {
         let out = self.frame.clone();
         self.frame.id += 1;
         Ok(out)
@@ -97,6 +129,10 @@ pub trait StepExecutor {
     /// A plan was left for the next one: put down whatever it holds. An error fails the run.
     fn plan_abandoned(&mut self, _plan: &Plan, _reason: &str) -> Result<Value, ExecError> {
         Ok(Value::Null)
+    }
+    /// When the last motion ended (Unix ms), so the next grounding uses a later frame.
+    fn motion_ended_ms(&self) -> Option<u64> {
+        None
     }
 }
 
@@ -170,6 +206,12 @@ pub struct Planner<'a> {
     plugin: &'a dyn GroundingPlugin,
     /// When set, each grounding's heatmap is written here as `<step>-<attempt>.npy`.
     pub heatmap_dir: Option<PathBuf>,
+    /// How long a frame source may wait for a frame after the last motion (its own default
+    /// when `None`).
+    pub frame_timeout: Option<std::time::Duration>,
+    /// After each executed step, take the frame that shows its result (recorded as the step's
+    /// `after` frame) and ground the next step on it.
+    pub after_frames: bool,
 }
 
 #[derive(Serialize)]
@@ -194,6 +236,11 @@ struct StepEvent<'a> {
     decision: Decision,
     #[serde(skip_serializing_if = "Option::is_none")]
     reason: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    capture: Option<Capture>,
+    /// `turned_cw` when the step was grounded on the view turned a quarter turn.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    view: Option<&'static str>,
     timings_ms: Value,
 }
 
@@ -213,7 +260,7 @@ enum PlanEnd {
 
 impl<'a> Planner<'a> {
     pub fn new(plugin: &'a dyn GroundingPlugin) -> Self {
-        Self { plugin, heatmap_dir: None }
+        Self { plugin, heatmap_dir: None, frame_timeout: None, after_frames: false }
     }
 
     /// Run `strategy` to completion, a plan switch or a failure.
@@ -302,6 +349,8 @@ impl<'a> Planner<'a> {
         summary: &mut RunSummary,
     ) -> Result<PlanEnd, PlannerError> {
         let mut skipped: Vec<&StepId> = Vec::new();
+        // The frame that showed the previous step's result: the next step grounds on it.
+        let mut carried: Option<(Frame, Option<Capture>)> = None;
         for step in &plan.steps {
             let base = |attempt, frame, decision, reason: Option<String>| StepEvent {
                 plan: &plan.id,
@@ -319,6 +368,8 @@ impl<'a> Planner<'a> {
                 min_confidence: round4(step.min_confidence),
                 decision,
                 reason,
+                capture: None,
+                view: turns_view(step).then_some("turned_cw"),
                 timings_ms: json!({}),
             };
             if let Some(held) = step.continues.as_ref().filter(|c| skipped.contains(c)) {
@@ -333,9 +384,16 @@ impl<'a> Planner<'a> {
             let mut regrounds = 0;
             loop {
                 let t_frame = Instant::now();
-                let frame = match frames.next_frame() {
-                    Ok(f) => f,
-                    Err(e) => return Ok(PlanEnd::Failed(format!("step `{}`: {e}", step.id))),
+                let (frame, capture) = match carried.take() {
+                    Some(c) => c,
+                    None => {
+                        let request =
+                            FrameRequest { not_before_ms: executor.motion_ended_ms(), timeout: self.frame_timeout };
+                        match frames.next_frame(&request) {
+                            Ok(f) => (f, frames.last_capture()),
+                            Err(e) => return Ok(PlanEnd::Failed(format!("step `{}`: {e}", step.id))),
+                        }
+                    }
                 };
                 let frame_ms = ms(t_frame);
                 let t_ground = Instant::now();
@@ -359,6 +417,7 @@ impl<'a> Planner<'a> {
                 ev.heatmap_file = heatmap_file;
                 ev.confidence = Some(round4(grounding.confidence));
                 ev.timings_ms = json!({"frame": frame_ms, "ground": ground_ms});
+                ev.capture = capture;
                 record.emit("step", ev)?;
                 let conf = Some(round4(grounding.confidence));
                 let (decision, reason) = if decision == Decision::Proceed {
@@ -378,7 +437,37 @@ impl<'a> Planner<'a> {
                     let outcome = executor.execute(&ctx);
                     let exec_ms = ms(t_exec);
                     match outcome {
-                        Ok(StepOutcome::Done { detail }) => {
+                        Ok(StepOutcome::Done { mut detail }) => {
+                            if self.after_frames {
+                                let request = FrameRequest {
+                                    not_before_ms: executor.motion_ended_ms(),
+                                    timeout: self.frame_timeout,
+                                };
+                                match frames.next_frame(&request) {
+                                    Ok(after) => {
+                                        if let Value::Object(map) = &mut detail {
+                                            map.insert("frames".into(), json!({"before": frame.id, "after": after.id}));
+                                        }
+                                        carried = Some((after, frames.last_capture()));
+                                    }
+                                    Err(e) => {
+                                        record.emit(
+                                            "step_executed",
+                                            json!({"plan": plan.id, "step": step.id, "outcome": "done", "detail": detail,
+                                                   "timings_ms": {"execute": exec_ms}}),
+                                        )?;
+                                        summary.steps.push(report(
+                                            plan,
+                                            step,
+                                            conf,
+                                            "done",
+                                            Value::Null,
+                                            ground_ms + exec_ms,
+                                        ));
+                                        return Ok(PlanEnd::Failed(format!("after step `{}`: {e}", step.id)));
+                                    }
+                                }
+                            }
                             record.emit(
                                 "step_executed",
                                 json!({"plan": plan.id, "step": step.id, "outcome": "done", "detail": detail,
@@ -452,14 +541,27 @@ impl<'a> Planner<'a> {
     }
 
     fn ground_one(&self, frame: &Frame, step: &Step) -> Result<Grounding, GroundingError> {
-        let mut out = self.plugin.ground(frame, std::slice::from_ref(&step.prompt))?;
+        let turned = turns_view(step);
+        let view;
+        let input = if turned {
+            // Frame ids key the plugins' caches: the turned view is another picture.
+            view = Frame { id: frame.id | TURNED_VIEW_ID, ..frame.rotated_cw() };
+            &view
+        } else {
+            frame
+        };
+        let mut out = self.plugin.ground(input, std::slice::from_ref(&step.prompt))?;
         if out.len() != 1 {
             return Err(GroundingError::Backend {
                 plugin: self.plugin.name().to_owned(),
                 reason: format!("asked 1 prompt, got {} answers", out.len()),
             });
         }
-        Ok(out.remove(0))
+        let mut g = out.remove(0);
+        if turned {
+            g.heatmap = g.heatmap.rotated_ccw();
+        }
+        Ok(g)
     }
 
     fn save_heatmap(&self, step: &Step, attempt: u32, g: &Grounding) -> Result<Option<String>, PlannerError> {
@@ -469,6 +571,18 @@ impl<'a> Planner<'a> {
         g.heatmap.write_npy(&path).map_err(|source| PlannerError::Heatmap { path, source })?;
         Ok(Some(name))
     }
+}
+
+/// Bit set in the id of a frame turned for grounding.
+const TURNED_VIEW_ID: u64 = 1 << 62;
+
+/// Whether a step is grounded on the view turned a quarter turn clockwise: `pick` and `place`
+/// name the object's right and left side ("pick on the right, place on the left"), so a pick
+/// from the top or a place at the bottom (a top-to-bottom fold) is a right-to-left fold of
+/// the turned view. The heatmap is turned back before the grasp is planned.
+pub fn turns_view(step: &Step) -> bool {
+    use crate::strategy::Side;
+    matches!((step.prompt.as_str(), step.side), ("pick", Some(Side::Top)) | ("place", Some(Side::Bottom)))
 }
 
 fn fallback_decision(step: &Step, can_retry: bool) -> Decision {

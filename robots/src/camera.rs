@@ -33,6 +33,22 @@ pub enum CameraError {
     Zenoh { what: String, reason: String },
     #[error("no frame on `{key}` within {timeout_ms} ms")]
     NoFrame { key: String, timeout_ms: u64 },
+    #[error(
+        "no frame on `{key}` taken after the last motion ended (at {not_before_ms}) with the scene at rest within {timeout_ms} ms; newest: {newest}"
+    )]
+    NotFresh { key: String, not_before_ms: u64, timeout_ms: u64, newest: String },
+    #[error("the simulated cell on `{key}` stopped: {reason}")]
+    WorldFailed { key: String, reason: String },
+}
+
+/// What a frame must be to be grounded on.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Freshness {
+    /// Taken after this (Unix ms) ...
+    pub not_before_ms: u64,
+    /// ... and this much later still when the camera cannot tell whether the scene is at rest
+    /// (a real camera): time for the cloth to settle after the arms stopped.
+    pub dwell_ms: u64,
 }
 
 /// The JSON header of a message.
@@ -52,6 +68,27 @@ pub struct RgbdHeader {
     pub rgb_format: String,
     /// Pixel layout of the depth block: `z16le`.
     pub depth_format: String,
+    /// What a simulated cell knows about the moment of capture (absent from a real camera).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scene: Option<SceneFlags>,
+}
+
+/// The state of a simulated scene when a frame was rendered.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SceneFlags {
+    /// The cloth's fastest vertex was below the settling speed and nothing held it.
+    pub settled: bool,
+    /// The mirrored arms had caught up with their reports and were not moving.
+    pub arms_still: bool,
+    /// Speed of the fastest cloth vertex (m/s).
+    #[serde(default)]
+    pub max_speed_mps: f64,
+    /// Simulated time of the world (s).
+    #[serde(default)]
+    pub sim_time_s: f64,
+    /// Why the world stopped simulating, if it did.
+    #[serde(default)]
+    pub error: Option<String>,
 }
 
 /// The Zenoh encoding of frame messages.
@@ -81,6 +118,7 @@ pub fn encode_frame(frame: &Frame, seq: u64, stamp_ms: u64) -> Result<Vec<u8>, C
         depth_unit_m: 0.001,
         rgb_format: "rgb8".into(),
         depth_format: "z16le".into(),
+        scene: None,
     };
     let json = serde_json::to_vec(&header).map_err(|e| CameraError::Format(e.to_string()))?;
     let mut out = Vec::with_capacity(8 + json.len() + frame.rgb.as_raw().len() + depth.data.len() * 2);
@@ -224,6 +262,55 @@ impl FrameSubscriber {
             .await
             .map_err(zerr("frame subscriber"))?;
         Ok(Self { key: key.to_string(), latest, arrived, next_id: 1.into(), _sub: sub })
+    }
+
+    /// The newest frame that meets `fresh`: stamped after the motion (plus the dwell when the
+    /// message does not say whether the scene was at rest), and from a simulated cell only
+    /// with the cloth settled and the arms still. Waits up to `timeout`; returns the header too.
+    pub async fn fresh_frame(&self, fresh: Freshness, timeout: Duration) -> Result<(RgbdHeader, Frame), CameraError> {
+        let deadline = tokio::time::Instant::now() + timeout;
+        let mut arrived = self.arrived.clone();
+        let mut newest = "none".to_string();
+        loop {
+            let latest = self.latest.lock().ok().and_then(|s| s.as_ref().map(|(r, _)| r.clone()));
+            match latest {
+                Some(Ok((header, mut frame))) => {
+                    let ok = match &header.scene {
+                        Some(flags) => {
+                            if let Some(reason) = &flags.error {
+                                return Err(CameraError::WorldFailed { key: self.key.clone(), reason: reason.clone() });
+                            }
+                            header.stamp_ms > fresh.not_before_ms && flags.settled && flags.arms_still
+                        }
+                        None => header.stamp_ms > fresh.not_before_ms.saturating_add(fresh.dwell_ms),
+                    };
+                    if ok {
+                        frame.id = self.next_id.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        return Ok((header, frame));
+                    }
+                    newest = match &header.scene {
+                        Some(f) => format!(
+                            "seq {} stamped {} (settled {}, arms still {}, fastest cloth vertex {:.3} m/s)",
+                            header.seq, header.stamp_ms, f.settled, f.arms_still, f.max_speed_mps
+                        ),
+                        None => format!("seq {} stamped {}", header.seq, header.stamp_ms),
+                    };
+                }
+                Some(Err(reason)) => newest = format!("unreadable ({reason})"),
+                None => {}
+            }
+            let not_fresh = |newest| CameraError::NotFresh {
+                key: self.key.clone(),
+                not_before_ms: fresh.not_before_ms,
+                timeout_ms: timeout.as_millis() as u64,
+                newest,
+            };
+            match tokio::time::timeout_at(deadline, arrived.changed()).await {
+                Ok(Ok(())) => {}
+                Ok(Err(_)) => return Err(not_fresh(format!("{newest}; the subscription closed"))),
+                Err(_) => return Err(not_fresh(newest)),
+            }
+        }
     }
 
     /// The newest frame, waiting up to `timeout` for the first one; ids count up per call.

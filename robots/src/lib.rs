@@ -2,7 +2,7 @@
 //! Zenoh command plane (`plane`), the safety envelope every command must fit (`safety`), the
 //! planner's client of a dual-arm rig (`client`), simulated arms that serve the same plane
 //! (`sim`), Zenoh settings and loopback sessions (`config`) and the RGB-D frame messages of
-//! the camera node (`camera`). The robot-PC driver for real arms (franky) and the RealSense
+//! the camera node (`camera`), and the process and client of the simulated cell's world (`world`). The robot-PC driver for real arms (franky) and the RealSense
 //! camera node are Python programs under `robots/driver` and `robots/camera`.
 
 pub mod camera;
@@ -13,6 +13,7 @@ pub mod plane;
 pub mod remote;
 pub mod safety;
 pub mod sim;
+pub mod world;
 
 pub use client::{ArmClient, ClientError, ClientOptions, Outcome, RigClient};
 pub use config::{ConfigError, LoopbackPair, Role, Settings};

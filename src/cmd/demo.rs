@@ -1,7 +1,11 @@
-//! `agdo demo`: the main job on its embedded default. For each category it synthesises a
-//! flat-laid object seen from above (RGB, aligned depth, intrinsics) and a matching
-//! calibration, then runs `agdo organize` on it with the heuristic plugin and two simulated
-//! FR3 arms over an in-process Zenoh session, and prints the summary and the report path.
+//! `agdo demo`: the main job on its embedded default. For each category it organizes the
+//! object in the simulated cell: a MuJoCo world where the cloth lies on the table, two
+//! simulated FR3 arms in process over a loopback Zenoh session whose grippers the world
+//! mirrors, the camera frames the world renders after every step, and the heuristic plugin.
+//! Each run is scored against its strategy's goal; the summary table and the HTML reports show
+//! the frames before and after each step and the score. `--still` runs the earlier still-frame
+//! demo (a synthetic picture that does not change), and `--dry-run` plans on it and sends
+//! nothing.
 
 use super::organize::{OrganizeArgs, RobotKind, organize, print_summary};
 use super::strategies::SourceArgs;
@@ -17,21 +21,26 @@ pub struct DemoArgs {
     /// Categories to organize, one run each.
     #[arg(long, value_delimiter = ',', default_value = "short_T-shirt,towel,shorts")]
     pub categories: Vec<String>,
-    /// Folder for the frames and the run directories.
+    /// Folder for the scenes and the run directories.
     #[arg(long, default_value = "runs/demo")]
     pub out: PathBuf,
-    /// Seed of the synthetic scenes.
+    /// Seed of the scenes (the look of the cloth and the table).
     #[arg(long, default_value_t = 7)]
     pub seed: u64,
     /// Grounding plugin.
     #[arg(long, default_value = "heuristic")]
     pub plugin: String,
-    /// Plan everything, send nothing.
+    /// Weights of a learned plugin.
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Ground every step on one still synthetic picture instead of the simulated cell.
+    #[arg(long)]
+    pub still: bool,
+    /// Plan everything on the still picture, send nothing.
     #[arg(long)]
     pub dry_run: bool,
-    /// Size of the scene relative to the synthesised one: the objects are full-size garments,
-    /// and a pair of FR3s side by side reaches about 0.55 m of table front to back, so the
-    /// demo organizes child-size ones (same picture, depth and camera height scaled).
+    /// Scale of the still picture's scene (the still demo's garments are full size; a pair of
+    /// FR3s side by side reaches about 0.55 m of table front to back there).
     #[arg(long, default_value_t = 0.6)]
     pub scale: f64,
 }
@@ -40,7 +49,7 @@ pub struct DemoArgs {
 /// world (0.5, 0), image right towards the robot's right; arm bases 0.6 m apart.
 pub fn demo_calibration(intrinsics: &agdo_core::Intrinsics, height: f64) -> String {
     format!(
-        "# Synthetic cell of `agdo demo`: camera {height:.3} m above the table, looking down.\n\
+        "# Synthetic cell of `agdo demo --still`: camera {height:.3} m above the table, looking down.\n\
          camera:\n  intrinsics: {{width: {}, height: {}, fx: {}, fy: {}, ppx: {}, ppy: {}}}\n  \
          T_world_camera: {{x: 0.5, y: 0.0, z: {height}, qx: 0.7071067811865476, qy: -0.7071067811865476, qz: 0.0, qw: 0.0}}\n\
          arms:\n  left:\n    T_world_base: {{x: 0.0, y: 0.3, z: 0.0, qx: 0.0, qy: 0.0, qz: 0.0, qw: 1.0}}\n  \
@@ -67,46 +76,82 @@ pub fn synth_scene(category: &str, seed: u64, scale: f64, dir: &Path) -> Result<
     Ok((frame_dir, calibration))
 }
 
+/// The organize arguments of one demo run.
+pub fn demo_run_args(category: &str, plugin: &str, weights: Option<PathBuf>, out: PathBuf, seed: u64) -> OrganizeArgs {
+    OrganizeArgs {
+        category: Some(category.to_owned()),
+        plugin: plugin.to_owned(),
+        weights,
+        script: None,
+        precision: agdo_core::Precision::Fp32,
+        plugin_options: Vec::new(),
+        frame: None,
+        camera: None,
+        world: true,
+        seed,
+        randomise: false,
+        scale: None,
+        calibration: None,
+        grasp_min_width: 0.0006,
+        settle_timeout: 60.0,
+        robot: RobotKind::Sim,
+        zenoh: None,
+        confirm: false,
+        dry_run: false,
+        out: Some(out),
+        sim_speedup: 8.0,
+        source: SourceArgs { strategies: None },
+    }
+}
+
 pub fn run(args: DemoArgs) -> Result<ExitCode> {
     let mut rows = Vec::new();
     for category in &args.categories {
         let scene_dir = args.out.join(category);
-        let (frame, calibration) = synth_scene(category, args.seed, args.scale, &scene_dir)?;
-        let organize_args = OrganizeArgs {
-            category: Some(category.clone()),
-            plugin: args.plugin.clone(),
-            weights: None,
-            script: None,
-            precision: agdo_core::Precision::Fp32,
-            plugin_options: Vec::new(),
-            frame: Some(frame),
-            camera: None,
-            calibration,
-            robot: RobotKind::Sim,
-            zenoh: None,
-            confirm: false,
-            dry_run: args.dry_run,
-            out: Some(scene_dir.join("run")),
-            sim_speedup: 8.0,
-            source: SourceArgs { strategies: None },
-        };
+        let mut organize_args =
+            demo_run_args(category, &args.plugin, args.weights.clone(), scene_dir.join("run"), args.seed);
+        if args.still || args.dry_run {
+            let (frame, calibration) = synth_scene(category, args.seed, args.scale, &scene_dir)?;
+            organize_args.world = false;
+            organize_args.frame = Some(frame);
+            organize_args.calibration = Some(calibration);
+            organize_args.dry_run = args.dry_run;
+        }
         let started = std::time::Instant::now();
         let result = organize(&organize_args, category, None)?;
         print_summary(&result);
         rows.push((category.clone(), result, started.elapsed().as_secs_f64()));
     }
-    println!("\n{:<16} {:<10} {:<8} {:>6} {:>9}  report", "category", "outcome", "plan", "steps", "seconds");
+    println!(
+        "\n{:<16} {:<10} {:<18} {:>6} {:<40} {:>8}  report",
+        "category", "outcome", "plan", "steps", "score", "seconds"
+    );
     let mut ok = true;
     for (c, r, secs) in &rows {
         let outcome = if r.summary.outcome == RunOutcome::Succeeded { "succeeded" } else { "failed" };
-        ok &= r.summary.outcome == RunOutcome::Succeeded;
+        let reached = r.score.as_ref().map(|s| s.success).unwrap_or(r.summary.outcome == RunOutcome::Succeeded);
+        ok &= r.summary.outcome == RunOutcome::Succeeded && reached;
         let done = r.summary.steps.iter().filter(|s| s.outcome == "done").count();
+        let score = match &r.score {
+            Some(s) => {
+                let m = |k: &str| s.measures.get(k).copied().unwrap_or(f64::NAN);
+                format!(
+                    "{} cov {:.2} IoU {:.2} layers {:.0}",
+                    if s.success { "goal reached" } else { "goal missed" },
+                    m("coverage"),
+                    m("iou"),
+                    m("layers_median")
+                )
+            }
+            None => "-".to_owned(),
+        };
         println!(
-            "{:<16} {:<10} {:<8} {:>6} {:>9.1}  {}",
+            "{:<16} {:<10} {:<18} {:>6} {:<40} {:>8.1}  {}",
             c,
             outcome,
             r.summary.plan.as_deref().unwrap_or("-"),
             done,
+            score,
             secs,
             r.report.display()
         );

@@ -4,6 +4,7 @@
 //! directory: record, heatmaps, overlays, frames and an HTML report.
 
 use super::strategies::{SourceArgs, load_category};
+use crate::organize::cell::SimCell;
 use crate::organize::executor::{Confirmation, OrganizeExecutor};
 use crate::organize::frames::{CameraFrames, DirFrames, RecordedFrames};
 use crate::organize::link::RobotLink;
@@ -50,14 +51,35 @@ pub struct OrganizeArgs {
     #[arg(long = "plugin-option", value_name = "KEY=VALUE", value_parser = parse_option)]
     pub plugin_options: Vec<(String, String)>,
     /// Frame directory (rgb.png, depth.png, intrinsics.json), re-read at every step.
-    #[arg(long, conflicts_with = "camera", required_unless_present = "camera")]
+    #[arg(long, conflicts_with_all = ["camera", "world"], required_unless_present_any = ["camera", "world"])]
     pub frame: Option<PathBuf>,
     /// Zenoh key of the camera node's RGB-D frames.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "world")]
     pub camera: Option<String>,
-    /// Calibration file (intrinsics, T_world_camera, T_world_base per arm).
+    /// Organize in the simulated cell: a MuJoCo world whose cloth the arms act on and whose
+    /// camera the frames come from (the calibration is the cell's own).
     #[arg(long)]
-    pub calibration: PathBuf,
+    pub world: bool,
+    /// Seed of the simulated scene (size, pose, look, wrinkles with `--randomise`).
+    #[arg(long, default_value_t = 7)]
+    pub seed: u64,
+    /// Draw the simulated object's size, pose and initial wrinkles from the seed (otherwise
+    /// nominal size, square to the camera, flat; the look still follows the seed).
+    #[arg(long)]
+    pub randomise: bool,
+    /// Scale of the simulated object (default: full size where it fits the arms' reach).
+    #[arg(long)]
+    pub scale: Option<f64>,
+    /// Calibration file (intrinsics, T_world_camera, T_world_base per arm); the simulated cell
+    /// writes its own.
+    #[arg(long, required_unless_present = "world")]
+    pub calibration: Option<PathBuf>,
+    /// Narrowest gripper width that counts as holding cloth after a grasp (m).
+    #[arg(long, default_value_t = 0.0006)]
+    pub grasp_min_width: f64,
+    /// How long to wait for a frame taken after the last motion with the scene at rest (s).
+    #[arg(long, default_value_t = 60.0)]
+    pub settle_timeout: f64,
     #[arg(long, value_enum, default_value = "sim")]
     pub robot: RobotKind,
     /// Zenoh settings file (endpoints, mode, TLS, access control) for `--robot zenoh` and `--camera`.
@@ -173,13 +195,19 @@ fn file_ref(path: &Path) -> serde_json::Value {
 }
 
 /// The safety envelope and grasp parameters of a cell: the table floor of the envelope sits
-/// just below the lowest grasp the planner may choose, in each arm's base frame.
+/// 1 cm below the table surface, in each arm's base frame, where a guarded descent to contact
+/// may aim (the force guard stops it at the table).
 pub fn cell_limits(calibration: &Calibration) -> (SafetyEnvelope, GraspParams) {
-    // Regions of 10 heatmap pixels (at most 3 cm): a grasp or a placement may sit that far
+    // Regions of 16 heatmap pixels (at most 3 cm): a grasp or a placement may sit that far
     // from the peak, room the refinement uses to keep the grippers apart and in reach.
     // Two Franka Hands turned across the cloth fit 0.12 m apart.
-    let params =
-        GraspParams { table_clearance: 0.004, region_radius_px: 10.0, min_separation: 0.12, ..GraspParams::default() };
+    let params = GraspParams {
+        table_z: calibration.cell.table_z,
+        table_clearance: 0.004,
+        region_radius_px: 16.0,
+        min_separation: 0.12,
+        ..GraspParams::default()
+    };
     let base_z = calibration
         .world_from_base
         .left
@@ -187,7 +215,11 @@ pub fn cell_limits(calibration: &Calibration) -> (SafetyEnvelope, GraspParams) {
         .vector
         .z
         .max(calibration.world_from_base.right.translation.vector.z);
-    let envelope = SafetyEnvelope { table_floor_z: params.table_z - base_z + 0.003, ..SafetyEnvelope::default() };
+    let envelope = SafetyEnvelope {
+        table_floor_z: params.table_z - base_z - 0.011,
+        workspace_min: [0.05, -0.75, params.table_z - base_z - 0.011],
+        ..SafetyEnvelope::default()
+    };
     (envelope, params)
 }
 
@@ -198,6 +230,10 @@ pub struct RunResult {
     pub report: PathBuf,
     pub commands_sent: u64,
     pub commands_planned: u64,
+    /// The score of the end state, for runs in the simulated cell.
+    pub score: Option<agdo_core::score::Score>,
+    /// Physics and rendering figures of the simulated cell.
+    pub world: Option<agdo_robots::world::WorldState>,
 }
 
 /// Run `agdo organize` with parsed arguments; the category must already be chosen. With
@@ -205,20 +241,30 @@ pub struct RunResult {
 pub fn organize(args: &OrganizeArgs, category: &str, recorded: Option<&Path>) -> Result<RunResult> {
     let source = args.source.source();
     let strategy = load_category(&source, category)?;
-    let calibration = Calibration::load(&args.calibration)?;
     let run_dir = args.out.clone().unwrap_or_else(|| {
         let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
         PathBuf::from(format!("runs/{category}-{t}"))
     });
-    let mut frames: Box<dyn FrameSource> = match (&args.frame, &args.camera) {
-        _ if recorded.is_some() => Box::new(
-            RecordedFrames::open(recorded.unwrap_or(Path::new(".")), Some(run_dir.clone()))
-                .context("reading the recorded frames")?,
-        ),
-        (Some(dir), _) => Box::new(DirFrames::open(dir.clone(), Some(run_dir.clone()))?),
-        (None, Some(key)) => Box::new(CameraFrames::open(key, args.zenoh.as_deref(), Some(run_dir.clone()))?),
-        (None, None) => bail!("give --frame DIR or --camera KEY"),
+    if args.world && args.dry_run {
+        bail!("--world needs arms to act on the cloth; a dry run plans on a still frame (use --frame)");
+    }
+    if args.world && recorded.is_some() {
+        bail!("a replay runs on the recorded frames, not in the simulated cell");
+    }
+    std::fs::create_dir_all(run_dir.join("heatmaps")).with_context(|| format!("creating {}", run_dir.display()))?;
+    // The simulated cell writes its scene and calibration before anything else.
+    let scene = if args.world {
+        let options = agdo_core::world::SceneOptions { seed: args.seed, randomise: args.randomise, scale: args.scale };
+        Some(SimCell::write_scene(category, options, &run_dir)?)
+    } else {
+        None
     };
+    let calibration_path = match (&scene, &args.calibration) {
+        (Some((_, dir)), _) => dir.join(agdo_core::world::scene::CALIBRATION_FILE),
+        (None, Some(p)) => p.clone(),
+        (None, None) => bail!("give --calibration FILE (or --world for the simulated cell)"),
+    };
+    let calibration = Calibration::load(&calibration_path)?;
     if args.confirm && !std::io::stdin().is_terminal() {
         bail!("--confirm needs a terminal to ask on");
     }
@@ -231,8 +277,7 @@ pub fn organize(args: &OrganizeArgs, category: &str, recorded: Option<&Path>) ->
         &args.plugin_options,
     )?;
     strategy.check_vocabulary(plugin.name(), plugin.vocabulary())?;
-    std::fs::create_dir_all(run_dir.join("heatmaps")).with_context(|| format!("creating {}", run_dir.display()))?;
-    std::fs::copy(&args.calibration, run_dir.join("calibration.yaml")).context("copying the calibration")?;
+    std::fs::copy(&calibration_path, run_dir.join("calibration.yaml")).context("copying the calibration")?;
     let (mut envelope, mut params) = cell_limits(&calibration);
     let settings = match (args.robot, &args.zenoh) {
         (RobotKind::Zenoh, Some(path)) => Some(agdo_robots::Settings::load(path)?),
@@ -245,13 +290,65 @@ pub fn organize(args: &OrganizeArgs, category: &str, recorded: Option<&Path>) ->
         let base_z = calibration.world_from_base.left.translation.vector.z;
         params.table_clearance = params.table_clearance.max(envelope.table_floor_z + base_z - params.table_z + 0.001);
     }
+    // The world listens on a port of its own when the arms are elsewhere (a driver rig).
+    let world_port = match (&scene, args.robot) {
+        (Some(_), RobotKind::Zenoh) => Some(agdo_robots::config::free_loopback_port()?),
+        _ => None,
+    };
     let link = if args.dry_run {
         None
     } else {
         Some(match args.robot {
-            RobotKind::Sim => RobotLink::simulated("sim", envelope.clone(), args.sim_speedup)?,
-            RobotKind::Zenoh => RobotLink::zenoh(settings.as_ref().context("zenoh settings")?, envelope.clone())?,
+            RobotKind::Sim => {
+                let table_in_base = calibration.cell.table_z - calibration.world_from_base.left.translation.vector.z;
+                let options = agdo_robots::SimOptions {
+                    speedup: args.sim_speedup,
+                    envelope: envelope.clone(),
+                    surface_z: Some(table_in_base),
+                    state_rate_hz: if scene.is_some() { 100.0 } else { 50.0 },
+                    world_grasp: scene
+                        .as_ref()
+                        .map(|(b, _)| format!("{}/{}/world/grasp", b.scene.keys.prefix, b.scene.keys.rig)),
+                    // A still scene has no cloth to catch: the fingers stop on 2 mm, a cloth's thickness.
+                    default_object_width: scene.is_none().then_some(0.002),
+                    ..Default::default()
+                };
+                RobotLink::simulated_with(crate::organize::cell::RIG, options)?
+            }
+            RobotKind::Zenoh => {
+                let mut s = settings.clone().context("zenoh settings")?;
+                if let Some(port) = world_port {
+                    s.connect.push(format!("tcp/127.0.0.1:{port}"));
+                }
+                RobotLink::zenoh(&s, envelope.clone())?
+            }
         })
+    };
+    let mut cell = match (scene, &link) {
+        (Some((built, dir)), Some(link)) => {
+            let (connect, listen) = match (world_port, link.listen_port(), &settings) {
+                (Some(port), _, Some(s)) => (s.connect.clone(), vec![format!("tcp/127.0.0.1:{port}")]),
+                (_, Some(port), _) => (vec![format!("tcp/127.0.0.1:{port}")], Vec::new()),
+                _ => bail!("the simulated cell needs the rig's endpoints"),
+            };
+            let mut cell = SimCell::start(built, dir, connect, listen, args.seed)?;
+            cell.show_progress(link, category);
+            Some(cell)
+        }
+        _ => None,
+    };
+    let mut frames: Box<dyn FrameSource> = match (&args.frame, &args.camera, &cell, &link) {
+        _ if recorded.is_some() => Box::new(
+            RecordedFrames::open(recorded.unwrap_or(Path::new(".")), Some(run_dir.clone()))
+                .context("reading the recorded frames")?,
+        ),
+        (_, _, Some(cell), Some(link)) => {
+            let session = link.session().context("the simulated rig has no session")?;
+            Box::new(CameraFrames::on_session(session, &cell.keys.camera, Some(run_dir.clone()))?)
+        }
+        (Some(dir), _, _, _) => Box::new(DirFrames::open(dir.clone(), Some(run_dir.clone()))?),
+        (None, Some(key), _, _) => Box::new(CameraFrames::open(key, args.zenoh.as_deref(), Some(run_dir.clone()))?),
+        _ => bail!("give --frame DIR, --camera KEY or --world"),
     };
     let mut record = RunRecorder::to_file(&run_dir.join("record.jsonl"))?;
     record.emit(
@@ -259,37 +356,90 @@ pub fn organize(args: &OrganizeArgs, category: &str, recorded: Option<&Path>) ->
         json!({"category": category, "plugin": plugin.name(), "requested_plugin": args.plugin,
                "fallback": fallback, "weights": args.weights.as_ref().map(|w| file_ref(w)),
                "script": args.script.as_ref().map(|w| file_ref(w)), "plugin_options": args.plugin_options, "frame": args.frame, "camera": args.camera,
-               "calibration": file_ref(&args.calibration), "dry_run": args.dry_run,
-               "robot": format!("{:?}", args.robot).to_lowercase(), "grasp_params": params}),
+               "world": cell.as_ref().map(|c| json!({"scene": c.scene_dir, "seed": args.seed, "randomise": args.randomise,
+                   "scale": c.built.scene.object.scale, "vertices": c.built.scene.cloth.vertices.len()})),
+               "calibration": file_ref(&calibration_path), "dry_run": args.dry_run,
+               "robot": format!("{:?}", args.robot).to_lowercase(), "grasp_params": params,
+               "grasp_min_width_m": args.grasp_min_width}),
     )?;
     let tag = run_dir
         .file_name()
         .and_then(|n| n.to_str())
         .unwrap_or("run")
         .replace(|c: char| !c.is_ascii_alphanumeric() && c != '-', "_");
+    let tag: String = tag.chars().take(20).collect();
     let mut executor = OrganizeExecutor::new(
         &calibration,
-        file_ref(&args.calibration),
+        file_ref(&calibration_path),
         params,
         envelope,
         link.as_ref(),
         run_dir.clone(),
         tag,
     );
+    executor.motion.grasp_min_width = args.grasp_min_width;
+    if cell.is_some() {
+        executor.motion.park = Some(crate::organize::motions::default_park());
+    }
     if args.confirm {
         executor.confirm = Some(Box::new(ask_confirmation));
     }
+    if cell.is_some() {
+        let parked = executor.prepare().context("moving the arms out of the camera's view")?;
+        record.emit("arms_parked", json!({"detail": parked}))?;
+    }
     let mut planner = Planner::new(plugin.as_ref());
     planner.heatmap_dir = Some(run_dir.join("heatmaps"));
+    planner.frame_timeout = Some(std::time::Duration::from_secs_f64(args.settle_timeout.max(1.0)));
+    planner.after_frames = cell.is_some();
     let summary = planner.run(&strategy, frames.as_mut(), &mut executor, &mut record)?;
     let commands_planned = executor.commands_planned;
     drop(executor);
+    let (mut score, mut world) = (None, None);
+    if let (Some(c), Some(link)) = (cell.as_mut(), link.as_ref()) {
+        match c.state(link) {
+            Ok(state) => {
+                let goal = summary
+                    .plan
+                    .as_ref()
+                    .and_then(|p| strategy.plans.iter().find(|x| &x.id == p))
+                    .and_then(|p| p.goal.clone())
+                    .or_else(|| strategy.plans.first().and_then(|p| p.goal.clone()));
+                match goal {
+                    Some(goal) => {
+                        let mut s = c.score(&goal, &state)?;
+                        if summary.outcome != RunOutcome::Succeeded {
+                            s.success = false;
+                            s.failure = Some(format!("the run failed: {}", summary.reason.clone().unwrap_or_default()));
+                        }
+                        let mut fields = serde_json::to_value(&s)?;
+                        fields["plan"] = json!(summary.plan);
+                        fields["goal"] = json!(goal.description);
+                        record.emit("scored", fields)?;
+                        score = Some(s);
+                    }
+                    None => record.emit("scored", json!({"success": false, "failure": "the strategy has no goal"}))?,
+                }
+                record.emit(
+                    "world_stats",
+                    json!({"sim_time_s": state.sim_time_s, "steps": state.steps, "physics_wall_s": state.physics_wall_s,
+                           "frames": state.frames, "render_s": state.render_s}),
+                )?;
+                world = Some(state);
+            }
+            Err(e) => record.emit("scored", json!({"success": false, "failure": format!("{e:#}")}))?,
+        }
+    }
     let commands_sent = link.as_ref().map(RobotLink::commands_sent).unwrap_or(0);
+    drop(frames);
+    if let Some(c) = cell {
+        c.stop();
+    }
     if let Some(link) = link {
         link.close();
     }
     let report = report::write(&run_dir, record.events()).context("writing the report")?;
-    Ok(RunResult { summary, run_dir, report, commands_sent, commands_planned })
+    Ok(RunResult { summary, run_dir, report, commands_sent, commands_planned, score, world })
 }
 
 /// The summary table of an organize run.
@@ -326,6 +476,18 @@ pub fn print_summary(r: &RunResult) {
         _ => println!("outcome: failed"),
     }
     println!("commands: {} planned, {} sent", r.commands_planned, r.commands_sent);
+    if let Some(score) = &r.score {
+        let m = |k: &str| score.measures.get(k).copied().unwrap_or(f64::NAN);
+        println!(
+            "score: {} (coverage {:.2}, IoU {:.2}, layers {:.0}, area change {:.3}){}",
+            if score.success { "goal reached" } else { "goal not reached" },
+            m("coverage"),
+            m("iou"),
+            m("layers_median"),
+            m("area_change"),
+            score.failure.as_ref().map(|f| format!(": {f}")).unwrap_or_default()
+        );
+    }
     println!("report: {}", r.report.display());
 }
 

@@ -1,16 +1,26 @@
 //! Turns a grounded step into arm motion: the grasp plan (Clarabel, in core), the command
-//! sequence of the step's action (approach, descend, grasp or release, lift, move, place,
-//! retreat; both arms in step for bimanual steps), its safety check, and its execution over
-//! the command plane; every command carries the provenance of the decision behind it.
+//! stages of the step's action (`motions`: a guarded descent to contact and a grasp check for
+//! every grasp, a fold along a half circle for a place of held cloth, a drape over a rail for a
+//! hang, a pull, a roll, letting go and parking out of the camera's view), their safety check,
+//! and their execution over the command plane; every command carries the provenance of the
+//! decision behind it.
+//!
+//! Grasp verification: after the fingers close, each arm's reported gripper width must be at
+//! least `grasp_min_width` (cloth is 1 to 3 mm thick per layer; fingers closed on nothing read
+//! about 0). A miss is recorded, the arms open and park, and the step is infeasible: the
+//! planner retries it on a new frame while retries remain, else takes the plan's alternative.
+//! A step that continues held cloth first checks that the cloth is still held, so no place
+//! motion ever runs with an empty gripper.
 
 use super::link::RobotLink;
+use super::motions::{Frames, MotionParams, Stage, nearest_rail};
 use agdo_core::geometry::{Calibration, PerArm};
 use agdo_core::grasp::{self, ArmGrasp, GraspParams, GraspPlan, GraspRequest};
 use agdo_core::overlay::{self, Marker, MarkerShape};
 use agdo_core::planner::{ExecError, StepContext, StepExecutor, StepOutcome};
 use agdo_core::strategy::{Action as StepAction, Arms};
-use agdo_core::{Arm, StepId};
-use agdo_robots::{Action, Command, CommandId, Dynamics, Pose, Reference, SafetyEnvelope};
+use agdo_core::{Arm, Frame, StepId};
+use agdo_robots::{Command, CommandId, SafetyEnvelope};
 use nalgebra::Point3;
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
@@ -29,11 +39,15 @@ pub enum Confirmation {
 /// Asks the operator about a planned step: (step id, overlay path, summary) -> choice.
 pub type ConfirmFn = Box<dyn FnMut(&str, &std::path::Path, &str) -> Confirmation>;
 
-/// Gripper and motion constants of the organizing actions.
-const OPEN_WIDTH: f64 = 0.08;
-const GRIPPER_SPEED: f64 = 0.1;
-const GRASP_FORCE: f64 = 20.0;
-const DYNAMICS: f64 = 0.2;
+/// How long one command may take.
+const COMMAND_TIMEOUT: Duration = Duration::from_secs(90);
+
+/// Cloth an arm holds: where it took it (world) and the yaw it closed at (base frame).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Held {
+    grasped_world: [f64; 3],
+    yaw: f64,
+}
 
 /// The executor of `agdo organize`.
 pub struct OrganizeExecutor<'a> {
@@ -42,14 +56,16 @@ pub struct OrganizeExecutor<'a> {
     pub calibration_ref: Value,
     pub params: GraspParams,
     pub envelope: SafetyEnvelope,
+    pub motion: MotionParams,
     /// `None` for a dry run: plan and check everything, send nothing.
     pub link: Option<&'a RobotLink>,
     pub run_dir: PathBuf,
     pub confirm: Option<ConfirmFn>,
     tcp: PerArm<[f64; 3]>,
-    held: BTreeMap<StepId, Vec<Arm>>,
+    held: BTreeMap<StepId, BTreeMap<Arm, Held>>,
     next_id: u64,
     run_tag: String,
+    motion_ended_ms: Option<u64>,
     /// Commands planned (and, unless dry, sent) so far.
     pub commands_planned: u64,
 }
@@ -58,7 +74,11 @@ pub struct OrganizeExecutor<'a> {
 struct Planned {
     arm: Arm,
     phase: &'static str,
-    action: Action,
+    action: agdo_robots::Action,
+}
+
+fn sha_ms(t: Instant) -> f64 {
+    (t.elapsed().as_secs_f64() * 1e6).round() / 1e3
 }
 
 impl<'a> OrganizeExecutor<'a> {
@@ -79,11 +99,13 @@ impl<'a> OrganizeExecutor<'a> {
             })
         };
         let tcp = PerArm { left: start(Arm::Left), right: start(Arm::Right) };
+        let motion = MotionParams { floor_world_z: calibration.cell.table_z - 0.01, ..MotionParams::default() };
         Self {
             calibration,
             calibration_ref,
             params,
             envelope,
+            motion,
             link,
             run_dir,
             confirm: None,
@@ -91,14 +113,28 @@ impl<'a> OrganizeExecutor<'a> {
             held: BTreeMap::new(),
             next_id: 1,
             run_tag,
+            motion_ended_ms: None,
             commands_planned: 0,
         }
+    }
+
+    /// Before the first frame: move the arms out of the camera's view (when the cell has park
+    /// poses), so the first grounding sees the object unoccluded.
+    pub fn prepare(&mut self) -> Result<Value, ExecError> {
+        let stages = self.motion.park(&Arm::BOTH);
+        if stages.is_empty() {
+            return Ok(Value::Null);
+        }
+        let id = StepId::new("park").map_err(|e| ExecError::new(e.to_string()))?;
+        let (commands, batches) = self.build(&id, stages, None).map_err(ExecError::new)?;
+        self.run_batches(&id, commands, batches, &BTreeMap::new()).map(|(c, _)| json!({"commands": c}))
     }
 
     /// The arms a step may use: those holding the cloth it continues, else its own.
     fn acting_arms(&self, ctx: &StepContext<'_>) -> Arms {
         if let Some(held) = ctx.step.continues.as_ref().and_then(|c| self.held.get(c)) {
-            match held[..] {
+            let arms: Vec<Arm> = held.keys().copied().collect();
+            match arms[..] {
                 [Arm::Left] => return Arms::Left,
                 [Arm::Right] => return Arms::Right,
                 _ => {}
@@ -132,81 +168,242 @@ impl<'a> OrganizeExecutor<'a> {
         Some(rel)
     }
 
-    fn command_id(&mut self, arm: Arm, step: &StepId, phase: &str) -> Result<CommandId, ExecError> {
+    fn command_id(&mut self, arm: Arm, step: &StepId, phase: &str) -> Result<CommandId, String> {
         let id = format!("{}-{:04}-{arm}-{step}-{phase}", self.run_tag, self.next_id);
+        let id: String = id.chars().take(64).collect();
         self.next_id += 1;
-        CommandId::new(id).map_err(|e| ExecError::new(format!("command id: {e}")))
+        CommandId::new(id).map_err(|e| format!("command id: {e}"))
     }
 
-    /// The command phases of a step for the assigned arms, in order; each phase runs on all
-    /// its arms at once.
-    fn phases(&self, action: StepAction, grasps: &BTreeMap<Arm, ArmGrasp>) -> Vec<Vec<Planned>> {
-        let dynamics = Dynamics::uniform(DYNAMICS);
-        let pose = |p: [f64; 3], yaw: f64| Pose::top_down(p, yaw);
-        let mv = |p: [f64; 3], yaw: f64| Action::MoveCartesian {
-            pose: pose(p, yaw),
-            reference: Reference::Absolute,
-            dynamics,
-            guards: Vec::new(),
-        };
-        let open = Action::GripperMove { width: OPEN_WIDTH, speed: GRIPPER_SPEED };
-        let close = Action::GripperGrasp {
-            width: 0.0,
-            speed: GRIPPER_SPEED,
-            force: GRASP_FORCE,
-            epsilon_inner: 0.005,
-            epsilon_outer: OPEN_WIDTH,
-        };
-        let each = |phase: &'static str, f: &dyn Fn(&ArmGrasp) -> Action| -> Vec<Planned> {
-            grasps.iter().map(|(arm, g)| Planned { arm: *arm, phase, action: f(g) }).collect()
-        };
-        let approach = |g: &ArmGrasp| mv(g.approach, g.pose.yaw);
-        let descend = |g: &ArmGrasp| mv(g.pose.position, g.pose.yaw);
-        let retreat = |g: &ArmGrasp| mv(g.retreat, g.pose.yaw);
-        let slide = |g: &ArmGrasp| {
-            // Drag along the table towards the robot by 8 cm (base frame -x), at grasp height.
-            let p = g.pose.position;
-            mv([p[0] - 0.08, p[1], p[2]], g.pose.yaw)
-        };
-        match action {
-            StepAction::Grasp => vec![
-                each("open", &|_| open.clone()),
-                each("approach", &approach),
-                each("descend", &descend),
-                each("grasp", &|_| close.clone()),
-                each("lift", &retreat),
-            ],
-            StepAction::Place | StepAction::Hang | StepAction::Clip => vec![
-                each("move", &approach),
-                each("lower", &descend),
-                each("release", &|_| open.clone()),
-                each("retreat", &retreat),
-            ],
-            StepAction::Release => vec![each("release", &|_| open.clone()), each("retreat", &retreat)],
-            StepAction::Pull => vec![
-                each("open", &|_| open.clone()),
-                each("approach", &approach),
-                each("descend", &descend),
-                each("grasp", &|_| close.clone()),
-                each("pull", &slide),
-                each("release", &|_| open.clone()),
-                each("retreat", &retreat),
-            ],
-            StepAction::Roll => vec![
-                each("open", &|_| open.clone()),
-                each("approach", &approach),
-                each("descend", &descend),
-                each("grasp", &|_| close.clone()),
-                each("roll", &slide),
-                each("release", &|_| open.clone()),
-                each("retreat", &retreat),
-            ],
+    /// Build and check every command of the stages: the records and the batches to send
+    /// (`None` marks a grasp check). A command outside the envelope refuses the whole step.
+    #[allow(clippy::type_complexity)]
+    fn build(
+        &mut self,
+        step: &StepId,
+        stages: Vec<Stage>,
+        provenance: Option<&dyn Fn(Arm) -> Value>,
+    ) -> Result<(Vec<Value>, Vec<Option<Vec<Command>>>), String> {
+        let mut records = Vec::new();
+        let mut batches = Vec::new();
+        for stage in stages {
+            let phase = match stage {
+                Stage::CheckGrasp => {
+                    batches.push(None);
+                    continue;
+                }
+                Stage::Motion(p) => p,
+            };
+            let mut batch = Vec::new();
+            for p in phase.moves.into_iter().map(|(arm, action)| Planned { arm, phase: phase.name, action }) {
+                let id = self.command_id(p.arm, step, p.phase)?;
+                let cmd = Command {
+                    command_id: id.clone(),
+                    arm: p.arm,
+                    issued_at_ms: 0,
+                    deadline_ms: u64::MAX,
+                    action: p.action,
+                };
+                // Relative motions are checked by the drivers against the live state.
+                if !matches!(
+                    &cmd.action,
+                    agdo_robots::Action::MoveCartesian { reference: agdo_robots::Reference::Relative, .. }
+                ) && let Err(refusal) = self.envelope.check(&cmd)
+                {
+                    return Err(format!(
+                        "{} arm, {} motion: refused by the safety envelope: {refusal}",
+                        p.arm, p.phase
+                    ));
+                }
+                records.push(json!({
+                    "command_id": id.to_string(), "arm": p.arm, "phase": p.phase, "kind": cmd.action.name(),
+                    "action": cmd.action, "outcome": "not_sent",
+                    "provenance": provenance.map(|f| f(p.arm)).unwrap_or(Value::Null),
+                }));
+                batch.push(cmd);
+            }
+            batches.push(Some(batch));
         }
+        self.commands_planned += records.len() as u64;
+        Ok((records, batches))
     }
-}
 
-fn sha_ms(t: Instant) -> f64 {
-    (t.elapsed().as_secs_f64() * 1e6).round() / 1e3
+    /// Send the batches in order; at a grasp check, the gripper widths of `checked` arms must
+    /// show cloth. Returns the command records and the check (`Err` detail on a miss).
+    fn run_batches(
+        &mut self,
+        step: &StepId,
+        mut records: Vec<Value>,
+        batches: Vec<Option<Vec<Command>>>,
+        checked: &BTreeMap<Arm, ()>,
+    ) -> Result<(Vec<Value>, Option<Value>), ExecError> {
+        let Some(link) = self.link else { return Ok((records, None)) };
+        let mut index = 0;
+        let mut check = None;
+        for batch in batches {
+            let Some(batch) = batch else {
+                let widths = self.gripper_widths(checked.keys().copied());
+                let missed: Vec<(Arm, f64)> =
+                    widths.iter().filter(|(_, w)| *w < self.motion.grasp_min_width).map(|(a, w)| (*a, *w)).collect();
+                let detail = json!({
+                    "widths_m": widths.iter().map(|(a, w)| (a.to_string(), *w)).collect::<BTreeMap<_, _>>(),
+                    "min_width_m": self.motion.grasp_min_width,
+                    "held": missed.is_empty(),
+                });
+                if !missed.is_empty() {
+                    return Err(ExecError::with_detail(
+                        missed
+                            .iter()
+                            .map(|(a, w)| {
+                                format!(
+                                    "{a} arm closed at {w:.4} m: no cloth between the fingers (at least {:.4} m expected)",
+                                    self.motion.grasp_min_width
+                                )
+                            })
+                            .collect::<Vec<_>>()
+                            .join("; "),
+                        json!({"grasp_check": detail, "commands": records}),
+                    ));
+                }
+                check = Some(detail);
+                continue;
+            };
+            let n = batch.len();
+            let results = link
+                .execute_commands(batch, COMMAND_TIMEOUT)
+                .map_err(|e| ExecError::new(format!("step `{step}`: {e:#}")))?;
+            for (i, (arm, r)) in results.into_iter().enumerate() {
+                match r {
+                    Ok(outcome) => {
+                        records[index + i]["outcome"] = json!(outcome.event.status);
+                        records[index + i]["elapsed_ms"] = json!(outcome.elapsed.as_secs_f64() * 1e3);
+                        if let Some(reason) = &outcome.event.reason {
+                            records[index + i]["reason"] = json!(reason);
+                        }
+                    }
+                    Err(e) => {
+                        let status = e.status().map(|s| format!("{s:?}").to_lowercase());
+                        records[index + i]["outcome"] = json!(status.unwrap_or_else(|| "failed".into()));
+                        self.motion_ended_ms = Some(agdo_robots::plane::now_ms());
+                        return Err(ExecError::with_detail(
+                            format!("step `{step}`, {arm} arm: {e}"),
+                            json!({"commands": records, "fatal": true}),
+                        ));
+                    }
+                }
+            }
+            index += n;
+        }
+        self.motion_ended_ms = Some(agdo_robots::plane::now_ms());
+        Ok((records, check))
+    }
+
+    fn gripper_widths(&self, arms: impl Iterator<Item = Arm>) -> Vec<(Arm, f64)> {
+        arms.map(|a| (a, self.link.and_then(|l| l.gripper(a)).map(|g| g.width).unwrap_or(0.0))).collect()
+    }
+
+    /// The measured cloth surface (world z) under an arm's grasp.
+    fn surface(plan: &GraspPlan, g: &ArmGrasp) -> f64 {
+        plan.candidates.get(g.candidate).and_then(|c| c.point_world).map(|p| p[2]).unwrap_or(g.point_world[2])
+    }
+
+    /// The middle of the object seen in the frame: where the depth rises above the table.
+    fn object_centre(&self, frame: &Frame) -> Option<[f64; 2]> {
+        let (depth, intrinsics) = (frame.depth.as_ref()?, frame.intrinsics.as_ref()?);
+        let table = self.calibration.cell.table_z;
+        let (mut sx, mut sy, mut n) = (0.0, 0.0, 0usize);
+        for v in (0..depth.height).step_by(4) {
+            for u in (0..depth.width).step_by(4) {
+                let Some(z) = depth.at(u, v) else { continue };
+                let p = self.calibration.deproject_to_world(intrinsics, f64::from(u), f64::from(v), f64::from(z));
+                if p.z > table + 0.003 && p.z < table + 0.2 {
+                    sx += p.x;
+                    sy += p.y;
+                    n += 1;
+                }
+            }
+        }
+        (n > 0).then(|| [sx / n as f64, sy / n as f64])
+    }
+
+    /// The stages of a step's action.
+    #[allow(clippy::too_many_arguments)]
+    fn stages(
+        &self,
+        ctx: &StepContext<'_>,
+        plan: &GraspPlan,
+        held: Option<&BTreeMap<Arm, Held>>,
+        keeps_holding: bool,
+        yaws: &BTreeMap<Arm, f64>,
+    ) -> Result<Vec<Stage>, String> {
+        let f = Frames { calibration: self.calibration };
+        let m = &self.motion;
+        let yaw = |a: &Arm, g: &ArmGrasp| yaws.get(a).copied().unwrap_or(g.pose.yaw);
+        let arms: Vec<(Arm, f64)> = plan.grasps.iter().map(|(a, g)| (*a, yaw(a, g))).collect();
+        let takes: Vec<(Arm, [f64; 3], f64, f64)> =
+            plan.grasps.iter().map(|(a, g)| (*a, g.point_world, Self::surface(plan, g), yaw(a, g))).collect();
+        let held_yaw = |a: Arm, fallback: f64| held.and_then(|h| h.get(&a)).map(|h| h.yaw).unwrap_or(fallback);
+        let mut out = Vec::new();
+        match (ctx.step.action, held) {
+            (StepAction::Grasp, _) => out.extend(m.take(&f, &takes)),
+            (StepAction::Place, Some(held)) => {
+                let folds: Vec<_> = plan
+                    .grasps
+                    .iter()
+                    .filter_map(|(a, g)| {
+                        let h = held.get(a)?;
+                        let target = [g.point_world[0], g.point_world[1], Self::surface(plan, g)];
+                        Some((*a, *self.tcp.get(*a), h.grasped_world, target, h.yaw))
+                    })
+                    .collect();
+                out.extend(m.fold(&f, &folds));
+                out.extend(m.let_go(&arms.iter().map(|&(a, y)| (a, held_yaw(a, y))).collect::<Vec<_>>()));
+            }
+            (StepAction::Hang | StepAction::Clip, Some(_)) => {
+                for &(a, y) in &arms {
+                    let now = *self.tcp.get(a);
+                    let rail = nearest_rail(&self.calibration.cell.rails, self.calibration, a, now)
+                        .ok_or("the cell has no rail to hang on (calibration `cell.rails`)")?;
+                    out.extend(m.drape(&f, a, now, &rail, held_yaw(a, y)));
+                }
+                out.extend(m.let_go(&arms.iter().map(|&(a, y)| (a, held_yaw(a, y))).collect::<Vec<_>>()));
+            }
+            (StepAction::Pull, _) => {
+                let centre = self.object_centre(ctx.frame).unwrap_or([self.tcp.left[0], 0.0]);
+                out.extend(m.take(&f, &takes));
+                let pulls: Vec<_> =
+                    takes.iter().map(|&(a, p, s, y)| (a, [p[0], p[1], s + m.lift], centre, y)).collect();
+                out.extend(m.pull(&f, &pulls, if keeps_holding { 0.08 } else { 0.0 }));
+                if !keeps_holding {
+                    out.extend(m.let_go(&arms));
+                }
+            }
+            (StepAction::Roll, _) => {
+                // A roll is approximated by folding the tip over onto the body, 60 % of the way
+                // to the object's middle.
+                let centre = self.object_centre(ctx.frame).unwrap_or([self.tcp.left[0], 0.0]);
+                out.extend(m.take(&f, &takes));
+                let folds: Vec<_> = takes
+                    .iter()
+                    .map(|&(a, p, s, y)| {
+                        let target = [p[0] + 0.6 * (centre[0] - p[0]), p[1] + 0.6 * (centre[1] - p[1]), s];
+                        (a, [p[0], p[1], s + m.lift], [p[0], p[1], s], target, y)
+                    })
+                    .collect();
+                out.extend(m.fold(&f, &folds));
+                out.extend(m.let_go(&arms));
+            }
+            (StepAction::Release, _) => out.extend(m.let_go(&arms)),
+            (StepAction::Place | StepAction::Hang | StepAction::Clip, None) => {
+                // Nothing held: there is nothing to place.
+                return Err(format!(
+                    "step `{}` ({:?}) continues no held cloth; a {:?} needs cloth in the grippers",
+                    ctx.step.id, ctx.step.action, ctx.step.action
+                ));
+            }
+        }
+        Ok(out)
+    }
 }
 
 impl StepExecutor for OrganizeExecutor<'_> {
@@ -254,6 +451,7 @@ impl StepExecutor for OrganizeExecutor<'_> {
                     "depth_m": c.and_then(|c| c.depth.as_ref().map(|d| d.metres)),
                     "point_camera": c.and_then(|c| c.point_camera),
                     "point_world": g.point_world,
+                    "surface_world": c.and_then(|c| c.point_world),
                     "pose_base": g.pose,
                     "approach_base": g.approach,
                     "retreat_base": g.retreat,
@@ -281,95 +479,125 @@ impl StepExecutor for OrganizeExecutor<'_> {
                 Confirmation::Abort => return Err(ExecError::new("operator aborted the run")),
             }
         }
+        // Cloth this step carries on must still be in the fingers.
+        let held = ctx.step.continues.as_ref().and_then(|c| self.held.get(c)).cloned();
+        if let Some(h) = &held
+            && self.link.is_some()
+        {
+            let widths = self.gripper_widths(h.keys().copied());
+            if let Some((arm, w)) = widths.iter().find(|(_, w)| *w < self.motion.grasp_min_width) {
+                self.stop_all("held cloth was lost");
+                return Err(ExecError::with_detail(
+                    format!(
+                        "step `{}`: the {arm} arm no longer holds the cloth (gripper at {w:.4} m); nothing is placed",
+                        ctx.step.id
+                    ),
+                    json!({"overlay": overlay, "grasps": grasps_json}),
+                ));
+            }
+        }
+        let keeps_holding = ctx.plan.steps.iter().any(|s| s.continues.as_ref() == Some(&ctx.step.id));
+        let calibration_ref = self.calibration_ref.clone();
+        let provenance = |arm: Arm| {
+            let g = &grasps_json[arm.as_str()];
+            json!({
+                "step": ctx.step.id, "prompt": ctx.step.prompt, "plugin": ctx.plugin,
+                "weights_hash": ctx.weights_hash, "heatmap_file": ctx.heatmap_file,
+                "frame": ctx.frame.id, "peak_pixel": g["pixel"], "depth_m": g["depth_m"],
+                "point_world": g["point_world"], "calibration": calibration_ref,
+                "solver_status": plan.status, "solver": plan.solution.solver,
+                "timings_ms": plan.timings_ms,
+            })
+        };
         // Every command of the step is built and checked against the safety envelope before
         // the first one is sent: a step the arms cannot do is infeasible, not half done.
-        let mut commands = Vec::new();
-        let mut batches: Vec<Vec<(Arm, Action)>> = Vec::new();
-        for phase in self.phases(ctx.step.action, &plan.grasps) {
-            let mut batch = Vec::new();
-            for p in phase {
-                let id = self.command_id(p.arm, &ctx.step.id, p.phase)?;
-                let cmd = Command {
-                    command_id: id.clone(),
-                    arm: p.arm,
-                    issued_at_ms: 0,
-                    deadline_ms: u64::MAX,
-                    action: p.action,
-                };
-                if let Err(refusal) = self.envelope.check(&cmd) {
-                    return Ok(StepOutcome::Infeasible {
-                        reason: format!("{} arm, {} motion: refused by the safety envelope: {refusal}", p.arm, p.phase),
-                        detail: json!({"overlay": overlay, "grasps": grasps_json, "candidates": candidates,
-                                       "solution": plan.solution, "refused": cmd, "timings_ms": {"grasp_plan": plan_ms}}),
-                    });
+        // The fingers are symmetric: a grasp may turn the hand by half a turn when the wrist
+        // cannot reach the target otherwise (held cloth keeps the turn it was taken with).
+        let takes_cloth = matches!(ctx.step.action, StepAction::Grasp | StepAction::Pull | StepAction::Roll);
+        let grasp_arms: Vec<Arm> = plan.grasps.keys().copied().collect();
+        let flips: Vec<Vec<Arm>> = if takes_cloth {
+            vec![vec![], vec![Arm::Left], vec![Arm::Right], grasp_arms.clone()]
+        } else {
+            vec![vec![]]
+        };
+        let mut built = Err(String::new());
+        let mut used_yaws = BTreeMap::new();
+        for flip in flips {
+            let yaws: BTreeMap<Arm, f64> = plan
+                .grasps
+                .iter()
+                .map(|(a, g)| (*a, if flip.contains(a) { flip_half_turn(g.pose.yaw) } else { g.pose.yaw }))
+                .collect();
+            let attempt = self
+                .stages(ctx, &plan, held.as_ref(), keeps_holding, &yaws)
+                .and_then(|stages| self.build(&ctx.step.id, stages, Some(&provenance)));
+            let first = built.as_ref().err().is_some_and(|e: &String| e.is_empty());
+            match attempt {
+                Ok(b) => {
+                    built = Ok(b);
+                    used_yaws = yaws;
+                    break;
                 }
-                let g = &grasps_json[p.arm.as_str()];
-                commands.push(json!({
-                    "command_id": id.to_string(), "arm": p.arm, "phase": p.phase, "kind": cmd.action.name(),
-                    "action": cmd.action, "outcome": "not_sent",
-                    "provenance": {
-                        "step": ctx.step.id, "prompt": ctx.step.prompt, "plugin": ctx.plugin,
-                        "weights_hash": ctx.weights_hash, "heatmap_file": ctx.heatmap_file,
-                        "frame": ctx.frame.id, "peak_pixel": g["pixel"], "depth_m": g["depth_m"],
-                        "point_world": g["point_world"], "calibration": self.calibration_ref,
-                        "solver_status": plan.status, "solver": plan.solution.solver,
-                        "timings_ms": plan.timings_ms,
-                    },
-                }));
-                batch.push((p.arm, cmd.action));
+                Err(e) if first => built = Err(e),
+                Err(_) => {}
             }
-            batches.push(batch);
         }
-        self.commands_planned += commands.len() as u64;
+        let (commands, batches) = match built {
+            Ok(b) => b,
+            Err(reason) => {
+                return Ok(StepOutcome::Infeasible {
+                    reason,
+                    detail: json!({"overlay": overlay, "grasps": grasps_json, "candidates": candidates,
+                                   "solution": plan.solution, "timings_ms": {"grasp_plan": plan_ms}}),
+                });
+            }
+        };
         let t_exec = Instant::now();
-        if let Some(link) = self.link {
-            let mut start = 0;
-            for batch in batches {
-                let n = batch.len();
-                let results = link
-                    .execute_parallel(batch, Duration::from_secs(30))
-                    .map_err(|e| ExecError::new(format!("step `{}`: {e:#}", ctx.step.id)))?;
-                for (i, (arm, r)) in results.into_iter().enumerate() {
-                    match r {
-                        Ok(outcome) => {
-                            commands[start + i]["outcome"] = json!(outcome.event.status);
-                            commands[start + i]["elapsed_ms"] = json!(outcome.elapsed.as_secs_f64() * 1e3);
-                        }
-                        Err(e) => {
-                            let status = e.status().map(|s| format!("{s:?}").to_lowercase());
-                            commands[start + i]["outcome"] = json!(status.unwrap_or_else(|| "failed".into()));
-                            return Err(ExecError::with_detail(
-                                format!("step `{}`, {arm} arm: {e}", ctx.step.id),
-                                json!({"overlay": overlay, "grasps": grasps_json, "commands": commands}),
-                            ));
-                        }
-                    }
-                }
-                start += n;
+        let checked: BTreeMap<Arm, ()> = plan.grasps.keys().map(|a| (*a, ())).collect();
+        let (commands, check) = match self.run_batches(&ctx.step.id, commands, batches, &checked) {
+            Ok(r) => r,
+            Err(e) if e.detail.get("grasp_check").is_some() => {
+                // A missed grasp: open, lift and park, then let the planner retry or switch.
+                tracing::warn!(step = %ctx.step.id, reason = %e.reason, "grasp missed");
+                let arms: Vec<(Arm, f64)> = plan.grasps.iter().map(|(a, g)| (*a, g.pose.yaw)).collect();
+                let (rec, batches) =
+                    self.build(&ctx.step.id, self.motion.let_go(&arms), None).map_err(ExecError::new)?;
+                let (recovery, _) = self.run_batches(&ctx.step.id, rec, batches, &BTreeMap::new())?;
+                self.refresh_tcp(&plan);
+                return Ok(StepOutcome::Infeasible {
+                    reason: format!("grasp missed: {}", e.reason),
+                    detail: json!({"overlay": overlay, "grasps": grasps_json, "candidates": candidates,
+                                   "grasp_check": e.detail["grasp_check"], "commands": e.detail["commands"],
+                                   "recovery": recovery, "timings_ms": {"grasp_plan": plan_ms, "motion": sha_ms(t_exec)}}),
+                });
             }
-        }
-        // Where the arms are now, and who holds what.
-        for (arm, g) in &plan.grasps {
-            let retreat = self.calibration.world_from_base.get(*arm) * Point3::from(g.retreat);
-            let p = self
-                .link
-                .and_then(|l| l.tcp_world(*arm, self.calibration))
-                .unwrap_or([retreat.x, retreat.y, retreat.z]);
-            match arm {
-                Arm::Left => self.tcp.left = p,
-                Arm::Right => self.tcp.right = p,
+            Err(e) => {
+                let mut detail = e.detail;
+                detail["overlay"] = json!(overlay);
+                detail["grasps"] = Value::Object(grasps_json);
+                return Err(ExecError::with_detail(e.reason, detail));
             }
-        }
+        };
+        self.refresh_tcp(&plan);
         if let Some(c) = &ctx.step.continues {
             self.held.remove(c);
         }
-        if matches!(ctx.step.action, StepAction::Grasp) {
-            self.held.insert(ctx.step.id.clone(), plan.grasps.keys().copied().collect());
+        if keeps_holding && matches!(ctx.step.action, StepAction::Grasp | StepAction::Pull) {
+            let held = plan
+                .grasps
+                .iter()
+                .map(|(a, g)| {
+                    let yaw = used_yaws.get(a).copied().unwrap_or(g.pose.yaw);
+                    (*a, Held { grasped_world: [g.point_world[0], g.point_world[1], Self::surface(&plan, g)], yaw })
+                })
+                .collect();
+            self.held.insert(ctx.step.id.clone(), held);
         }
         Ok(StepOutcome::Done {
             detail: json!({
                 "overlay": overlay, "grasps": grasps_json, "candidates": candidates,
-                "solver_status": plan.status, "solution": plan.solution,
+                "solver_status": plan.status, "solution": plan.solution, "grasp_check": check,
+                "yaw": used_yaws.iter().map(|(a, y)| (a.to_string(), *y)).collect::<BTreeMap<_, _>>(),
                 "commands": commands, "dry_run": self.link.is_none(),
                 "timings_ms": {"grasp_plan": plan_ms, "motion": sha_ms(t_exec), "grasp": plan.timings_ms},
             }),
@@ -377,46 +605,57 @@ impl StepExecutor for OrganizeExecutor<'_> {
     }
 
     fn plan_abandoned(&mut self, plan: &agdo_core::strategy::Plan, _reason: &str) -> Result<Value, ExecError> {
-        // Arms still holding cloth of this plan open where they are and rise.
+        // Arms still holding cloth of this plan open where they are, rise and park.
         let holding: Vec<Arm> = plan
             .steps
             .iter()
             .filter_map(|s| self.held.remove(&s.id))
-            .flatten()
+            .flat_map(|h| h.into_keys())
             .collect::<std::collections::BTreeSet<Arm>>()
             .into_iter()
             .collect();
         if holding.is_empty() {
             return Ok(Value::Null);
         }
-        let open = Action::GripperMove { width: OPEN_WIDTH, speed: GRIPPER_SPEED };
-        let up = Action::MoveCartesian {
-            pose: Pose::translation([0.0, 0.0, self.params.retreat_height]),
-            reference: Reference::Relative,
-            dynamics: Dynamics::uniform(DYNAMICS),
-            guards: Vec::new(),
-        };
-        let mut sent = Vec::new();
-        for action in [open, up] {
-            let batch: Vec<(Arm, Action)> = holding.iter().map(|a| (*a, action.clone())).collect();
-            self.commands_planned += batch.len() as u64;
-            sent.extend(batch.iter().map(|(a, act)| json!({"arm": a, "kind": act.name(), "phase": "put_down"})));
-            if let Some(link) = self.link {
-                for (arm, r) in link
-                    .execute_parallel(batch, Duration::from_secs(30))
-                    .map_err(|e| ExecError::new(format!("{e:#}")))?
-                {
-                    r.map_err(|e| ExecError::new(format!("{arm} arm: {e}")))?;
-                }
-            }
-        }
-        Ok(json!({"released": holding, "commands": sent}))
+        let id = StepId::new("put_down").map_err(|e| ExecError::new(e.to_string()))?;
+        let stages = self.motion.let_go(&holding.iter().map(|a| (*a, 0.0)).collect::<Vec<_>>());
+        let (rec, batches) = self.build(&id, stages, None).map_err(ExecError::new)?;
+        let (commands, _) = self.run_batches(&id, rec, batches, &BTreeMap::new())?;
+        Ok(json!({"released": holding, "commands": commands}))
     }
 
     fn stop_all(&mut self, reason: &str) {
         if let Some(link) = self.link {
             tracing::warn!(%reason, "stopping both arms");
             link.stop_all();
+        }
+    }
+
+    fn motion_ended_ms(&self) -> Option<u64> {
+        self.motion_ended_ms
+    }
+}
+
+/// The same top-down grasp with the hand turned by half a turn, in (-pi, pi].
+fn flip_half_turn(yaw: f64) -> f64 {
+    let y = yaw + std::f64::consts::PI;
+    if y > std::f64::consts::PI { y - std::f64::consts::TAU } else { y }
+}
+
+impl OrganizeExecutor<'_> {
+    /// Where the arms are now, from their state streams (or where the plan left them).
+    fn refresh_tcp(&mut self, plan: &GraspPlan) {
+        for arm in Arm::BOTH {
+            let fallback = plan.grasps.get(&arm).map(|g| {
+                let p = self.calibration.world_from_base.get(arm) * Point3::from(g.retreat);
+                [p.x, p.y, p.z]
+            });
+            if let Some(p) = self.link.and_then(|l| l.tcp_world(arm, self.calibration)).or(fallback) {
+                match arm {
+                    Arm::Left => self.tcp.left = p,
+                    Arm::Right => self.tcp.right = p,
+                }
+            }
         }
     }
 }

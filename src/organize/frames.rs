@@ -1,9 +1,13 @@
 //! Frame sources of `agdo organize`: a frame directory re-read at every grounding (so a
 //! process that rewrites it supplies the newest view), or the newest message on a Zenoh key
-//! from the camera node. Each frame used is copied into the run directory for replay.
+//! from the camera node or the simulated cell. A camera frame is grounded on only when it was
+//! taken after the previous step's last motion ended: with the simulated cell's word that
+//! the cloth had settled and the arms were still, or, from a real camera that cannot tell,
+//! stamped at least [`SETTLE_DWELL_MS`] after the motion ended. Each frame used is copied into
+//! the run directory for replay.
 
 use agdo_core::Frame;
-use agdo_core::planner::{FrameError, FrameSource};
+use agdo_core::planner::{Capture, FrameError, FrameRequest, FrameSource};
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -50,7 +54,7 @@ impl DirFrames {
 }
 
 impl FrameSource for DirFrames {
-    fn next_frame(&mut self) -> Result<Frame, FrameError> {
+    fn next_frame(&mut self, _request: &FrameRequest) -> Result<Frame, FrameError> {
         let frame = Frame::load_dir(&self.dir, self.next_id, true).map_err(|e| FrameError(e.to_string()))?;
         self.next_id += 1;
         self.keeper.keep(&frame)?;
@@ -78,7 +82,7 @@ impl RecordedFrames {
 }
 
 impl FrameSource for RecordedFrames {
-    fn next_frame(&mut self) -> Result<Frame, FrameError> {
+    fn next_frame(&mut self, _request: &FrameRequest) -> Result<Frame, FrameError> {
         let id = self.next;
         let (_, dir) = self
             .dirs
@@ -93,14 +97,21 @@ impl FrameSource for RecordedFrames {
     }
 }
 
+/// How long after the arms stopped a real camera's frame may show the cloth at rest.
+pub const SETTLE_DWELL_MS: u64 = 500;
+/// How long to wait for a fresh frame by default: the simulated cell can be slower than real
+/// time while a fold settles.
+pub const FRESH_FRAME_TIMEOUT: Duration = Duration::from_secs(60);
+
 /// The newest RGB-D message on a Zenoh key.
 pub struct CameraFrames {
     rt: tokio::runtime::Runtime,
     subscriber: agdo_robots::camera::FrameSubscriber,
-    _session: zenoh::Session,
+    _session: Option<zenoh::Session>,
     next_id: u64,
     keeper: Keeper,
     timeout: Duration,
+    last: Option<Capture>,
 }
 
 impl CameraFrames {
@@ -118,18 +129,48 @@ impl CameraFrames {
         Ok(Self {
             rt,
             subscriber,
-            _session: session,
+            _session: Some(session),
             next_id: 0,
             keeper: Keeper::new(keep_in),
             timeout: Duration::from_secs(5),
+            last: None,
+        })
+    }
+
+    /// Frames from `key` on a session of the caller's (the simulated cell's loopback pair).
+    pub fn on_session(session: &zenoh::Session, key: &str, keep_in: Option<PathBuf>) -> anyhow::Result<Self> {
+        let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+        let subscriber = rt.block_on(agdo_robots::camera::FrameSubscriber::declare(session, key))?;
+        Ok(Self {
+            rt,
+            subscriber,
+            _session: None,
+            next_id: 0,
+            keeper: Keeper::new(keep_in),
+            timeout: Duration::from_secs(30),
+            last: None,
         })
     }
 }
 
 impl FrameSource for CameraFrames {
-    fn next_frame(&mut self) -> Result<Frame, FrameError> {
-        let mut frame =
-            self.rt.block_on(self.subscriber.latest_frame(self.timeout)).map_err(|e| FrameError(e.to_string()))?;
+    fn next_frame(&mut self, request: &FrameRequest) -> Result<Frame, FrameError> {
+        let started = std::time::Instant::now();
+        // Before any motion a frame needs only to show the scene at rest.
+        let (not_before_ms, dwell_ms, timeout) = match request.not_before_ms {
+            Some(t) => (t, SETTLE_DWELL_MS, request.timeout.unwrap_or(FRESH_FRAME_TIMEOUT)),
+            None => (0, 0, request.timeout.unwrap_or(self.timeout)),
+        };
+        let fresh = agdo_robots::camera::Freshness { not_before_ms, dwell_ms };
+        let (header, mut frame) =
+            self.rt.block_on(self.subscriber.fresh_frame(fresh, timeout)).map_err(|e| FrameError(e.to_string()))?;
+        let header = Some(header);
+        self.last = Some(Capture {
+            stamp_ms: header.as_ref().map(|h| h.stamp_ms),
+            settled: header.as_ref().and_then(|h| h.scene.as_ref().map(|s| s.settled)),
+            arms_still: header.as_ref().and_then(|h| h.scene.as_ref().map(|s| s.arms_still)),
+            waited_ms: (started.elapsed().as_secs_f64() * 1e4).round() / 10.0,
+        });
         frame.id = self.next_id;
         self.next_id += 1;
         if frame.depth.is_none() || frame.intrinsics.is_none() {
@@ -137,5 +178,9 @@ impl FrameSource for CameraFrames {
         }
         self.keeper.keep(&frame)?;
         Ok(frame)
+    }
+
+    fn last_capture(&self) -> Option<Capture> {
+        self.last
     }
 }

@@ -14,6 +14,7 @@ pub struct RobotLink {
     client: Option<RigClient>,
     sim: Option<SimRig>,
     sessions: Vec<zenoh::Session>,
+    listen_port: Option<u16>,
     pub description: String,
 }
 
@@ -24,23 +25,69 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
 impl RobotLink {
     /// Two simulated FR3s served in process over a loopback Zenoh peer pair.
     pub fn simulated(rig: &str, envelope: SafetyEnvelope, speedup: f64) -> Result<Self> {
+        Self::simulated_with(rig, SimOptions { speedup, envelope, ..Default::default() })
+    }
+
+    /// Two simulated FR3s with the given options (e.g. a table surface and the world's grasp
+    /// keys of a simulated cell).
+    pub fn simulated_with(rig: &str, options: SimOptions) -> Result<Self> {
         let rt = runtime()?;
         let keys = RigKeys::new("agdo", rig)?;
-        let (client, sim, sessions) = rt.block_on(async {
+        let (speedup, envelope) = (options.speedup, options.envelope.clone());
+        let (client, sim, sessions, port) = rt.block_on(async {
             let pair = agdo_robots::LoopbackPair::open().await?;
-            let options = SimOptions { speedup, envelope: envelope.clone(), ..Default::default() };
             let sim = SimRig::spawn(&pair.listener, keys.clone(), options).await?;
             let client_options = ClientOptions { envelope, ..Default::default() };
             let client = RigClient::connect(&pair.connector, keys, client_options).await?;
-            anyhow::Ok((client, sim, vec![pair.listener, pair.connector]))
+            anyhow::Ok((client, sim, vec![pair.listener, pair.connector], pair.port))
         })?;
         Ok(Self {
             rt,
             client: Some(client),
             sim: Some(sim),
             sessions,
+            listen_port: Some(port),
             description: format!("simulated rig `{rig}` (in process, x{speedup} speed)"),
         })
+    }
+
+    /// The loopback port the simulated rig's session listens on (a world connects there).
+    pub fn listen_port(&self) -> Option<u16> {
+        self.listen_port
+    }
+
+    /// The session the simulated rig serves on, or the planner's session on a real rig.
+    pub fn session(&self) -> Option<&zenoh::Session> {
+        self.sessions.first()
+    }
+
+    /// Run a future on the link's runtime.
+    pub fn block_on<F: std::future::Future>(&self, f: F) -> F::Output {
+        self.rt.block_on(f)
+    }
+
+    /// An arm's gripper as its state stream last reported it.
+    pub fn gripper(&self, arm: Arm) -> Option<agdo_robots::plane::GripperState> {
+        self.client.as_ref()?.arm(arm).state().map(|s| s.gripper)
+    }
+
+    /// Execute prepared commands (their ids and actions as recorded), one per arm at the same
+    /// time; each result in order. Issue time and deadline are set now.
+    pub fn execute_commands(
+        &self,
+        commands: Vec<agdo_robots::Command>,
+        timeout: Duration,
+    ) -> Result<Vec<(Arm, Result<Outcome, agdo_robots::ClientError>)>> {
+        let client = self.client()?;
+        Ok(self.rt.block_on(async {
+            let futures = commands.into_iter().map(|mut cmd| async move {
+                let now = agdo_robots::plane::now_ms();
+                cmd.issued_at_ms = now;
+                cmd.deadline_ms = now + timeout.as_millis() as u64;
+                (cmd.arm, client.arm(cmd.arm).execute_command(cmd).await)
+            });
+            futures::future::join_all(futures).await
+        }))
     }
 
     /// Real drivers reached through the Zenoh settings file.
@@ -59,6 +106,7 @@ impl RobotLink {
             client: Some(client),
             sim: None,
             sessions: vec![session],
+            listen_port: None,
             description: format!("rig `{rig}` over Zenoh"),
         })
     }

@@ -101,13 +101,15 @@ fn build(problem: &AssignProblem, pairs: &[Pair], elastic: bool) -> Option<Built
             sep.push((sep_slack, -1.0));
         }
         below.push((sep, -problem.min_separation));
-        let (near, n, b) = ordering_line(problem, &pairs[l], &pairs[r], l, r)?;
-        // n . (p_near - b) >= 0, written as -n . p_near <= -n . b.
-        let mut order = vec![(3 * near, -n[0]), (3 * near + 1, -n[1])];
-        if elastic {
-            order.push((order_slack, -1.0));
+        if !passes_under(problem, &pairs[l], &pairs[r], l, r) {
+            let (near, n, b) = ordering_line(problem, &pairs[l], &pairs[r], l, r)?;
+            // n . (p_near - b) >= 0, written as -n . p_near <= -n . b.
+            let mut order = vec![(3 * near, -n[0]), (3 * near + 1, -n[1])];
+            if elastic {
+                order.push((order_slack, -1.0));
+            }
+            below.push((order, -(n[0] * b[0] + n[1] * b[1])));
         }
-        below.push((order, -(n[0] * b[0] + n[1] * b[1])));
     }
     if elastic {
         for i in 3 * m..n {
@@ -158,6 +160,45 @@ fn ordering_line(
         let d = [cl[0] - bl[0], cl[1] - bl[1]];
         Some((r, unit([d[1], -d[0]]), [bl[0], bl[1]]))
     }
+}
+
+/// Height of an FR3 wrist (its flange) above a top-down TCP, metres.
+const WRIST_ABOVE_TCP: f64 = 0.21;
+/// Height of a Franka Hand with its wrist above the TCP, plus the clearance kept to the other
+/// arm's links, metres.
+const HAND_AND_CLEARANCE: f64 = 0.19 + 0.06;
+
+/// How far behind the far arm's target (towards the robots) the near region must lie to work
+/// under the far arm, metres.
+const UNDER_BEHIND: f64 = 0.2;
+
+/// Whether the near arm's region lies under the far arm's links: at least [`UNDER_BEHIND`]
+/// behind the far arm's target, where the line from the far arm's shoulder to its wrist above
+/// the target runs at least a hand's height plus a clearance above the near region. Then the
+/// near arm works under the far arm and the two do not cross, whatever the view from above
+/// says.
+fn passes_under(problem: &AssignProblem, left: &Pair, right: &Pair, l: usize, r: usize) -> bool {
+    let Some((near, _, _)) = ordering_line(problem, left, right, l, r) else { return false };
+    let (near_pair, far_pair, far_arm) = if near == l { (left, right, Arm::Right) } else { (right, left, Arm::Left) };
+    let (Some(p), Some(c), Some(arm)) = (
+        problem.candidates.get(near_pair.candidate).map(|c| c.point),
+        problem.candidates.get(far_pair.candidate).map(|c| c.point),
+        problem.arms.get(far_arm),
+    ) else {
+        return false;
+    };
+    let b = arm.base;
+    let d = [c[0] - b[0], c[1] - b[1]];
+    let len2 = d[0] * d[0] + d[1] * d[1];
+    if len2 < 1e-9 {
+        return false;
+    }
+    let t = ((p[0] - b[0]) * d[0] + (p[1] - b[1]) * d[1]) / len2;
+    if !(0.0..=1.0).contains(&t) || p[0] > c[0] - UNDER_BEHIND {
+        return false;
+    }
+    let link_z = b[2] + (c[2] + WRIST_ABOVE_TCP - b[2]) * t;
+    link_z - p[2] >= HAND_AND_CLEARANCE
 }
 
 /// Horizontal unit vector from the right arm's region centre to the left arm's; +y when the

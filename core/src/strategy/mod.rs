@@ -103,6 +103,8 @@ pub struct Plan {
     pub preference: u32,
     pub description: Option<String>,
     pub steps: Vec<Step>,
+    /// What the object looks like when this plan has run (the strategy's goal if it sets none).
+    pub goal: Option<crate::score::Goal>,
 }
 
 /// A validated strategy: plans sorted by preference, and the dependency graph of all steps.
@@ -370,7 +372,17 @@ fn validate(file: StrategyFile, source: &Path) -> Result<Strategy, StrategyError
             let first = cycle[0].clone();
             err(Some(first.as_str()), StrategyErrorKind::Cycle { plan: plan.id.clone(), cycle })
         })?;
-        plans.push(Plan { id: plan.id.clone(), preference, description: plan.description.clone(), steps: ordered });
+        let goal = plan.goal.clone().or_else(|| file.goal.clone());
+        if let Some(g) = &goal {
+            g.validate().map_err(|e| err(None, StrategyErrorKind::Schema(format!("plan `{}`: goal: {e}", plan.id))))?;
+        }
+        plans.push(Plan {
+            id: plan.id.clone(),
+            preference,
+            description: plan.description.clone(),
+            steps: ordered,
+            goal,
+        });
     }
     plans.sort_by_key(|p| p.preference);
     tracing::debug!(category = %category, plans = plans.len(), "strategy loaded");

@@ -32,6 +32,10 @@ pub struct StrategyFile {
     pub min_confidence: Option<f32>,
     /// Alternative plans; the planner tries them by ascending `preference`.
     pub plans: Vec<PlanSpec>,
+    /// What an organized object looks like, scored at the end of a run in the simulated cell
+    /// (see `agdo_core::score`); a plan's own `goal` takes its place when that plan ran.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub goal: Option<crate::score::Goal>,
 }
 
 /// One way of organizing the object: a graph of steps.
@@ -47,6 +51,9 @@ pub struct PlanSpec {
     pub description: Option<String>,
     /// The plan's steps; order dependencies are given by `after` and `continues`.
     pub steps: Vec<StepSpec>,
+    /// The goal when this plan ran, if it differs from the strategy's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub goal: Option<crate::score::Goal>,
 }
 
 /// One grounded action of a plan.

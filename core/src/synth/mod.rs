@@ -227,7 +227,7 @@ pub fn generate_empty_view(index: usize, config: &SynthConfig) -> Result<Frame, 
     let scene =
         render::Scene { intrinsics, tilt, camera_height_m: rng.random_range(0.5..1.2), yaw: 0.0, offset: [0.0, 0.0] };
     let look = render::random_look(&mut rng, 0.5);
-    let empty = templates::ObjectTemplate { category: "", parts: Vec::new(), points: Vec::new() };
+    let empty = templates::ObjectTemplate { category: "", parts: Vec::new(), points: Vec::new(), lines: Vec::new() };
     let rendered = render::render(&empty, &look, &scene, &mut rng);
     Ok(Frame { id: index as u64, rgb: rendered.rgb, depth: Some(rendered.depth), intrinsics: Some(intrinsics) })
 }

@@ -222,6 +222,59 @@ fn wrinkle(look: &Look, p: [f64; 2]) -> (f64, [f64; 2]) {
     (h, g)
 }
 
+/// Colour of a part's fabric at object point `p`, before shading.
+pub fn fabric_colour(look: &Look, role: Role, p: [f64; 2]) -> [f32; 3] {
+    match role {
+        Role::Main => {
+            let t = pattern_weight(look.pattern, p);
+            std::array::from_fn(|c| look.main[c] * (1.0 - t) + look.second[c] * t)
+        }
+        Role::Accent => look.accent,
+        Role::White => [236.0, 236.0, 230.0],
+    }
+}
+
+/// Colour of the table at table point `p` (its wood-like grain included).
+pub fn table_colour(table: &Table, p: [f64; 2]) -> [f32; 3] {
+    let grain = table.grain * ((p[1] / table.grain_period + 3.0 * (p[0] * 7.0).sin()).sin() as f32);
+    table.colour.map(|c| c + grain)
+}
+
+fn to_rgb(c: [f32; 3]) -> image::Rgb<u8> {
+    image::Rgb(c.map(|v| v.round().clamp(0.0, 255.0) as u8))
+}
+
+/// The object's fabric painted flat over `bounds` (object coordinates `[min_x, min_y, max_x,
+/// max_y]`) at `px_per_m`, row 0 at `min_y`: a texture for a simulated cloth whose texture
+/// coordinates map those bounds onto the unit square. Pixels off the object take the colour
+/// of the nearest part below them in drawing order, or the main fabric.
+pub fn paint_texture(template: &ObjectTemplate, look: &Look, bounds: [f64; 4], px_per_m: f64) -> image::RgbImage {
+    let w = (((bounds[2] - bounds[0]) * px_per_m).ceil() as u32).clamp(8, 2048);
+    let h = (((bounds[3] - bounds[1]) * px_per_m).ceil() as u32).clamp(8, 2048);
+    image::RgbImage::from_fn(w, h, |u, v| {
+        let p = [
+            bounds[0] + (f64::from(u) + 0.5) / f64::from(w) * (bounds[2] - bounds[0]),
+            bounds[1] + (f64::from(v) + 0.5) / f64::from(h) * (bounds[3] - bounds[1]),
+        ];
+        let role = template.part_at(p).map(|k| template.parts[k].role).unwrap_or(Role::Main);
+        to_rgb(fabric_colour(look, role, p))
+    })
+}
+
+/// The table painted over `size_m` (x, y extents in table coordinates centred on the origin)
+/// at `px_per_m`.
+pub fn paint_table(table: &Table, size_m: [f64; 2], px_per_m: f64) -> image::RgbImage {
+    let w = ((size_m[0] * px_per_m).ceil() as u32).clamp(8, 4096);
+    let h = ((size_m[1] * px_per_m).ceil() as u32).clamp(8, 4096);
+    image::RgbImage::from_fn(w, h, |u, v| {
+        let p = [
+            (f64::from(u) + 0.5) / f64::from(w) * size_m[0] - size_m[0] / 2.0,
+            (f64::from(v) + 0.5) / f64::from(h) * size_m[1] - size_m[1] / 2.0,
+        ];
+        to_rgb(table_colour(table, p))
+    })
+}
+
 /// The rendered view: colour, depth (metres), object mask.
 pub struct Rendered {
     pub rgb: image::RgbImage,
@@ -253,26 +306,14 @@ pub fn render<R: rand::Rng>(template: &ObjectTemplate, look: &Look, scene: &Scen
             let (colour, z) = match part {
                 Some(k) => {
                     let part = &template.parts[k];
-                    let base = match part.role {
-                        Role::Main => {
-                            let t = pattern_weight(look.pattern, obj);
-                            std::array::from_fn(|c| look.main[c] * (1.0 - t) + look.second[c] * t)
-                        }
-                        Role::Accent => look.accent,
-                        Role::White => [236.0, 236.0, 230.0],
-                    };
+                    let base = fabric_colour(look, part.role, obj);
                     let (hw, grad) = wrinkle(look, obj);
                     let shade = (1.0 + 0.6 * (grad[0] * light_obj[0] + grad[1] * light_obj[1])).clamp(0.6, 1.4) as f32;
                     mask.put_pixel(u, v, image::Luma([255]));
                     let (_, z) = scene.ray(f64::from(u) + 0.5, f64::from(v) + 0.5, part.height_m + hw);
                     (base.map(|c| c * shade), z)
                 }
-                None => {
-                    let t = &look.table;
-                    let grain =
-                        t.grain * ((table_pt[1] / t.grain_period + 3.0 * (table_pt[0] * 7.0).sin()).sin() as f32);
-                    (t.colour.map(|c| c + grain), table_depth)
-                }
+                None => (table_colour(&look.table, table_pt), table_depth),
             };
             rgb.put_pixel(u, v, image::Rgb(colour.map(|c| (c + noise).round().clamp(0.0, 255.0) as u8)));
             let dropout = rng.random_bool(DEPTH_DROPOUT);

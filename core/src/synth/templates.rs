@@ -100,6 +100,9 @@ pub struct ObjectTemplate {
     pub parts: Vec<Part>,
     /// (affordance, point in object coordinates).
     pub points: Vec<(&'static str, [f64; 2])>,
+    /// Named fold lines of the object beyond the centre lines every object has (see
+    /// [`ObjectTemplate::fold_line`]), each as two points in object coordinates.
+    pub lines: Vec<(&'static str, [[f64; 2]; 2])>,
 }
 
 impl ObjectTemplate {
@@ -127,6 +130,19 @@ impl ObjectTemplate {
             }
         }
         out
+    }
+
+    /// A fold line by name: `vertical_centre` and `horizontal_centre` (through the centre of
+    /// the bounds) for every object, plus the template's own lines (e.g. `left_side` and
+    /// `right_side` of a top, where its sleeves fold onto the body).
+    pub fn fold_line(&self, name: &str) -> Option<[[f64; 2]; 2]> {
+        let b = self.bounds();
+        let c = [0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3])];
+        match name {
+            "vertical_centre" => Some([[c[0], b[1]], [c[0], b[3]]]),
+            "horizontal_centre" => Some([[b[0], c[1]], [b[2], c[1]]]),
+            _ => self.lines.iter().find(|(n, _)| *n == name).map(|(_, l)| *l),
+        }
     }
 }
 
@@ -203,6 +219,7 @@ fn top_with_sleeves<R: rand::Rng>(
         category,
         parts: vec![main_part(Shape::Polygon(outline), s.pick(0.003, 0.005)), accent(collar_band, 0.006)],
         points,
+        lines: vec![("right_side", [[hw, top], [hw, bot]]), ("left_side", [[-hw, top], [-hw, bot]])],
     }
 }
 
@@ -230,6 +247,7 @@ fn sleeveless<R: rand::Rng>(s: &mut Sizer<'_, R>) -> ObjectTemplate {
         category: "cloth_sleeveless",
         parts: vec![main_part(Shape::Polygon(outline), s.pick(0.003, 0.005))],
         points,
+        lines: Vec::new(),
     }
 }
 
@@ -258,6 +276,7 @@ fn trousers<R: rand::Rng>(s: &mut Sizer<'_, R>, category: &'static str, short: b
             accent(rect(-hw, top, hw, top + 0.05), 0.007),
         ],
         points,
+        lines: Vec::new(),
     }
 }
 
@@ -279,7 +298,7 @@ fn sheet<R: rand::Rng>(s: &mut Sizer<'_, R>, category: &'static str, w: (f64, f6
         parts.push(accent(rect(-hw, -hh, -hw + 0.04, hh), 0.006));
         parts.push(accent(rect(hw - 0.04, -hh, hw, hh), 0.006));
     }
-    ObjectTemplate { category, parts, points }
+    ObjectTemplate { category, parts, points, lines: Vec::new() }
 }
 
 fn tissue<R: rand::Rng>(s: &mut Sizer<'_, R>) -> ObjectTemplate {
@@ -299,6 +318,7 @@ fn tissue<R: rand::Rng>(s: &mut Sizer<'_, R>) -> ObjectTemplate {
             Part { shape: Shape::Polygon(sheet), role: Role::White, height_m: 0.05 },
         ],
         points: vec![("pull_out", [0.0, -hh - tip * 0.6]), ("place", [-hw * 0.5, 0.0])],
+        lines: Vec::new(),
     }
 }
 
@@ -327,6 +347,7 @@ fn bag<R: rand::Rng>(s: &mut Sizer<'_, R>) -> ObjectTemplate {
             ("pick", [w * 0.25, body_centre_y]),
             ("place", [-w * 0.25, body_centre_y]),
         ],
+        lines: Vec::new(),
     }
 }
 
@@ -345,6 +366,7 @@ fn brimmed_hat<R: rand::Rng>(s: &mut Sizer<'_, R>) -> ObjectTemplate {
             p.extend([("hang", [0.0, 0.0]), ("place", [0.0, 0.0])]);
             p
         },
+        lines: Vec::new(),
     }
 }
 
@@ -366,6 +388,7 @@ fn beanie<R: rand::Rng>(s: &mut Sizer<'_, R>) -> ObjectTemplate {
             accent(rect(-hw, bot - cuff, hw, bot), 0.012),
         ],
         points,
+        lines: Vec::new(),
     }
 }
 
@@ -389,6 +412,7 @@ fn mask<R: rand::Rng>(s: &mut Sizer<'_, R>) -> ObjectTemplate {
             main_part(rect(-hw, -hh, hw, hh), s.pick(0.008, 0.015)),
         ],
         points,
+        lines: Vec::new(),
     }
 }
 
@@ -418,7 +442,7 @@ fn socks<R: rand::Rng>(s: &mut Sizer<'_, R>) -> ObjectTemplate {
             points.push(("place", [x0 + tw / 2.0, top + 0.6 * leg]));
         }
     }
-    ObjectTemplate { category: "socks", parts, points }
+    ObjectTemplate { category: "socks", parts, points, lines: Vec::new() }
 }
 
 fn tie<R: rand::Rng>(s: &mut Sizer<'_, R>) -> ObjectTemplate {
@@ -436,6 +460,7 @@ fn tie<R: rand::Rng>(s: &mut Sizer<'_, R>) -> ObjectTemplate {
         category: "tie",
         parts: vec![main_part(Shape::Polygon(outline), s.pick(0.003, 0.005))],
         points: vec![("roll", [0.0, bot - 0.05]), ("pick", [0.0, 0.0]), ("hang", [0.0, 0.0])],
+        lines: Vec::new(),
     }
 }
 
@@ -482,6 +507,7 @@ fn recentred(mut t: ObjectTemplate) -> ObjectTemplate {
         }
     }
     t.points.iter_mut().for_each(|(_, p)| shift(p));
+    t.lines.iter_mut().for_each(|(_, l)| l.iter_mut().for_each(shift));
     t
 }
 

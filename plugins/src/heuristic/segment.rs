@@ -13,6 +13,9 @@ use opencv::{features2d, imgproc};
 pub const MIN_COLOUR_DISTANCE: f64 = 15.0;
 /// Minimum height above the table plane that counts as cloth (metres).
 pub const MIN_HEIGHT_M: f64 = 0.0025;
+/// Highest a laid-out object rises above the table (metres): what stands higher is no part
+/// of it (a robot hand over the table, cloth lifted in the fingers).
+pub const MAX_HEIGHT_M: f64 = 0.05;
 /// A component smaller than this fraction of the image is noise, not an object.
 pub const MIN_OBJECT_FRACTION: f64 = 0.005;
 /// Components smaller than this fraction of the largest one are dropped (a pair of socks
@@ -133,10 +136,30 @@ fn depth_foreground(frame: &Frame, border: &[usize]) -> Option<Vec<u8>> {
         (0..depth.data.len())
             .map(|i| {
                 let z = f64::from(depth.data[i]);
-                u8::from(z.is_finite() && z > 0.0 && plane_z(&plane, i) - z > MIN_HEIGHT_M)
+                let height = plane_z(&plane, i) - z;
+                if !(z.is_finite() && z > 0.0) {
+                    DepthClass::Unknown as u8
+                } else if height > MAX_HEIGHT_M {
+                    DepthClass::Above as u8
+                } else if height > MIN_HEIGHT_M {
+                    DepthClass::Object as u8
+                } else {
+                    DepthClass::Table as u8
+                }
             })
             .collect(),
     )
+}
+
+/// What the depth says of a pixel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
+enum DepthClass {
+    Table = 0,
+    Object = 1,
+    Unknown = 2,
+    /// Higher over the table than a laid-out object rises.
+    Above = 3,
 }
 
 fn solve3(a: [[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
@@ -171,7 +194,11 @@ pub fn segment(frame: &Frame) -> opencv::Result<Option<Segmentation>> {
         .and_then(|_| depth_foreground(frame, &border));
     let used_depth = depth_fg.is_some();
     if let Some(d) = depth_fg {
-        fg.iter_mut().zip(d).for_each(|(a, b)| *a |= b);
+        fg.iter_mut().zip(d).for_each(|(a, b)| match b {
+            b if b == DepthClass::Object as u8 => *a = 1,
+            b if b == DepthClass::Above as u8 => *a = 0,
+            _ => {}
+        });
     }
     let fg: Vec<u8> = fg.into_iter().map(|v| v * 255).collect();
     let src = Mat::new_rows_cols_with_data(h as i32, w as i32, &fg)?;

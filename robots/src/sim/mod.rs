@@ -48,6 +48,13 @@ pub struct SimOptions {
     pub surface_z: Option<f64>,
     /// How long to ask for the planner token before refusing a motion without one.
     pub planner_check: Duration,
+    /// Key prefix of a simulated cell's grasp queryables (`<prefix>/<rig>/world/grasp`): when
+    /// set, a closing gripper asks the world what lies between its fingers (the arm's name is
+    /// appended) and stops at the width the world answers, as a real hand stops on cloth.
+    pub world_grasp: Option<String>,
+    /// Without a world: the width of an object the fingers always stop on (a still scene has
+    /// no cloth to catch; `None` closes on nothing).
+    pub default_object_width: Option<f64>,
 }
 
 impl Default for SimOptions {
@@ -59,6 +66,8 @@ impl Default for SimOptions {
             start_q: START_POSE,
             surface_z: None,
             planner_check: Duration::from_millis(300),
+            world_grasp: None,
+            default_object_width: None,
         }
     }
 }
@@ -195,6 +204,11 @@ struct ArmTask {
     gripper_cmd: Option<Command>,
     seq: u64,
     faults: Faults,
+    /// Answers of the world to a closing gripper: (command id, what the fingers caught).
+    world_tx: mpsc::UnboundedSender<(CommandId, Result<f64, String>)>,
+    world_rx: mpsc::UnboundedReceiver<(CommandId, Result<f64, String>)>,
+    /// The grasp waiting for the world's answer, to start once it comes.
+    awaiting_world: Option<GripperTask>,
 }
 
 fn declare_err<'a>(what: &'static str, key: &'a str) -> impl FnOnce(zenoh::Error) -> SimError + 'a {
@@ -236,6 +250,8 @@ impl ArmTask {
             session.liveliness().declare_token(alive.clone()).await.map_err(declare_err("the driver token", &alive))?;
         let mut sim = SimArm::new(options.envelope.kinematics(), options.start_q);
         sim.surface_z = options.surface_z;
+        sim.object_width = options.default_object_width;
+        let (world_tx, world_rx) = mpsc::unbounded_channel();
         Ok(Self {
             arm,
             session: session.clone(),
@@ -254,6 +270,9 @@ impl ArmTask {
             gripper_cmd: None,
             seq: 0,
             faults,
+            world_tx,
+            world_rx,
+            awaiting_world: None,
         })
     }
 
@@ -275,6 +294,7 @@ impl ArmTask {
                     }
                     Err(_) => break,
                 },
+                Some((id, caught)) = self.world_rx.recv() => self.on_world_answer(id, caught).await,
                 control = controls.recv() => match control {
                     Some(Control::Die) => {
                         tracing::warn!(arm = %self.arm, "simulated driver dies");
@@ -451,6 +471,7 @@ impl ArmTask {
             Action::GripperStop => {
                 if let Some(active) = self.gripper_cmd.take() {
                     self.sim.gripper = None;
+                    self.awaiting_world = None;
                     let reason = format!("stopped by {}", cmd.command_id);
                     self.publish(&active.command_id, Lifecycle::Canceled, Some(reason), None).await;
                 }
@@ -503,22 +524,66 @@ impl ArmTask {
                 self.gripper_cmd = Some(cmd.clone());
             }
             Action::GripperMove { width, speed } => {
+                if self.options.world_grasp.is_some() && *width > self.sim.gripper_width {
+                    // Opening lets go of the cloth; the world releases it when it sees the fingers part.
+                    self.sim.object_width = None;
+                }
                 self.sim.gripper = Some(GripperTask::Move { target: *width, speed: *speed });
                 self.gripper_cmd = Some(cmd.clone());
             }
             Action::GripperGrasp { width, speed, epsilon_inner, epsilon_outer, .. } => {
-                self.sim.gripper = Some(GripperTask::Grasp {
+                let task = GripperTask::Grasp {
                     target: *width,
                     speed: *speed,
                     epsilon_inner: *epsilon_inner,
                     epsilon_outer: *epsilon_outer,
-                });
+                };
+                match &self.options.world_grasp {
+                    Some(prefix) => {
+                        // The fingers stop on what the world says lies between them.
+                        let key = format!("{prefix}/{}", self.arm);
+                        let (session, tx, id, opening) = (
+                            self.session.clone(),
+                            self.world_tx.clone(),
+                            cmd.command_id.clone(),
+                            self.sim.gripper_width,
+                        );
+                        tokio::spawn(async move {
+                            let answer = crate::world::query_grasp(&session, &key, opening, Duration::from_secs(120))
+                                .await
+                                .map(|c| c.width)
+                                .map_err(|e| e.to_string());
+                            let _ = tx.send((id, answer));
+                        });
+                        self.awaiting_world = Some(task);
+                    }
+                    None => self.sim.gripper = Some(task),
+                }
                 self.gripper_cmd = Some(cmd.clone());
             }
             Action::Stop | Action::GripperStop | Action::RecoverErrors => {}
         }
         self.publish(&cmd.command_id, Lifecycle::Executing, None, None).await;
         reply
+    }
+
+    /// The world answered a closing gripper: start closing onto what it caught, or abort.
+    async fn on_world_answer(&mut self, id: CommandId, caught: Result<f64, String>) {
+        let Some(task) = self.awaiting_world.take() else { return };
+        if self.gripper_cmd.as_ref().map(|c| &c.command_id) != Some(&id) {
+            return;
+        }
+        match caught {
+            Ok(width) => {
+                self.sim.object_width = (width > 0.0).then_some(width);
+                self.sim.gripper = Some(task);
+            }
+            Err(reason) => {
+                self.gripper_cmd = None;
+                let reason = format!("the simulated cell did not say what the gripper holds: {reason}");
+                self.publish(&id, Lifecycle::Aborted, Some(reason), None).await;
+            }
+        }
     }
 
     async fn finish_now(&mut self, cmd: &Command) -> CommandReply {

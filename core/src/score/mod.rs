@@ -1,0 +1,438 @@
+//! Task scores of an organizing run, from the cloth's state at the start and at the end.
+//!
+//! A category's goal is data in its strategy file (`goal:` of the strategy or of a plan): the
+//! ideal result as the flat template folded along named lines in the plan's order (the one
+//! place a geometric fold model belongs), and thresholds on measures taken from the folding
+//! benchmarks:
+//! - `coverage`: footprint at the end over the footprint at the start, as DeformableRavens
+//!   measures cloth coverage (a quarter fold ideally reaches 0.25);
+//! - `iou`: intersection over union of the final top view with the ideal folded outline, as
+//!   DeformableRavens scores goal masks, the result allowed to lie up to 2 cm off (the
+//!   placement accuracy of a grasp);
+//! - `particle_distance`: mean distance of the cloth's vertices from their positions in the
+//!   ideal fold (SoftGym's folding measure), metres;
+//! - `layers_median`: median number of cloth layers over the final footprint (a fold stacks);
+//! - `area_change`: relative change of the cloth's surface area (the cloth neither tore nor
+//!   stretched);
+//! - `lifted`: fraction of the cloth more than 3 cm above the table (hung on the rail);
+//! - `moved`: distance of the cloth's centroid from where it started, metres;
+//! - `off_box`: fraction of the cloth no longer on its box (a tissue pulled out).
+//!
+//! A run succeeds when every threshold its goal names holds.
+
+pub mod raster;
+
+use crate::world::cell::object_to_world;
+use raster::TopView;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+/// Which side of a fold line moves onto the other, in the object's image terms.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Moving {
+    Right,
+    Left,
+    Top,
+    Bottom,
+    /// The side away from the object's centre (a sleeve onto the body).
+    Outside,
+}
+
+/// A fold line: one of the template's named lines, or a line across the object's bounds at a
+/// fraction of its width (`vertical_at`, 0 = left edge) or height (`horizontal_at`, 0 = top).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct FoldSpec {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub line: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vertical_at: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub horizontal_at: Option<f64>,
+    pub moving: Moving,
+}
+
+/// Thresholds a run must meet; each one named is checked.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Thresholds {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub coverage_max: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub coverage_min: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub iou_min: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub particle_distance_max: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub layers_median_min: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub area_change_max: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lifted_min: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub moved_min: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub off_box_min: Option<f64>,
+}
+
+/// The goal of a category or plan.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Goal {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub description: Option<String>,
+    /// The ideal result: the flat template folded along these lines in order.
+    #[serde(default)]
+    pub ideal: Vec<FoldSpec>,
+    pub success: Thresholds,
+}
+
+/// Why a goal cannot be evaluated.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ScoreError {
+    #[error("fold {index}: the template has no line `{name}` (it has: {known})")]
+    UnknownLine { index: usize, name: String, known: String },
+    #[error("fold {index}: give exactly one of `line`, `vertical_at`, `horizontal_at`")]
+    LineSpec { index: usize },
+    #[error("the end state has {got} vertices, the scene {expected}")]
+    VertexCount { got: usize, expected: usize },
+    #[error("threshold `{0}` must be finite and not negative")]
+    Threshold(&'static str),
+}
+
+impl Goal {
+    /// Check the goal's shape (thresholds finite; each fold one line).
+    pub fn validate(&self) -> Result<(), ScoreError> {
+        for (i, f) in self.ideal.iter().enumerate() {
+            let given = usize::from(f.line.is_some())
+                + usize::from(f.vertical_at.is_some())
+                + usize::from(f.horizontal_at.is_some());
+            if given != 1 {
+                return Err(ScoreError::LineSpec { index: i });
+            }
+        }
+        for (name, v) in self.success.named() {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(ScoreError::Threshold(name));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Thresholds {
+    fn named(&self) -> Vec<(&'static str, f64)> {
+        [
+            ("coverage_max", self.coverage_max),
+            ("coverage_min", self.coverage_min),
+            ("iou_min", self.iou_min),
+            ("particle_distance_max", self.particle_distance_max),
+            ("layers_median_min", self.layers_median_min),
+            ("area_change_max", self.area_change_max),
+            ("lifted_min", self.lifted_min),
+            ("moved_min", self.moved_min),
+            ("off_box_min", self.off_box_min),
+        ]
+        .into_iter()
+        .filter_map(|(n, v)| v.map(|v| (n, v)))
+        .collect()
+    }
+}
+
+/// The object's template as placed in the scene, for the ideal fold.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlacedTemplate<'a> {
+    /// Flat rest shape of the cloth, object coordinates.
+    pub rest: &'a [[f64; 2]],
+    pub triangles: &'a [[u32; 3]],
+    /// Named fold lines, object coordinates.
+    pub lines: &'a BTreeMap<String, [[f64; 2]; 2]>,
+    /// Template bounds, object coordinates.
+    pub bounds: [f64; 4],
+    pub centre: [f64; 2],
+    pub yaw: f64,
+    pub table_z: f64,
+    /// Top of the box the cloth starts on, and its footprint (min x, min y, max x, max y), if any.
+    pub box_top: Option<(f64, [f64; 4])>,
+}
+
+/// One checked threshold.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Check {
+    pub threshold: String,
+    pub limit: f64,
+    pub value: f64,
+    pub passed: bool,
+}
+
+/// The score of a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Score {
+    pub success: bool,
+    pub measures: BTreeMap<String, f64>,
+    pub checks: Vec<Check>,
+    /// The first failed check, in words.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub failure: Option<String>,
+}
+
+/// The flat template folded along the goal's lines, object coordinates.
+pub fn ideal_fold(goal: &Goal, t: &PlacedTemplate<'_>) -> Result<Vec<[f64; 2]>, ScoreError> {
+    let mut pts = t.rest.to_vec();
+    let b = t.bounds;
+    let centre = [0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3])];
+    for (index, f) in goal.ideal.iter().enumerate() {
+        let [a, c] = match (&f.line, f.vertical_at, f.horizontal_at) {
+            (Some(name), None, None) => *t.lines.get(name).ok_or_else(|| ScoreError::UnknownLine {
+                index,
+                name: name.clone(),
+                known: t.lines.keys().cloned().collect::<Vec<_>>().join(", "),
+            })?,
+            (None, Some(u), None) => {
+                let x = b[0] + u * (b[2] - b[0]);
+                [[x, b[1]], [x, b[3]]]
+            }
+            (None, None, Some(v)) => {
+                let y = b[1] + v * (b[3] - b[1]);
+                [[b[0], y], [b[2], y]]
+            }
+            _ => return Err(ScoreError::LineSpec { index }),
+        };
+        let d = [c[0] - a[0], c[1] - a[1]];
+        let len = (d[0] * d[0] + d[1] * d[1]).sqrt().max(1e-12);
+        let mut n = [-d[1] / len, d[0] / len];
+        let flip = match f.moving {
+            Moving::Right => n[0] < 0.0,
+            Moving::Left => n[0] > 0.0,
+            Moving::Top => n[1] > 0.0,
+            Moving::Bottom => n[1] < 0.0,
+            Moving::Outside => n[0] * (centre[0] - a[0]) + n[1] * (centre[1] - a[1]) > 0.0,
+        };
+        if flip {
+            n = [-n[0], -n[1]];
+        }
+        for p in &mut pts {
+            let s = n[0] * (p[0] - a[0]) + n[1] * (p[1] - a[1]);
+            if s > 0.0 {
+                *p = [p[0] - 2.0 * s * n[0], p[1] - 2.0 * s * n[1]];
+            }
+        }
+    }
+    Ok(pts)
+}
+
+fn xy(v: &[[f64; 3]]) -> Vec<[f64; 2]> {
+    v.iter().map(|p| [p[0], p[1]]).collect()
+}
+
+/// Score the end state against the goal; `start` is the cloth once laid out and settled.
+pub fn score(goal: &Goal, t: &PlacedTemplate<'_>, start: &[[f64; 3]], end: &[[f64; 3]]) -> Result<Score, ScoreError> {
+    goal.validate()?;
+    for v in [start, end] {
+        if v.len() != t.rest.len() {
+            return Err(ScoreError::VertexCount { got: v.len(), expected: t.rest.len() });
+        }
+    }
+    let ideal_obj = ideal_fold(goal, t)?;
+    let ideal: Vec<[f64; 2]> = ideal_obj.iter().map(|&p| object_to_world(p, t.centre, t.yaw)).collect();
+    // One raster over everything, 5 mm cells.
+    let all = start.iter().chain(end).map(|p| [p[0], p[1]]).chain(ideal.iter().copied());
+    let mut bb = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+    for p in all {
+        bb = [bb[0].min(p[0]), bb[1].min(p[1]), bb[2].max(p[0]), bb[3].max(p[1])];
+    }
+    let margin = 0.05;
+    let bounds = [bb[0] - margin, bb[1] - margin, bb[2] + margin, bb[3] + margin];
+    let view = |pts: &[[f64; 2]]| {
+        let mut v = TopView::new(bounds, 0.005);
+        v.add_triangles(pts, t.triangles);
+        v
+    };
+    let (v_start, v_end, v_ideal) = (view(&xy(start)), view(&xy(end)), view(&ideal));
+    let mut m = BTreeMap::new();
+    let coverage = v_end.footprint_area() / v_start.footprint_area().max(1e-9);
+    m.insert("coverage".to_owned(), coverage);
+    m.insert("iou".to_owned(), v_end.iou(&v_ideal, 0.02));
+    let pd = end.iter().zip(&ideal).map(|(p, q)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt()).sum::<f64>()
+        / end.len().max(1) as f64;
+    m.insert("particle_distance".to_owned(), pd);
+    let layers = v_end.covered_layers();
+    m.insert("layers_median".to_owned(), layers.get(layers.len() / 2).copied().map(f64::from).unwrap_or(0.0));
+    m.insert("layers_max".to_owned(), layers.last().copied().map(f64::from).unwrap_or(0.0));
+    let area = |v: &[[f64; 3]]| crate::world::mesh::ClothMesh::area_3d_of(t.triangles, v);
+    m.insert("area_change".to_owned(), (area(end) / area(start).max(1e-12) - 1.0).abs());
+    let lifted = end.iter().filter(|p| p[2] > t.table_z + 0.03).count() as f64 / end.len().max(1) as f64;
+    m.insert("lifted".to_owned(), lifted);
+    let centroid = |v: &[[f64; 3]]| {
+        let n = v.len().max(1) as f64;
+        [v.iter().map(|p| p[0]).sum::<f64>() / n, v.iter().map(|p| p[1]).sum::<f64>() / n]
+    };
+    let (c0, c1) = (centroid(start), centroid(end));
+    m.insert("moved".to_owned(), ((c1[0] - c0[0]).powi(2) + (c1[1] - c0[1]).powi(2)).sqrt());
+    if let Some((top, fp)) = t.box_top {
+        let on_box = end
+            .iter()
+            .filter(|p| p[2] > top - 0.005 && p[0] >= fp[0] && p[0] <= fp[2] && p[1] >= fp[1] && p[1] <= fp[3])
+            .count();
+        m.insert("off_box".to_owned(), 1.0 - on_box as f64 / end.len().max(1) as f64);
+    }
+    let mut checks = Vec::new();
+    for (name, limit) in goal.success.named() {
+        let (measure, is_max) = match name.rsplit_once('_') {
+            Some((measure, "max")) => (measure, true),
+            Some((measure, _)) => (measure, false),
+            None => (name, false),
+        };
+        let value = m.get(measure).copied().unwrap_or(f64::NAN);
+        let passed = if is_max { value <= limit } else { value >= limit };
+        checks.push(Check { threshold: name.to_owned(), limit, value: round4(value), passed });
+    }
+    let failure = checks.iter().find(|c| !c.passed).map(|c| {
+        let (measure, is_max) =
+            c.threshold.rsplit_once('_').map(|(a, b)| (a, b == "max")).unwrap_or((&c.threshold, false));
+        format!(
+            "{measure} {:.3} {} {:.3}",
+            c.value,
+            if is_max { "above the maximum" } else { "below the minimum" },
+            c.limit
+        )
+    });
+    Ok(Score {
+        success: failure.is_none(),
+        measures: m.into_iter().map(|(k, v)| (k, round4(v))).collect(),
+        checks,
+        failure,
+    })
+}
+
+fn round4(v: f64) -> f64 {
+    (v * 1e4).round() / 1e4
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    /// A 0.4 x 0.3 sheet on a 2 cm grid, object coordinates centred on the origin.
+    fn sheet() -> (Vec<[f64; 2]>, Vec<[u32; 3]>) {
+        let (nx, ny) = (21, 16);
+        let pts: Vec<[f64; 2]> =
+            (0..ny).flat_map(|j| (0..nx).map(move |i| [-0.2 + 0.02 * i as f64, -0.15 + 0.02 * j as f64])).collect();
+        let mut tris = Vec::new();
+        for j in 0..ny - 1 {
+            for i in 0..nx - 1 {
+                let a = (j * nx + i) as u32;
+                tris.push([a, a + 1, a + nx as u32 + 1]);
+                tris.push([a, a + nx as u32 + 1, a + nx as u32]);
+            }
+        }
+        (pts, tris)
+    }
+
+    fn quarter_goal() -> Goal {
+        serde_yaml::from_str(
+            "ideal: [{line: vertical_centre, moving: right}, {line: horizontal_centre, moving: top}]\n\
+             success: {coverage_max: 0.35, iou_min: 0.6, layers_median_min: 3}\n",
+        )
+        .unwrap()
+    }
+
+    fn lines() -> BTreeMap<String, [[f64; 2]; 2]> {
+        BTreeMap::from([
+            ("vertical_centre".to_owned(), [[0.0, -0.15], [0.0, 0.15]]),
+            ("horizontal_centre".to_owned(), [[-0.2, 0.0], [0.2, 0.0]]),
+        ])
+    }
+
+    fn placed<'a>(
+        rest: &'a [[f64; 2]],
+        tris: &'a [[u32; 3]],
+        lines: &'a BTreeMap<String, [[f64; 2]; 2]>,
+    ) -> PlacedTemplate<'a> {
+        PlacedTemplate {
+            rest,
+            triangles: tris,
+            lines,
+            bounds: [-0.2, -0.15, 0.2, 0.15],
+            centre: [0.4, 0.0],
+            yaw: 0.0,
+            table_z: 0.0,
+            box_top: None,
+        }
+    }
+
+    fn world(pts: &[[f64; 2]], z: f64) -> Vec<[f64; 3]> {
+        pts.iter()
+            .map(|&p| {
+                let w = object_to_world(p, [0.4, 0.0], 0.0);
+                [w[0], w[1], z]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_ideal_quarter_fold_succeeds_and_the_flat_sheet_fails() {
+        let (rest, tris) = sheet();
+        let lines = lines();
+        let t = placed(&rest, &tris, &lines);
+        let goal = quarter_goal();
+        let start = world(&rest, 0.001);
+        let folded = ideal_fold(&goal, &t).unwrap();
+        assert!(folded.iter().all(|p| p[0] <= 1e-9 && p[1] >= -1e-9), "everything ends in the bottom-left quarter");
+        let end = world(&folded, 0.004);
+        let s = score(&goal, &t, &start, &end).unwrap();
+        assert!(s.success, "{s:?}");
+        assert!((s.measures["coverage"] - 0.25).abs() < 0.03, "{s:?}");
+        assert!(s.measures["iou"] > 0.95 && s.measures["particle_distance"] < 1e-6);
+        assert_eq!(s.measures["layers_median"], 4.0);
+        let flat = score(&goal, &t, &start, &start).unwrap();
+        assert!(!flat.success);
+        assert_eq!(flat.failure.as_deref(), Some("coverage 1.000 above the maximum 0.350"));
+    }
+
+    #[test]
+    fn a_half_fold_is_not_a_quarter_fold() {
+        let (rest, tris) = sheet();
+        let lines = lines();
+        let t = placed(&rest, &tris, &lines);
+        let half = Goal { ideal: quarter_goal().ideal[..1].to_vec(), ..Default::default() };
+        let end = world(&ideal_fold(&half, &t).unwrap(), 0.003);
+        let s = score(&quarter_goal(), &t, &world(&rest, 0.001), &end).unwrap();
+        assert!(!s.success);
+        assert!((s.measures["coverage"] - 0.5).abs() < 0.05);
+        assert_eq!(s.measures["layers_median"], 2.0);
+    }
+
+    #[test]
+    fn bad_goals_are_refused_with_the_fold_named() {
+        let (rest, tris) = sheet();
+        let lines = lines();
+        let t = placed(&rest, &tris, &lines);
+        let g: Goal = serde_yaml::from_str("ideal: [{line: waist, moving: top}]\nsuccess: {}\n").unwrap();
+        let e = ideal_fold(&g, &t).unwrap_err();
+        assert!(e.to_string().contains("no line `waist`"), "{e}");
+        let g: Goal = serde_yaml::from_str("ideal: [{moving: top}]\nsuccess: {}\n").unwrap();
+        assert_eq!(g.validate(), Err(ScoreError::LineSpec { index: 0 }));
+        assert!(serde_yaml::from_str::<Goal>("success: {coverage: 1}\n").is_err(), "unknown threshold key");
+        let short = world(&rest[..10], 0.0);
+        assert!(matches!(score(&quarter_goal(), &t, &short, &short), Err(ScoreError::VertexCount { .. })));
+    }
+
+    #[test]
+    fn stretching_and_hanging_are_measured() {
+        let (rest, tris) = sheet();
+        let lines = lines();
+        let t = placed(&rest, &tris, &lines);
+        let start = world(&rest, 0.001);
+        let stretched: Vec<[f64; 3]> = start.iter().map(|p| [0.4 + (p[0] - 0.4) * 1.2, p[1], p[2]]).collect();
+        let g: Goal = serde_yaml::from_str("success: {area_change_max: 0.05}\n").unwrap();
+        assert!(!score(&g, &t, &start, &stretched).unwrap().success);
+        let hung: Vec<[f64; 3]> = start.iter().map(|p| [p[0], p[1], 0.2]).collect();
+        let g: Goal = serde_yaml::from_str("success: {lifted_min: 0.6}\n").unwrap();
+        assert!(score(&g, &t, &start, &hung).unwrap().success);
+        assert!(!score(&g, &t, &start, &start).unwrap().success);
+    }
+}

@@ -1,0 +1,12 @@
+//! The simulated cell the closed loop runs in, as data: the cell layout that also makes the
+//! calibration file (`cell`), cloth meshes triangulated from the category templates (`mesh`),
+//! and the scene the MuJoCo world of `robots/world` loads (`scene`). The world itself runs
+//! beside the arms and mirrors them from the command plane; nothing here steps physics.
+
+pub mod cell;
+pub mod mesh;
+pub mod scene;
+
+pub use cell::CellLayout;
+pub use mesh::{ClothMesh, triangulate};
+pub use scene::{BuiltScene, SceneOptions, WorldKeys, WorldScene};

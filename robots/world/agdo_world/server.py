@@ -1,0 +1,234 @@
+"""The world node: `python -m agdo_world --scene DIR/scene.json --connect tcp/127.0.0.1:PORT`.
+
+It mirrors both arms of the rig from the command plane's `state` topics (TCP pose in each
+arm's base frame, gripper width, whether a command is active), steps the cloth, and publishes
+camera frames on the scene's camera key in the `agdo.rgbd/1` format of the RealSense node
+(`robots/camera/README.md`), each with its capture stamp and a `scene` block saying whether the
+cloth had settled and the arms were still when it was taken. It answers two queryables:
+
+- `<prefix>/<rig>/world/grasp/<arm>`: close that gripper in the world once the world has
+  caught up with the arm, and answer what it caught (`{"width": m, "vertices": n, "layers":
+  k}`): what a real hand's fingers would report, which the simulated arm's gripper takes as
+  the width it stops at;
+- `<prefix>/<rig>/world/state`: the cloth's vertices now and when first settled, and the
+  world's flags (for scoring and tests).
+
+A liveliness token `<prefix>/<rig>/world/alive` says it runs. It prints `ready` once the cloth
+has settled and the first frame is out, and stops when standard input closes or on SIGTERM."""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import logging
+import signal
+import struct
+import sys
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from . import physics
+from . import scene as scene_mod
+
+log = logging.getLogger("agdo_world")
+RGBD_SCHEMA = "agdo.rgbd/1"
+STATE_SCHEMA = "fr3.state/1"
+
+
+def encode_frame(rgb, depth_mm, intrinsics, seq, stamp_ms, scene_state) -> bytes:
+    h, w = depth_mm.shape
+    header = json.dumps({
+        "schema": RGBD_SCHEMA, "seq": seq, "stamp_ms": stamp_ms, "width": w, "height": h,
+        "intrinsics": intrinsics, "depth_unit_m": 0.001, "rgb_format": "rgb8", "depth_format": "z16le",
+        "scene": scene_state,
+    }).encode()
+    return b"RGBD" + struct.pack("<I", len(header)) + header + rgb.tobytes() + depth_mm.astype("<u2").tobytes()
+
+
+def now_ms() -> int:
+    return int(time.time() * 1000)
+
+
+class WorldNode:
+    def __init__(self, session, scene: dict, world: physics.ClothWorld, seed: int = 0):
+        self.session, self.scene, self.world = session, scene, world
+        keys = scene["keys"]
+        self.prefix, self.rig = keys["prefix"], keys["rig"]
+        self.samples = collections.deque()
+        self.pending = collections.deque()  # (kind, arm, query)
+        self.lock = threading.Lock()
+        self.rng = np.random.default_rng(seed)
+        self.seq = 0
+        self.stop = threading.Event()
+        base = f"{self.prefix}/{self.rig}"
+        self.subs = [
+            session.declare_subscriber(f"{base}/arm/{arm}/state", self._on_state(arm)) for arm in scene_mod.ARMS
+        ]
+        self.queryables = [
+            session.declare_queryable(f"{base}/world/grasp/{arm}", self._on_query("grasp", arm)) for arm in scene_mod.ARMS
+        ]
+        self.queryables.append(session.declare_queryable(f"{base}/world/state", self._on_query("state", None)))
+        self.publisher = session.declare_publisher(keys["camera"], encoding=f"application/octet-stream;{RGBD_SCHEMA}")
+        self.token = session.liveliness().declare_token(f"{base}/world/alive")
+        self.last_frame = 0.0
+        self.last_state = None
+        self.frame_period = 1.0 / float(scene["physics"]["camera_rate_hz"])
+        self.stats = {"frames": 0, "render_s": 0.0}
+
+    def _on_state(self, arm):
+        def on(sample):
+            try:
+                s = json.loads(sample.payload.to_bytes())
+                # The arm moves while its joints do (a gripper command in progress is not motion).
+                moving = max(abs(v) for v in s["dq"]) > 1e-4
+                item = (arm, s["tcp"]["position"], s["tcp"]["orientation"], s["gripper"]["width"], moving)
+            except (ValueError, KeyError, TypeError) as e:
+                log.warning("unreadable %s state: %s", arm, e)
+                return
+            with self.lock:
+                self.samples.append(item)
+        return on
+
+    def _on_query(self, kind, arm):
+        def on(query):
+            with self.lock:
+                self.pending.append((kind, arm, query, time.monotonic()))
+        return on
+
+    def scene_state(self) -> dict:
+        w = self.world
+        return {
+            # Held cloth has settled too once it hangs still.
+            "settled": bool(w.settled),
+            "arms_still": bool(w.arms_still()),
+            "max_speed_mps": round(w.max_speed(), 5),
+            "sim_time_s": round(w.sim_time, 4),
+            "holding": {arm: len(g.held) for arm, g in w.grippers.items()},
+            "error": w.error,
+        }
+
+    def _reply(self, query, obj):
+        query.reply(query.key_expr, json.dumps(obj), encoding="application/json")
+        query.drop()
+
+    def _resolve(self):
+        with self.lock:
+            pending = list(self.pending)
+            self.pending.clear()
+        keep = []
+        for kind, arm, query, since in pending:
+            w = self.world
+            if w.error:
+                query.reply_err(json.dumps({"error": w.error}))
+                query.drop()
+                continue
+            if kind == "state":
+                self._reply(query, {
+                    "vertices": w.vertices().round(6).tolist(),
+                    "start_vertices": None if w.start_vertices is None else w.start_vertices.round(6).tolist(),
+                    **self.scene_state(),
+                    "steps": w.steps, "physics_wall_s": round(w.wall_in_physics, 3),
+                    "frames": self.stats["frames"], "render_s": round(self.stats["render_s"], 3),
+                })
+                continue
+            g = w.grippers[arm]
+            if not (g.caught_up() and not (g.latest and g.latest[3])) and time.monotonic() - since < 60.0:
+                keep.append((kind, arm, query, since))
+                continue
+            opening = None
+            try:
+                payload = json.loads(query.payload.to_bytes()) if query.payload is not None else {}
+                opening = payload.get("opening")
+            except ValueError:
+                pass
+            answer = w.catch(arm, opening)
+            log.info("%s grasp: %s", arm, answer)
+            self._reply(query, answer)
+        with self.lock:
+            self.pending.extendleft(reversed(keep))
+
+    def publish_frame(self):
+        t0 = time.perf_counter()
+        stamp = now_ms()
+        state = self.scene_state()
+        rgb, depth = self.world.render(self.rng)
+        self.stats["render_s"] += time.perf_counter() - t0
+        self.stats["frames"] += 1
+        self.seq += 1
+        self.publisher.put(encode_frame(rgb, depth, self.scene["intrinsics"], self.seq, stamp, state))
+        self.last_frame = time.monotonic()
+
+    def run(self):
+        w = self.world
+        while not self.stop.is_set():
+            with self.lock:
+                samples = list(self.samples)
+                self.samples.clear()
+            for arm, pos, quat, width, moving in samples:
+                w.grippers[arm].report(pos, quat, width, moving)
+            self._resolve()
+            w.step(10)
+            # Frames at the camera rate while anything moves, on every change of the scene's
+            # state, and once a second while it rests.
+            state = (w.settled, w.arms_still(), w.error)
+            since = time.monotonic() - self.last_frame
+            if state != self.last_state or since >= (self.frame_period if not (state[0] and state[1]) else 1.0):
+                self.publish_frame()
+                self.last_state = state
+            if w.frozen and not samples:
+                time.sleep(0.005)
+
+    def close(self):
+        self.token.undeclare()
+        for q in self.queryables:
+            q.undeclare()
+        for s in self.subs:
+            s.undeclare()
+        self.publisher.undeclare()
+
+
+def zenoh_config(connect, listen) -> zenoh.Config:
+    c = zenoh.Config()
+    c.insert_json5("mode", '"peer"')
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("scouting/gossip/enabled", "false")
+    c.insert_json5("connect/endpoints", json.dumps(connect))
+    c.insert_json5("listen/endpoints", json.dumps(listen))
+    return c
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scene", required=True, help="scene.json written by agdo")
+    p.add_argument("--connect", action="append", default=[], help="zenoh endpoint to connect to")
+    p.add_argument("--listen", action="append", default=[], help="zenoh endpoint to listen on")
+    p.add_argument("--seed", type=int, default=0, help="seed of the camera noise")
+    p.add_argument("-v", "--verbose", action="store_true")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, stream=sys.stderr)
+    try:
+        scene = scene_mod.load(args.scene)
+        world = physics.ClothWorld(scene)
+    except (OSError, ValueError, KeyError, physics.PhysicsError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    world.settle(4.0)
+    world.start_vertices = world.vertices()
+    log.info("laid out in %.2f s of simulated time (%.2f s)", world.sim_time, time.perf_counter() - t0)
+    session = zenoh.open(zenoh_config(args.connect, args.listen))
+    node = WorldNode(session, scene, world, args.seed)
+    node.publish_frame()
+    print("ready", flush=True)
+    signal.signal(signal.SIGTERM, lambda *_: node.stop.set())
+    threading.Thread(target=lambda: (sys.stdin.read(), node.stop.set()), daemon=True).start()
+    try:
+        node.run()
+    finally:
+        node.close()
+        session.close()
+    return 0

@@ -1,0 +1,307 @@
+//! The arm motions of the organizing actions, as phases of commands in each arm's base frame:
+//!
+//! - taking cloth (`grasp`, and the start of `pull` and `roll`): open, approach from above, a
+//!   guarded descent to contact (aimed `contact_depth` below the measured cloth surface, never
+//!   below the cell's floor, stopping when the fingers meet the table with more than
+//!   `contact_force`), close, then the grasp check, then a short lift;
+//! - folding (`place` of held cloth, and `roll`): the held point carried along a half circle
+//!   about the fold line (halfway between where it was grasped and where it goes), radius the
+//!   distance from that line, so the cloth turns over instead of being dragged; a straight
+//!   lift-move-lower path drags the cloth;
+//! - hanging (`hang`, `clip`): up beside the nearest rail, over it, down its far side, so the
+//!   cloth drapes over the bar;
+//! - pulling (`pull`): the held point drawn `pull_distance` away from the object's centre
+//!   along the table (and up, when it stays held for a later step);
+//! - letting go: open, straight up, then to the arm's park pose out of the camera's view.
+
+use agdo_core::Arm;
+use agdo_core::geometry::{Calibration, PerArm, RailSpec};
+use agdo_robots::{Action, Dynamics, ForceAxis, ForceGuard, Pose, Reference};
+use nalgebra::Point3;
+use std::f64::consts::PI;
+
+/// Motion constants of the organizing actions.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct MotionParams {
+    pub open_width: f64,
+    pub gripper_speed: f64,
+    pub grasp_force: f64,
+    pub dynamics: f64,
+    /// How far below the measured surface a guarded descent aims (m).
+    pub contact_depth: f64,
+    /// Force that ends a guarded descent (N).
+    pub contact_force: f64,
+    /// Lowest TCP height of the cell, world frame (the table minus a margin).
+    pub floor_world_z: f64,
+    /// Lift after a grasp, above the grasp point (m).
+    pub lift: f64,
+    /// Height above the target surface where held cloth is let go (m).
+    pub release_height: f64,
+    /// Height of the approach and retreat points above a grasp (m).
+    pub approach_height: f64,
+    /// How far a pull draws the cloth (m).
+    pub pull_distance: f64,
+    /// Where each arm waits out of the camera's view, base frame.
+    pub park: Option<PerArm<[f64; 3]>>,
+    /// Narrowest gripper width that counts as holding cloth (m): cloth is 1 to 3 mm thick
+    /// per layer, fingers closed on nothing read about 0.
+    pub grasp_min_width: f64,
+}
+
+impl Default for MotionParams {
+    fn default() -> Self {
+        Self {
+            open_width: 0.08,
+            gripper_speed: 0.1,
+            grasp_force: 20.0,
+            dynamics: 0.2,
+            contact_depth: 0.008,
+            contact_force: 5.0,
+            floor_world_z: 0.0,
+            lift: 0.04,
+            release_height: 0.02,
+            approach_height: 0.08,
+            pull_distance: 0.08,
+            park: None,
+            grasp_min_width: 0.0006,
+        }
+    }
+}
+
+/// Park poses out of a downward camera's view: behind the cloth area and outside, high up.
+pub fn default_park() -> PerArm<[f64; 3]> {
+    PerArm { left: [0.15, 0.35, 0.45], right: [0.15, -0.35, 0.45] }
+}
+
+/// One phase: commands that run on their arms at the same time.
+#[derive(Debug, Clone)]
+pub struct Phase {
+    pub name: &'static str,
+    pub moves: Vec<(Arm, Action)>,
+}
+
+/// What a step does, in order: motion phases, and the check that the fingers hold cloth.
+#[derive(Debug, Clone)]
+pub enum Stage {
+    Motion(Phase),
+    CheckGrasp,
+}
+
+/// World and base frames of the cell.
+pub struct Frames<'a> {
+    pub calibration: &'a Calibration,
+}
+
+impl Frames<'_> {
+    pub fn to_base(&self, arm: Arm, p: [f64; 3]) -> [f64; 3] {
+        let b = self.calibration.world_to_base(arm, Point3::new(p[0], p[1], p[2]));
+        [b.x, b.y, b.z]
+    }
+}
+
+impl MotionParams {
+    fn mv(&self, p: [f64; 3], yaw: f64, guards: Vec<ForceGuard>) -> Action {
+        Action::MoveCartesian {
+            pose: Pose::top_down(p, yaw),
+            reference: Reference::Absolute,
+            dynamics: Dynamics::uniform(self.dynamics),
+            guards,
+        }
+    }
+
+    fn path(&self, points: &[[f64; 3]], yaw: f64) -> Action {
+        Action::MoveCartesianWaypoints {
+            waypoints: points
+                .iter()
+                .map(|p| agdo_robots::plane::Waypoint { pose: Pose::top_down(*p, yaw), reference: Reference::Absolute })
+                .collect(),
+            dynamics: Dynamics::uniform(self.dynamics),
+            guards: Vec::new(),
+        }
+    }
+
+    pub fn open(&self) -> Action {
+        Action::GripperMove { width: self.open_width, speed: self.gripper_speed }
+    }
+
+    pub fn close(&self) -> Action {
+        Action::GripperGrasp {
+            width: 0.0,
+            speed: self.gripper_speed,
+            force: self.grasp_force,
+            epsilon_inner: 0.005,
+            epsilon_outer: self.open_width,
+        }
+    }
+
+    /// Take cloth at each arm's grasp: (arm, grasp point world, measured surface z world, yaw).
+    pub fn take(&self, f: &Frames<'_>, grasps: &[(Arm, [f64; 3], f64, f64)]) -> Vec<Stage> {
+        let each = |name, g: &dyn Fn(Arm, [f64; 3], f64, f64) -> Action| {
+            Stage::Motion(Phase { name, moves: grasps.iter().map(|&(a, p, s, y)| (a, g(a, p, s, y))).collect() })
+        };
+        let guard = vec![ForceGuard { axis: ForceAxis::Z, above_n: self.contact_force }];
+        vec![
+            each("open", &|_, _, _, _| self.open()),
+            each("approach", &|a, p, _, y| {
+                self.mv(f.to_base(a, [p[0], p[1], p[2] + self.approach_height]), y, Vec::new())
+            }),
+            each("descend", &|a, p, s, y| {
+                let z = (s - self.contact_depth).max(self.floor_world_z + 0.001);
+                self.mv(f.to_base(a, [p[0], p[1], z]), y, guard.clone())
+            }),
+            each("grasp", &|_, _, _, _| self.close()),
+            Stage::CheckGrasp,
+            // Straight up by the lift from where the fingers closed.
+            each("lift", &|_, _, _, _| Action::MoveCartesian {
+                pose: Pose::translation([0.0, 0.0, self.lift]),
+                reference: Reference::Relative,
+                dynamics: Dynamics::uniform(self.dynamics),
+                guards: Vec::new(),
+            }),
+        ]
+    }
+
+    /// Points of a fold: from `from` (the held point now), along the half circle about the
+    /// line halfway between `grasped` (where the cloth was taken) and `target`, ending
+    /// `release_height` above `target`. World frame.
+    pub fn fold_arc(&self, from: [f64; 3], grasped: [f64; 3], target: [f64; 3]) -> Vec<[f64; 3]> {
+        let (dx, dy) = (target[0] - grasped[0], target[1] - grasped[1]);
+        let r = 0.5 * (dx * dx + dy * dy).sqrt();
+        let base_z = grasped[2].max(target[2]);
+        let end = [target[0], target[1], target[2] + self.release_height];
+        if r < 0.02 {
+            return vec![[from[0], from[1], from[2].max(end[2] + 0.05)], end];
+        }
+        let c = [0.5 * (grasped[0] + target[0]), 0.5 * (grasped[1] + target[1])];
+        let lifted = (from[2] - base_z).max(0.0).min(r);
+        let start = (lifted / r).asin();
+        let n = 8;
+        let mut out = Vec::with_capacity(n + 1);
+        for k in 1..=n {
+            let t = start + (PI - start) * k as f64 / n as f64;
+            let h = (r * t.sin()).max(0.0);
+            let p = [c[0] - (dx / 2.0) * t.cos(), c[1] - (dy / 2.0) * t.cos(), base_z + h.max(self.release_height)];
+            out.push(p);
+        }
+        if let Some(last) = out.last_mut() {
+            *last = end;
+        }
+        out
+    }
+
+    /// Fold held cloth onto each arm's target: (arm, held point now, grasped at, target, yaw).
+    pub fn fold(&self, f: &Frames<'_>, folds: &[(Arm, [f64; 3], [f64; 3], [f64; 3], f64)]) -> Vec<Stage> {
+        let moves = folds
+            .iter()
+            .map(|&(a, now, grasped, target, yaw)| {
+                let pts: Vec<[f64; 3]> =
+                    self.fold_arc(now, grasped, target).into_iter().map(|p| f.to_base(a, p)).collect();
+                (a, self.path(&pts, yaw))
+            })
+            .collect();
+        vec![Stage::Motion(Phase { name: "fold", moves })]
+    }
+
+    /// Drape held cloth over `rail`: up beside it, over, down its far side.
+    pub fn drape(&self, f: &Frames<'_>, arm: Arm, now: [f64; 3], rail: &RailSpec, yaw: f64) -> Vec<Stage> {
+        // The far side is away from the arm's base across the rail, in y.
+        let base_y = f.calibration.world_from_base.get(arm).translation.vector.y;
+        let side = if rail.y >= base_y { 1.0 } else { -1.0 };
+        let x = now[0].clamp(rail.x - rail.length / 2.0 + 0.05, rail.x + rail.length / 2.0 - 0.05);
+        let over = rail.z + rail.radius + 0.08;
+        let pts = [
+            [now[0], now[1], over],
+            [x, rail.y - side * 0.06, over],
+            [x, rail.y + side * 0.05, over],
+            [x, rail.y + side * 0.05, rail.z - 0.03],
+        ];
+        let pts: Vec<[f64; 3]> = pts.iter().map(|p| f.to_base(arm, *p)).collect();
+        vec![Stage::Motion(Phase { name: "drape", moves: vec![(arm, self.path(&pts, yaw))] })]
+    }
+
+    /// Draw held cloth away from `centre` along the table; `lift` raises it as it goes.
+    pub fn pull(&self, f: &Frames<'_>, pulls: &[(Arm, [f64; 3], [f64; 2], f64)], lift: f64) -> Vec<Stage> {
+        let moves = pulls
+            .iter()
+            .map(|&(a, now, centre, yaw)| {
+                let (dx, dy) = (now[0] - centre[0], now[1] - centre[1]);
+                let n = (dx * dx + dy * dy).sqrt().max(1e-6);
+                let p = [now[0] + dx / n * self.pull_distance, now[1] + dy / n * self.pull_distance, now[2] + lift];
+                (a, self.mv(f.to_base(a, p), yaw, Vec::new()))
+            })
+            .collect();
+        vec![Stage::Motion(Phase { name: "pull", moves })]
+    }
+
+    /// Let go: open, straight up by the approach height, then to the park pose.
+    pub fn let_go(&self, arms: &[(Arm, f64)]) -> Vec<Stage> {
+        let mut out = vec![
+            Stage::Motion(Phase { name: "release", moves: arms.iter().map(|&(a, _)| (a, self.open())).collect() }),
+            Stage::Motion(Phase {
+                name: "retreat",
+                moves: arms
+                    .iter()
+                    .map(|&(a, _)| {
+                        (
+                            a,
+                            Action::MoveCartesian {
+                                pose: Pose::translation([0.0, 0.0, self.approach_height]),
+                                reference: Reference::Relative,
+                                dynamics: Dynamics::uniform(self.dynamics),
+                                guards: Vec::new(),
+                            },
+                        )
+                    })
+                    .collect(),
+            }),
+        ];
+        out.extend(self.park(&arms.iter().map(|&(a, _)| a).collect::<Vec<_>>()));
+        out
+    }
+
+    /// Move arms to their park poses, if the cell has them.
+    pub fn park(&self, arms: &[Arm]) -> Vec<Stage> {
+        let Some(park) = &self.park else { return Vec::new() };
+        vec![Stage::Motion(Phase {
+            name: "park",
+            moves: arms.iter().map(|&a| (a, self.mv(*park.get(a), 0.0, Vec::new()))).collect(),
+        })]
+    }
+}
+
+/// The rail nearest to `p` among those `arm` is closest to.
+pub fn nearest_rail(rails: &[RailSpec], calibration: &Calibration, arm: Arm, p: [f64; 3]) -> Option<RailSpec> {
+    let base = calibration.world_from_base.get(arm).translation.vector;
+    rails
+        .iter()
+        .min_by(|a, b| {
+            let d = |r: &RailSpec| (r.x - base.x).hypot(r.y - base.y) + 0.2 * (r.x - p[0]).hypot(r.y - p[1]);
+            d(a).total_cmp(&d(b))
+        })
+        .copied()
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_fold_arc_turns_about_the_midline_and_ends_above_the_target() {
+        let m = MotionParams::default();
+        let grasped = [0.5, -0.2, 0.002];
+        let target = [0.5, 0.2, 0.004];
+        let pts = m.fold_arc([0.5, -0.2, 0.042], grasped, target);
+        assert_eq!(pts.len(), 8);
+        // Every point lies on the circle about the midline (radius 0.2) or above the release height.
+        for p in &pts[..pts.len() - 1] {
+            let r = (p[1].powi(2) + (p[2] - 0.004).powi(2)).sqrt();
+            assert!((r - 0.2).abs() < 0.01 || p[2] <= 0.004 + m.release_height + 1e-9, "{p:?} r {r}");
+        }
+        let top = pts.iter().map(|p| p[2]).fold(0.0, f64::max);
+        assert!((top - 0.204).abs() < 0.01, "apex {top}");
+        assert_eq!(pts.last().copied(), Some([0.5, 0.2, 0.004 + m.release_height]));
+        // Monotone progress across the fold line.
+        assert!(pts.windows(2).all(|w| w[1][1] >= w[0][1] - 1e-12));
+    }
+}
