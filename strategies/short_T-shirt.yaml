@@ -20,6 +20,8 @@ plans:
         action: place
         continues: grasp_sleeves
         description: Lay both sleeves over the middle of the body.
+      # With its sleeves folded in, the shirt's outline fits the flat template less well:
+      # the steps after the first fold accept a lower fit confidence.
       - id: grasp_shoulders
         prompt: grasp_shoulder
         arms: both
@@ -27,12 +29,14 @@ plans:
         action: grasp
         after: [sleeves_to_center]
         retries: 1
+        min_confidence: 0.15
       - id: shoulders_to_hem
         prompt: put_hem
         arms: both
         regions: 2
         action: place
         continues: grasp_shoulders
+        min_confidence: 0.15
         description: Fold the top half down onto the hem.
 goal:
   description: Sleeves on the body, then folded in half from the shoulders onto the hem.

@@ -357,25 +357,28 @@ impl<'a> OrganizeExecutor<'a> {
                     })
                     .collect();
                 out.extend(m.fold(&f, &folds));
-                out.extend(m.let_go(&arms.iter().map(|&(a, y)| (a, held_yaw(a, y))).collect::<Vec<_>>()));
+                out.extend(m.let_go(&f, &fold_ends(m, &folds)));
             }
             (StepAction::Hang | StepAction::Clip, Some(_)) => {
+                let mut ends = Vec::new();
                 for &(a, y) in &arms {
                     let now = *self.tcp.get(a);
                     let rail = nearest_rail(&self.calibration.cell.rails, self.calibration, a, now)
                         .ok_or("the cell has no rail to hang on (calibration `cell.rails`)")?;
-                    out.extend(m.drape(&f, a, now, &rail, held_yaw(a, y)));
+                    let (stages, end) = m.drape(&f, a, now, &rail, held_yaw(a, y));
+                    out.extend(stages);
+                    ends.push((a, held_yaw(a, y), end));
                 }
-                out.extend(m.let_go(&arms.iter().map(|&(a, y)| (a, held_yaw(a, y))).collect::<Vec<_>>()));
+                out.extend(m.let_go(&f, &ends));
             }
             (StepAction::Pull, _) => {
                 let centre = self.object_centre(ctx.frame).unwrap_or([self.tcp.left[0], 0.0]);
                 out.extend(m.take(&f, &takes));
-                let pulls: Vec<_> =
-                    takes.iter().map(|&(a, p, s, y)| (a, [p[0], p[1], s + m.lift], centre, y)).collect();
-                out.extend(m.pull(&f, &pulls, if keeps_holding { 0.08 } else { 0.0 }));
+                let pulls: Vec<_> = takes.iter().map(|&(a, p, s, y)| (a, [p[0], p[1], s + m.lift], centre, y)).collect();
+                let (stages, ends) = m.pull(&f, &pulls, if keeps_holding { 0.08 } else { 0.0 });
+                out.extend(stages);
                 if !keeps_holding {
-                    out.extend(m.let_go(&arms));
+                    out.extend(m.let_go(&f, &ends));
                 }
             }
             (StepAction::Roll, _) => {
@@ -391,9 +394,12 @@ impl<'a> OrganizeExecutor<'a> {
                     })
                     .collect();
                 out.extend(m.fold(&f, &folds));
-                out.extend(m.let_go(&arms));
+                out.extend(m.let_go(&f, &fold_ends(m, &folds)));
             }
-            (StepAction::Release, _) => out.extend(m.let_go(&arms)),
+            (StepAction::Release, _) => {
+                let ends: Vec<_> = arms.iter().map(|&(a, y)| (a, y, *self.tcp.get(a))).collect();
+                out.extend(m.let_go(&f, &ends));
+            }
             (StepAction::Place | StepAction::Hang | StepAction::Clip, None) => {
                 // Nothing held: there is nothing to place.
                 return Err(format!(
@@ -559,9 +565,15 @@ impl StepExecutor for OrganizeExecutor<'_> {
             Err(e) if e.detail.get("grasp_check").is_some() => {
                 // A missed grasp: open, lift and park, then let the planner retry or switch.
                 tracing::warn!(step = %ctx.step.id, reason = %e.reason, "grasp missed");
-                let arms: Vec<(Arm, f64)> = plan.grasps.iter().map(|(a, g)| (*a, g.pose.yaw)).collect();
-                let (rec, batches) =
-                    self.build(&ctx.step.id, self.motion.let_go(&arms), None).map_err(ExecError::new)?;
+                self.refresh_tcp(&plan);
+                let f = Frames { calibration: self.calibration };
+                let arms: Vec<(Arm, f64, [f64; 3])> = plan
+                    .grasps
+                    .keys()
+                    .map(|a| (*a, used_yaws.get(a).copied().unwrap_or(0.0), *self.tcp.get(*a)))
+                    .collect();
+                let stages = self.motion.let_go(&f, &arms);
+                let (rec, batches) = self.build(&ctx.step.id, stages, None).map_err(ExecError::new)?;
                 let (recovery, _) = self.run_batches(&ctx.step.id, rec, batches, &BTreeMap::new())?;
                 self.refresh_tcp(&plan);
                 return Ok(StepOutcome::Infeasible {
@@ -618,7 +630,12 @@ impl StepExecutor for OrganizeExecutor<'_> {
             return Ok(Value::Null);
         }
         let id = StepId::new("put_down").map_err(|e| ExecError::new(e.to_string()))?;
-        let stages = self.motion.let_go(&holding.iter().map(|a| (*a, 0.0)).collect::<Vec<_>>());
+        let f = Frames { calibration: self.calibration };
+        let arms: Vec<(Arm, f64, [f64; 3])> = holding
+            .iter()
+            .map(|a| (*a, self.link.and_then(|l| l.tcp_yaw(*a)).unwrap_or(0.0), *self.tcp.get(*a)))
+            .collect();
+        let stages = self.motion.let_go(&f, &arms);
         let (rec, batches) = self.build(&id, stages, None).map_err(ExecError::new)?;
         let (commands, _) = self.run_batches(&id, rec, batches, &BTreeMap::new())?;
         Ok(json!({"released": holding, "commands": commands}))
@@ -634,6 +651,11 @@ impl StepExecutor for OrganizeExecutor<'_> {
     fn motion_ended_ms(&self) -> Option<u64> {
         self.motion_ended_ms
     }
+}
+
+/// Where each arm lets go after a fold: above its target by the release height.
+fn fold_ends(m: &MotionParams, folds: &[(Arm, [f64; 3], [f64; 3], [f64; 3], f64)]) -> Vec<(Arm, f64, [f64; 3])> {
+    folds.iter().map(|&(a, _, _, t, y)| (a, y, [t[0], t[1], t[2] + m.release_height])).collect()
 }
 
 /// The same top-down grasp with the hand turned by half a turn, in (-pi, pi].

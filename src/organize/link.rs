@@ -66,6 +66,14 @@ impl RobotLink {
         self.rt.block_on(f)
     }
 
+    /// The yaw of an arm's top-down TCP in its base frame, from its state stream.
+    pub fn tcp_yaw(&self, arm: Arm) -> Option<f64> {
+        let q = self.client.as_ref()?.arm(arm).state()?.tcp.orientation;
+        // The hand's x axis in the table plane.
+        let (x, y, z, w) = (q[0], q[1], q[2], q[3]);
+        Some((2.0 * (x * y + z * w)).atan2(1.0 - 2.0 * (y * y + z * z)))
+    }
+
     /// An arm's gripper as its state stream last reported it.
     pub fn gripper(&self, arm: Arm) -> Option<agdo_robots::plane::GripperState> {
         self.client.as_ref()?.arm(arm).state().map(|s| s.gripper)

@@ -68,6 +68,9 @@ impl Default for MotionParams {
     }
 }
 
+/// How far a retreat moves away from the arm's base as it rises (m).
+const RETREAT_OUTWARD: f64 = 0.06;
+
 /// Park poses out of a downward camera's view: behind the cloth area and outside, high up.
 pub fn default_park() -> PerArm<[f64; 3]> {
     PerArm { left: [0.15, 0.35, 0.45], right: [0.15, -0.35, 0.45] }
@@ -151,13 +154,8 @@ impl MotionParams {
             }),
             each("grasp", &|_, _, _, _| self.close()),
             Stage::CheckGrasp,
-            // Straight up by the lift from where the fingers closed.
-            each("lift", &|_, _, _, _| Action::MoveCartesian {
-                pose: Pose::translation([0.0, 0.0, self.lift]),
-                reference: Reference::Relative,
-                dynamics: Dynamics::uniform(self.dynamics),
-                guards: Vec::new(),
-            }),
+            // Straight up from where the fingers closed, to the lift above the surface.
+            each("lift", &|a, p, s, y| self.mv(f.to_base(a, [p[0], p[1], s + self.lift]), y, Vec::new())),
         ]
     }
 
@@ -202,8 +200,9 @@ impl MotionParams {
         vec![Stage::Motion(Phase { name: "fold", moves })]
     }
 
-    /// Drape held cloth over `rail`: up beside it, over, down its far side.
-    pub fn drape(&self, f: &Frames<'_>, arm: Arm, now: [f64; 3], rail: &RailSpec, yaw: f64) -> Vec<Stage> {
+    /// Drape held cloth over `rail`: up beside it, over, down its far side. Also returns
+    /// where the hand ends, world frame.
+    pub fn drape(&self, f: &Frames<'_>, arm: Arm, now: [f64; 3], rail: &RailSpec, yaw: f64) -> (Vec<Stage>, [f64; 3]) {
         // The far side is away from the arm's base across the rail, in y.
         let base_y = f.calibration.world_from_base.get(arm).translation.vector.y;
         let side = if rail.y >= base_y { 1.0 } else { -1.0 };
@@ -215,47 +214,50 @@ impl MotionParams {
             [x, rail.y + side * 0.05, over],
             [x, rail.y + side * 0.05, rail.z - 0.03],
         ];
+        let end = pts[pts.len() - 1];
         let pts: Vec<[f64; 3]> = pts.iter().map(|p| f.to_base(arm, *p)).collect();
-        vec![Stage::Motion(Phase { name: "drape", moves: vec![(arm, self.path(&pts, yaw))] })]
+        (vec![Stage::Motion(Phase { name: "drape", moves: vec![(arm, self.path(&pts, yaw))] })], end)
     }
 
-    /// Draw held cloth away from `centre` along the table; `lift` raises it as it goes.
-    pub fn pull(&self, f: &Frames<'_>, pulls: &[(Arm, [f64; 3], [f64; 2], f64)], lift: f64) -> Vec<Stage> {
-        let moves = pulls
-            .iter()
-            .map(|&(a, now, centre, yaw)| {
-                let (dx, dy) = (now[0] - centre[0], now[1] - centre[1]);
-                let n = (dx * dx + dy * dy).sqrt().max(1e-6);
-                let p = [now[0] + dx / n * self.pull_distance, now[1] + dy / n * self.pull_distance, now[2] + lift];
-                (a, self.mv(f.to_base(a, p), yaw, Vec::new()))
-            })
-            .collect();
-        vec![Stage::Motion(Phase { name: "pull", moves })]
+    /// Draw held cloth away from `centre` along the table; `lift` raises it as it goes. Also
+    /// returns where each hand ends (arm, yaw, world position).
+    #[allow(clippy::type_complexity)]
+    pub fn pull(
+        &self,
+        f: &Frames<'_>,
+        pulls: &[(Arm, [f64; 3], [f64; 2], f64)],
+        lift: f64,
+    ) -> (Vec<Stage>, Vec<(Arm, f64, [f64; 3])>) {
+        let mut ends = Vec::new();
+        let mut moves = Vec::new();
+        for &(a, now, centre, yaw) in pulls {
+            let (dx, dy) = (now[0] - centre[0], now[1] - centre[1]);
+            let n = (dx * dx + dy * dy).sqrt().max(1e-6);
+            let p = [now[0] + dx / n * self.pull_distance, now[1] + dy / n * self.pull_distance, now[2] + lift];
+            ends.push((a, yaw, p));
+            moves.push((a, self.mv(f.to_base(a, p), yaw, Vec::new())));
+        }
+        (vec![Stage::Motion(Phase { name: "pull", moves })], ends)
     }
 
-    /// Let go: open, straight up by the approach height, then to the park pose.
-    pub fn let_go(&self, arms: &[(Arm, f64)]) -> Vec<Stage> {
+    /// Let go where each arm is (arm, yaw, world position): open, straight up by the approach
+    /// height, then to the park pose.
+    pub fn let_go(&self, f: &Frames<'_>, arms: &[(Arm, f64, [f64; 3])]) -> Vec<Stage> {
+        // Up, and a little away from the arm's base: close to the base, straight up would fold
+        // the elbow past its limit.
+        let up = |a: Arm, y: f64, p: [f64; 3]| {
+            let b = f.calibration.world_from_base.get(a).translation.vector;
+            let (dx, dy) = (p[0] - b.x, p[1] - b.y);
+            let n = (dx * dx + dy * dy).sqrt().max(1e-6);
+            let out = RETREAT_OUTWARD;
+            let q = [p[0] + dx / n * out, p[1] + dy / n * out, p[2] + self.approach_height];
+            self.mv(f.to_base(a, q), y, Vec::new())
+        };
         let mut out = vec![
-            Stage::Motion(Phase { name: "release", moves: arms.iter().map(|&(a, _)| (a, self.open())).collect() }),
-            Stage::Motion(Phase {
-                name: "retreat",
-                moves: arms
-                    .iter()
-                    .map(|&(a, _)| {
-                        (
-                            a,
-                            Action::MoveCartesian {
-                                pose: Pose::translation([0.0, 0.0, self.approach_height]),
-                                reference: Reference::Relative,
-                                dynamics: Dynamics::uniform(self.dynamics),
-                                guards: Vec::new(),
-                            },
-                        )
-                    })
-                    .collect(),
-            }),
+            Stage::Motion(Phase { name: "release", moves: arms.iter().map(|&(a, _, _)| (a, self.open())).collect() }),
+            Stage::Motion(Phase { name: "retreat", moves: arms.iter().map(|&(a, y, p)| (a, up(a, y, p))).collect() }),
         ];
-        out.extend(self.park(&arms.iter().map(|&(a, _)| a).collect::<Vec<_>>()));
+        out.extend(self.park(&arms.iter().map(|&(a, _, _)| a).collect::<Vec<_>>()));
         out
     }
 

@@ -28,8 +28,10 @@ pub struct CellLayout {
     /// Optical centre of the camera; it looks straight down.
     pub camera_position: [f64; 3],
     pub intrinsics: Intrinsics,
-    /// Where objects are laid, on the table.
+    /// Where objects are laid, on the table ...
     pub object_centre: [f64; 2],
+    /// ... but no nearer to the arms' bases than this (world x of the object's near edge).
+    pub near_edge: f64,
     /// Rails to hang things on, one at each side of the table, each within reach of its arm.
     pub rails: Vec<RailSpec>,
 }
@@ -45,6 +47,7 @@ impl Default for CellLayout {
             camera_position: [0.46, 0.0, 1.15],
             intrinsics: Intrinsics { width: 640, height: 480, fx: 610.0, fy: 610.0, ppx: 320.0, ppy: 240.0 },
             object_centre: [0.46, 0.0],
+            near_edge: 0.22,
             rails: vec![
                 RailSpec { x: 0.45, y: 0.64, z: 0.26, length: 0.36, radius: 0.012 },
                 RailSpec { x: 0.45, y: -0.64, z: 0.26, length: 0.36, radius: 0.012 },

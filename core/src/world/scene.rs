@@ -351,7 +351,12 @@ pub fn build(
     } else {
         (0.0, [0.0, 0.0])
     };
-    let centre = [layout.object_centre[0] + offset[0], layout.object_centre[1] + offset[1]];
+    // Long objects lie farther out, so that their near end stays out of the arms' inner
+    // dead zone (an FR3 cannot fold its elbow enough to reach top-down within about 0.27 m of
+    // its base at table height).
+    let front_back = b[3] - b[1];
+    let cx = layout.object_centre[0].max(layout.near_edge + front_back / 2.0).min(layout.object_centre[0] + 0.1);
+    let centre = [cx + offset[0], layout.object_centre[1] + offset[1]];
     let mesh = triangulate(&cloth_template(&template, material.spacing), material.spacing)?;
     let to_world = |p: [f64; 2]| object_to_world(p, centre, yaw);
     let radius = material.thickness / 2.0;

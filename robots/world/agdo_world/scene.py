@@ -67,10 +67,8 @@ def build_xml(scene: dict) -> str:
     pixel = 3e-6
     points = [c for v in cloth["vertices"] for c in v]
     elements = [i for t in cloth["triangles"] for i in t]
-    texcoord = []
-    for u, v in cloth["texcoords"]:
-        # MuJoCo's texture rows run bottom-up: row 0 of the image is v = 1.
-        texcoord += [u, 1.0 - v]
+    # Texture coordinate (0, 0) is the first pixel of the texture's first row.
+    texcoord = [c for uv in cloth["texcoords"] for c in uv]
     held = int(scene["gripper"]["max_held"])
     fixtures = []
     for i, rail in enumerate(scene.get("rails", [])):
