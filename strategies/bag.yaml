@@ -8,7 +8,13 @@ plans:
     steps:
       - { id: grasp_strap, prompt: grasp_strap, arms: either, regions: 1, action: grasp, retries: 1 }
       - { id: hang_bag, prompt: hang, arms: either, regions: 1, action: hang, continues: grasp_strap }
+    goal:
+      description: Hung over the rail by its strap.
+      success: { lifted_min: 0.5 }
   - id: pick_place
     steps:
       - { id: pick_bag, prompt: pick, arms: either, regions: 1, action: grasp }
       - { id: place_bag, prompt: place, arms: either, regions: 1, action: place, continues: pick_bag }
+    goal:
+      description: Picked up and laid down again, flat.
+      success: { coverage_min: 0.6, area_change_max: 0.05 }

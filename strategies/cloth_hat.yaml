@@ -7,7 +7,15 @@ plans:
     steps:
       - { id: pick_right, prompt: pick, arms: either, regions: 1, action: grasp, side: right }
       - { id: place_left, prompt: place, arms: either, regions: 1, action: place, side: left, continues: pick_right }
+    goal:
+      description: Folded in half, right onto left.
+      ideal:
+        - { line: vertical_centre, moving: right }
+      success: { coverage_max: 0.7, layers_median_min: 2, area_change_max: 0.05 }
   - id: tidy
     steps:
       - { id: grasp_hat, prompt: grasp_hat, arms: either, regions: 1, action: grasp }
       - { id: place_hat, prompt: place, arms: either, regions: 1, action: place, continues: grasp_hat }
+    goal:
+      description: Picked up and laid down again.
+      success: { coverage_min: 0.5, area_change_max: 0.05 }

@@ -10,3 +10,10 @@ plans:
       - { id: sleeves_to_center, prompt: put_center, arms: both, regions: 2, action: place, continues: grasp_sleeves }
       - { id: grasp_shoulders, prompt: grasp_shoulder, arms: both, regions: 2, action: grasp, after: [sleeves_to_center], retries: 1 }
       - { id: shoulders_to_hem, prompt: put_hem, arms: both, regions: 2, action: place, continues: grasp_shoulders }
+    goal:
+      description: Sleeves on the body, then folded in half from the shoulders onto the hem.
+      ideal:
+        - { line: right_side, moving: outside }
+        - { line: left_side, moving: outside }
+        - { line: horizontal_centre, moving: top }
+      success: { coverage_max: 0.6, iou_min: 0.45, layers_median_min: 2, area_change_max: 0.05 }

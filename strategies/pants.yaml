@@ -10,3 +10,9 @@ plans:
       - { id: place_on_left_leg, prompt: place, arms: both, regions: 2, action: place, side: left, continues: pick_right_leg }
       - { id: grasp_waist, prompt: grasp_pantswaist, arms: both, regions: 2, action: grasp, after: [place_on_left_leg], retries: 1 }
       - { id: waist_to_legs, prompt: put_pantslegs, arms: both, regions: 2, action: place, continues: grasp_waist }
+    goal:
+      description: Right leg on the left, then the waist onto the legs.
+      ideal:
+        - { line: vertical_centre, moving: right }
+        - { line: horizontal_centre, moving: top }
+      success: { coverage_max: 0.4, iou_min: 0.45, layers_median_min: 3, area_change_max: 0.05 }

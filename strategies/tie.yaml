@@ -6,7 +6,13 @@ plans:
   - id: roll
     steps:
       - { id: roll_tie, prompt: roll, arms: either, regions: 1, action: roll, retries: 1 }
+    goal:
+      description: Rolled up from the tip (a fold of the tip over onto the body).
+      success: { coverage_max: 0.75, layers_median_min: 2, area_change_max: 0.05 }
   - id: hang
     steps:
       - { id: pick_tie, prompt: pick, arms: either, regions: 1, action: grasp }
       - { id: hang_tie, prompt: hang, arms: either, regions: 1, action: hang, continues: pick_tie }
+    goal:
+      description: Hung over the rail.
+      success: { lifted_min: 0.5 }

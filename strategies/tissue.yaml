@@ -7,3 +7,6 @@ plans:
     steps:
       - { id: pull_sheet, prompt: pull_out, arms: either, regions: 1, action: pull, retries: 2 }
       - { id: place_sheet, prompt: place, arms: either, regions: 1, action: place, continues: pull_sheet }
+    goal:
+      description: A sheet pulled out of its box and laid on the table.
+      success: { off_box_min: 0.8, moved_min: 0.06 }
