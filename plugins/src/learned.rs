@@ -7,9 +7,10 @@
 //! 224x224 photo, not on the normalised tensor as the released code did) unless `no_oekfm`.
 //! Every libtorch or OpenCV failure comes back as a [`GroundingError`], never a panic.
 
+use crate::models::network::elapsed_ms;
 use crate::models::oekfm::{self, OrbParams};
 use crate::models::preprocess;
-use crate::models::{GroundingModel, ModelError, ModelKind, VisualFeatures};
+use crate::models::{GroundingModel, ModelError, ModelKind, StageTimes, VisualFeatures};
 use agdo_core::{Affordance, Frame, Grounding, GroundingError, GroundingPlugin, Heatmap, PluginConfig, PluginRegistry};
 use std::sync::Mutex;
 use tch::{Device, Kind, Tensor};
@@ -95,6 +96,8 @@ struct State {
     /// OOAL text features of every channel (K, C), computed on first use.
     ooal_text: Option<Tensor>,
     fixed_keypoints: Option<Vec<[f32; 2]>>,
+    /// Stage times of the last grounding call.
+    times: Option<StageTimes>,
 }
 
 /// OS-AGDO or OOAL behind the grounding-plugin contract.
@@ -149,7 +152,7 @@ impl LearnedPlugin {
             weights_hash: model.weights_hash().map(str::to_owned),
             use_oekfm: use_oekfm && model.kind() == ModelKind::OsAgdo,
             orb: OrbParams::default(),
-            state: Mutex::new(State { model, frame: None, ooal_text: None, fixed_keypoints: None }),
+            state: Mutex::new(State { model, frame: None, ooal_text: None, fixed_keypoints: None, times: None }),
         })
     }
 
@@ -159,6 +162,11 @@ impl LearnedPlugin {
             state.fixed_keypoints = keypoints;
             state.frame = None;
         }
+    }
+
+    /// Wall time of each stage of the last grounding call (visual stages 0 on a cached frame).
+    pub fn last_stage_times(&self) -> Option<StageTimes> {
+        self.state.lock().ok().and_then(|s| s.times)
     }
 
     /// Whether OEKFM refines the answers.
@@ -187,7 +195,9 @@ impl LearnedPlugin {
             prompts.iter().filter_map(|p| self.vocabulary.iter().position(|v| v == p)).map(|i| i as i64).collect();
         let mut state = self.state.lock().map_err(|_| self.backend("model state poisoned by an earlier failure"))?;
         let _no_grad = tch::no_grad_guard();
-        let (raw, refined) = self.run(&mut state, frame, &channels).map_err(|e| self.backend(e))?;
+        let mut times = StageTimes::default();
+        let (raw, refined) = self.run(&mut state, frame, &channels, &mut times).map_err(|e| self.backend(e))?;
+        let started = std::time::Instant::now();
         let mut out = Vec::with_capacity(prompts.len());
         for (i, prompt) in prompts.iter().enumerate() {
             let raw_map = to_heatmap(&raw, i as i64).map_err(|e| self.backend(e))?;
@@ -197,23 +207,34 @@ impl LearnedPlugin {
             };
             out.push(StagedGrounding { prompt: prompt.clone(), raw: raw_map, refined: refined_map });
         }
+        times.output = elapsed_ms(started);
+        state.times = Some(times);
         Ok(out)
     }
 
-    fn run(&self, state: &mut State, frame: &Frame, channels: &[i64]) -> Result<(Tensor, Option<Tensor>), ModelError> {
+    fn run(
+        &self,
+        state: &mut State,
+        frame: &Frame,
+        channels: &[i64],
+        times: &mut StageTimes,
+    ) -> Result<(Tensor, Option<Tensor>), ModelError> {
         let key = FrameKey::of(frame);
         if state.frame.as_ref().map(|c| c.key) != Some(key) {
             let started = std::time::Instant::now();
             let device = state.model.device();
             let prepared = preprocess::prepare(&frame.rgb, device)?;
-            let visual = state.model.network().visual(&prepared.tensor, None)?;
+            times.preprocess = elapsed_ms(started);
+            let visual = state.model.network().visual_timed(&prepared.tensor, None, times)?;
+            let started = std::time::Instant::now();
             let keypoints = match (&state.fixed_keypoints, self.use_oekfm) {
                 (_, false) => None,
                 (Some(fixed), true) => Some(fixed.clone()),
                 (None, true) => Some(oekfm::orb_keypoints(&prepared.rgb, &self.orb)?),
             };
+            times.orb = elapsed_ms(started);
             tracing::debug!(
-                ms = started.elapsed().as_secs_f64() * 1e3,
+                ms = times.preprocess + times.backbone + times.merge + times.defosem + times.orb,
                 keypoints = keypoints.as_ref().map(Vec::len),
                 "visual stage"
             );
@@ -235,13 +256,24 @@ impl LearnedPlugin {
                 all.f_index_select(0, &index)?.f_unsqueeze(0)?
             }
         };
+        times.text = elapsed_ms(started);
+        let started = std::time::Instant::now();
         let decoded = net.decode(&text, &cache.visual)?;
+        times.decoder = elapsed_ms(started);
+        let started = std::time::Instant::now();
         let raw = net.heatmaps(&decoded, &cache.visual)?.f_select(0, 0)?;
+        times.head = elapsed_ms(started);
+        let started = std::time::Instant::now();
         let refined = match &cache.keypoints {
             Some(kps) => Some(oekfm::refine(&raw, kps)?),
             None => None,
         };
-        tracing::debug!(ms = started.elapsed().as_secs_f64() * 1e3, prompts = channels.len(), "text, decoder and head");
+        times.oekfm = elapsed_ms(started);
+        tracing::debug!(
+            ms = times.text + times.decoder + times.head + times.oekfm,
+            prompts = channels.len(),
+            "text, decoder and head"
+        );
         Ok((raw, refined))
     }
 }

@@ -15,6 +15,7 @@ pub mod config;
 pub mod decoder;
 pub mod defosem;
 pub mod dinov2;
+pub mod flops;
 pub mod layers;
 pub mod merge;
 pub mod model;
@@ -27,7 +28,7 @@ pub mod weights;
 
 pub use config::{DinoConfig, INPUT_SIZE, ModelConfig, ModelKind, TextConfig};
 pub use model::GroundingModel;
-pub use network::{GroundingNetwork, VisualFeatures};
+pub use network::{GroundingNetwork, StageTimes, VisualFeatures};
 pub use oekfm::OrbParams;
 
 use std::path::PathBuf;

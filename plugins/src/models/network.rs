@@ -34,6 +34,67 @@ impl VisualFeatures {
     }
 }
 
+/// Wall time of each stage of one grounding step, in milliseconds (0 for a stage that did not
+/// run, e.g. the visual stages on a cached frame).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StageTimes {
+    /// Photo to normalised 224x224 tensor.
+    pub preprocess: f64,
+    /// DINOv2 blocks and the final norms.
+    pub backbone: f64,
+    /// Feature merge, embedder and CLS projection.
+    pub merge: f64,
+    pub defosem: f64,
+    /// ORB keypoints (OEKFM).
+    pub orb: f64,
+    /// Prompt learner and CLIP text transformer.
+    pub text: f64,
+    pub decoder: f64,
+    /// Head: logits, sigmoid, 224x224 resize.
+    pub head: f64,
+    /// Keypoint map and refinement.
+    pub oekfm: f64,
+    /// Maps copied out as heatmaps.
+    pub output: f64,
+}
+
+impl StageTimes {
+    /// Sum of every stage.
+    pub fn total(&self) -> f64 {
+        self.preprocess
+            + self.backbone
+            + self.merge
+            + self.defosem
+            + self.orb
+            + self.text
+            + self.decoder
+            + self.head
+            + self.oekfm
+            + self.output
+    }
+
+    /// Named stages in pipeline order.
+    pub fn named(&self) -> [(&'static str, f64); 10] {
+        [
+            ("preprocess", self.preprocess),
+            ("backbone", self.backbone),
+            ("merge", self.merge),
+            ("defosem", self.defosem),
+            ("orb", self.orb),
+            ("text", self.text),
+            ("decoder", self.decoder),
+            ("head", self.head),
+            ("oekfm", self.oekfm),
+            ("output", self.output),
+        ]
+    }
+}
+
+/// Milliseconds since `started`.
+pub fn elapsed_ms(started: std::time::Instant) -> f64 {
+    started.elapsed().as_secs_f64() * 1e3
+}
+
 /// Every block of one model, with the end-of-text position of each affordance channel.
 #[derive(Debug)]
 pub struct GroundingNetwork {
@@ -101,12 +162,28 @@ impl GroundingNetwork {
     /// Visual stage: normalised images (B, 3, 224, 224) -> dense and CLS features. `label`
     /// (B, K, 224, 224) feeds DefoSEM (zeros when `None`, as at inference).
     pub fn visual(&self, image: &Tensor, label: Option<&Tensor>) -> Result<VisualFeatures, ModelError> {
+        self.visual_timed(image, label, &mut StageTimes::default())
+    }
+
+    /// [`Self::visual`], recording the backbone, merge and DefoSEM times in `times`.
+    pub fn visual_timed(
+        &self,
+        image: &Tensor,
+        label: Option<&Tensor>,
+        times: &mut StageTimes,
+    ) -> Result<VisualFeatures, ModelError> {
+        let started = std::time::Instant::now();
         let blocks = self.dino.last_blocks(image, self.config.merge_layers)?;
+        times.backbone = elapsed_ms(started);
+        let started = std::time::Instant::now();
         let (dense, cls) = self.merge.forward(&blocks)?;
+        times.merge = elapsed_ms(started);
+        let started = std::time::Instant::now();
         let dense = match &self.sem {
             Some(sem) => sem.forward(&dense, label)?,
             None => dense,
         };
+        times.defosem = elapsed_ms(started);
         Ok(VisualFeatures { dense, cls })
     }
 
