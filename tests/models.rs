@@ -1,16 +1,20 @@
 //! models tests: the tch OS-AGDO and OOAL plugins against the PyTorch reference of
 //! `tools/reference`. The fixtures are made at test time with small random weights under the
 //! real names (`tools/make_model_fixtures.py`), converted by `tools/export_checkpoint.py` as a
-//! published checkpoint would be, and compared in fp32 within 1e-4 for every affordance, with
+//! published checkpoint would be, and compared in fp32 within 1e-5 for every affordance, with
 //! and without OEKFM on fixed keypoints; bf16 is compared with fp32 by SIM. Also: weight files
 //! with missing or mis-shaped tensors, prompts outside the vocabulary, the CLIP BPE tokens,
-//! `tools/export_backbones.py` on random backbones, random models saved and reloaded, and
-//! `agdo ground`.
+//! `tools/export_backbones.py` on random backbones, random models saved and reloaded,
+//! `agdo ground`, and OEKFM's released ORB mode (ORB on the normalised input times 255 cast to
+//! uint8): the same picture as the reference makes, the same keypoints as OpenCV finds on it,
+//! the same fused map as the reference gives with those keypoints.
 
 use crate::common::{agdo, python, repo, text};
 use agdo_core::{Affordance, Frame, GroundingError, GroundingPlugin, Heatmap, PluginConfig, Precision, metrics};
 use agdo_plugins::learned::LearnedPlugin;
 use agdo_plugins::models::model::TRAINABLE_PREFIXES;
+use agdo_plugins::models::oekfm::{self, OekfmInput, OrbParams};
+use agdo_plugins::models::preprocess;
 use agdo_plugins::models::tokenizer::ClipTokenizer;
 use agdo_plugins::models::weights::WeightFile;
 use agdo_plugins::models::{GroundingModel, ModelConfig, ModelKind};
@@ -19,7 +23,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
-const TOLERANCE: f64 = 1e-4;
+const TOLERANCE: f64 = 1e-5;
 const KINDS: [ModelKind; 2] = [ModelKind::OsAgdo, ModelKind::Ooal];
 
 struct Fixtures {
@@ -176,7 +180,7 @@ fn bf16_stays_close_to_fp32() {
         let min = sims.iter().copied().fold(1.0, f64::min);
         let diff = a.iter().zip(&b).map(|(x, y)| max_abs_diff(&x.heatmap, &to_tensor(&y.heatmap))).fold(0.0, f64::max);
         println!("bf16 vs fp32 {}: SIM mean {mean:.4}, min {min:.4}, max abs diff {diff:.3e}", kind.name());
-        assert!(min > 0.9, "{}: bf16 SIM {min}", kind.name());
+        assert!(min >= 0.99, "{}: bf16 SIM {min}", kind.name());
     }
 }
 
@@ -391,4 +395,92 @@ fn agdo_ground_writes_raw_heatmaps_and_overlays() {
     ]);
     assert!(!bad.status.success());
     assert!(text(&bad).1.contains("not `ooal`"), "{}", text(&bad).1);
+}
+
+#[test]
+fn released_orb_mode_matches_opencv_and_the_reference_fusion() {
+    let photo = image("image");
+    let cfg = |mode: &str| {
+        let mut c = PluginConfig { weights: Some(weights(ModelKind::OsAgdo)), ..Default::default() };
+        c.options.insert("oekfm_input".into(), mode.into());
+        c
+    };
+    let released = LearnedPlugin::from_config(ModelKind::OsAgdo, &cfg("released")).unwrap();
+    assert_eq!(released.oekfm_input(), OekfmInput::Released);
+    let staged = released.ground_stages(&Frame::rgb_only(7, photo.clone()), &vocabulary()).unwrap();
+    let keypoints = released.last_keypoints().unwrap();
+    assert!(keypoints.len() > 20, "only {} released-mode keypoints", keypoints.len());
+
+    // The reference makes the released picture from its own preprocessing (truncate, wrap
+    // modulo 256) and fuses its raw maps with our keypoints.
+    let dir = tempfile::tempdir().unwrap();
+    let (kp_path, out_path) = (dir.path().join("keypoints.json"), dir.path().join("released.safetensors"));
+    std::fs::write(&kp_path, serde_json::to_string(&keypoints).unwrap()).unwrap();
+    let code = "import sys, json, torch\n\
+        sys.path.insert(0, 'tools')\n\
+        from reference import models as ref\n\
+        from safetensors import safe_open\nfrom safetensors.torch import save_file\n\
+        f = safe_open(sys.argv[1], 'pt')\n\
+        x = ref.preprocess(f.get_tensor('image'))[0].permute(1, 2, 0)\n\
+        picture = (torch.trunc(x * 255).to(torch.int64) % 256).to(torch.uint8).contiguous()\n\
+        kps = [tuple(k) for k in json.load(open(sys.argv[2]))]\n\
+        fused = ref.oekfm(f.get_tensor('os-agdo.raw'), kps).contiguous()\n\
+        save_file({'picture': picture, 'fused': fused}, sys.argv[3])\n";
+    let expected_path = fixtures().root.join("expected.safetensors");
+    run_python(&["-c", code, expected_path.to_str().unwrap(), kp_path.to_str().unwrap(), out_path.to_str().unwrap()]);
+    let reference = WeightFile::open(&out_path).unwrap();
+
+    let ours = oekfm::released_image(&preprocess::prepare(&photo, Device::Cpu).unwrap().tensor).unwrap();
+    let picture = reference.tensor("picture").unwrap();
+    let mut theirs = vec![0u8; picture.numel()];
+    let n = theirs.len();
+    picture.copy_data(&mut theirs, n);
+    assert_eq!(ours.as_raw(), &theirs, "the released picture differs from the reference's");
+    let wrapped = theirs.iter().zip(photo.as_raw()).filter(|(a, b)| a != b).count();
+    assert!(wrapped > theirs.len() / 2, "the released picture should not be the photo");
+
+    // OpenCV on the reference's picture finds exactly the keypoints the plugin used.
+    let from_opencv =
+        oekfm::orb_keypoints(&image::RgbImage::from_raw(224, 224, theirs).unwrap(), &OrbParams::default()).unwrap();
+    assert_eq!(from_opencv, keypoints, "released-mode keypoints differ from OpenCV ORB on the released picture");
+    let photo_mode = oekfm::orb_keypoints(&photo, &OrbParams::default()).unwrap();
+    assert_ne!(photo_mode, keypoints, "the two modes should see different pictures");
+
+    let fused = reference.tensor("fused").unwrap();
+    let mut worst = 0.0f64;
+    for (i, g) in staged.iter().enumerate() {
+        let d = max_abs_diff(g.refined.as_ref().unwrap(), &fused.get(i as i64));
+        assert!(d < TOLERANCE, "{}: released-mode fused map differs by {d:e}", g.prompt);
+        worst = worst.max(d);
+    }
+    println!(
+        "released ORB mode: {} keypoints, same as OpenCV on the reference picture; fused maps max abs diff {worst:.3e}",
+        keypoints.len()
+    );
+    let bad = LearnedPlugin::from_config(ModelKind::OsAgdo, &cfg("tensor")).err().unwrap().to_string();
+    assert!(bad.contains("unknown OEKFM input `tensor`"), "{bad}");
+}
+
+#[test]
+fn fp32_weights_are_mapped_and_bf16_converted_once() {
+    let path = weights(ModelKind::OsAgdo);
+    let full = GroundingModel::load(&path, Device::Cpu, Precision::Fp32).unwrap();
+    assert!(full.is_mapped(), "fp32 on the CPU maps the file");
+    let half = GroundingModel::load(&path, Device::Cpu, Precision::Bf16).unwrap();
+    assert!(!half.is_mapped());
+    let file = WeightFile::open(&path).unwrap();
+    for (name, var) in half.var_store().variables() {
+        assert_eq!(var.kind(), Kind::BFloat16, "{name}");
+        let stored = file.tensor(&name).unwrap().to_kind(Kind::BFloat16).to_kind(Kind::Float);
+        assert_eq!((var.to_kind(Kind::Float) - &stored).abs().max().double_value(&[]), 0.0, "{name}");
+        let mapped = &full.var_store().variables()[&name];
+        assert_eq!(mapped.kind(), Kind::Float);
+        assert_eq!((mapped - file.tensor(&name).unwrap()).abs().max().double_value(&[]), 0.0, "{name}");
+    }
+    // The hash is computed on first use and is the SHA-256 of the file.
+    use sha2::Digest;
+    let want: String = sha2::Sha256::digest(std::fs::read(&path).unwrap()).iter().map(|b| format!("{b:02x}")).collect();
+    assert_eq!(full.weights_hash(), Some(want.as_str()));
+    let p = plugin(ModelKind::OsAgdo, Precision::Bf16, false);
+    assert_eq!(GroundingPlugin::weights_hash(&p), Some(want));
 }

@@ -3,6 +3,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod assign;
+mod bench;
 mod common;
 mod data;
 mod models;

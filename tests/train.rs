@@ -2,20 +2,23 @@
 //! small synthetic data set lowers its loss and writes checkpoints that `agdo ground` and
 //! `agdo eval` load; a paused run resumed from its checkpoint ends with the same weights as an
 //! uninterrupted one; `--recipe fixed` trains DefoSEM and the Meta-Net while `published`
-//! leaves them alone; `agdo eval` JSON agrees with the metrics computed directly; and
-//! `agdo compare` of the heuristic against the trained model writes its report.
+//! leaves them alone; `agdo eval` JSON agrees with the metrics computed directly;
+//! `agdo compare` of the heuristic against the trained model writes its report; and three
+//! training steps match the PyTorch reference trainer (`tools/reference/train_step.py`) on the
+//! same tiny weights and batch: the same losses and the same updated trainable weights.
 #![allow(clippy::unwrap_used)]
 
-use crate::common::{agdo, text};
+use crate::common::{agdo, python, repo, text};
 use agdo_core::dataset::Dataset;
 use agdo_core::synth::{SynthConfig, write_dataset};
 use agdo_core::vocab::AGDDO15_AFFORDANCES;
-use agdo_core::{Frame, GroundingPlugin, PluginConfig, metrics};
+use agdo_core::{Frame, GroundingPlugin, PluginConfig, Precision, metrics};
 use agdo_plugins::learned::LearnedPlugin;
 use agdo_plugins::models::weights::WeightFile;
 use agdo_plugins::models::{GroundingModel, ModelConfig, ModelKind};
 use agdo_plugins::tch::{Device, Kind, Tensor};
-use agdo_plugins::train::{self, Init, Recipe, TrainOptions, checkpoint};
+use agdo_plugins::train::optim::{LEARNING_RATE, NesterovSgd, cosine_lr};
+use agdo_plugins::train::{self, Batch, Init, Recipe, TrainOptions, checkpoint};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
@@ -342,4 +345,81 @@ fn compare_writes_a_self_contained_report() {
     assert!((kb - best_kld).abs() < 1e-9, "compare B {kb} vs training eval {best_kld}");
     assert_eq!(json["a"]["report"]["plugin"], "heuristic");
     assert!(md.contains(&format!("{:+.4}", kb - ka)), "report.md lacks the KLD delta {:+.4}", kb - ka);
+}
+
+#[test]
+fn three_training_steps_match_the_pytorch_reference_trainer() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = std::process::Command::new(python())
+        .args(["tools/reference/train_step.py", "make", s(dir.path()), "--steps", "3"])
+        .current_dir(repo(""))
+        .output()
+        .unwrap();
+    let (stdout, stderr) = text(&out);
+    assert!(out.status.success(), "reference trainer failed:\n{stdout}\n{stderr}");
+    print!("{stdout}");
+    let expected = WeightFile::open(&dir.path().join("expected.safetensors")).unwrap();
+    let steps: u64 = expected.metadata()["steps"].parse().unwrap();
+    let recipes: Vec<String> = serde_json::from_str(&expected.metadata()["recipes"]).unwrap();
+    let flat = tensor_of(&expected, "keypoints");
+    let n = flat.numel();
+    let mut values = vec![0f32; n];
+    flat.copy_data(&mut values, n);
+    let batch = Batch {
+        image: tensor_of(&expected, "image"),
+        labels: tensor_of(&expected, "labels"),
+        keypoints: values.chunks(2).map(|c| [c[0], c[1]]).collect(),
+    };
+    for name in &recipes {
+        let recipe: Recipe = name.parse().unwrap();
+        let model =
+            GroundingModel::load(&dir.path().join("os-agdo.safetensors"), Device::Cpu, Precision::Fp32).unwrap();
+        let params = train::trainable_params(&model, recipe).unwrap();
+        let before: Vec<Tensor> = params.iter().map(|(_, t)| t.detach().copy()).collect();
+        let mut opt = NesterovSgd::default();
+        let want = tensor_of(&expected, &format!("{name}.loss"));
+        let mut worst_loss = 0.0f64;
+        for iter in 1..=steps {
+            let lr = cosine_lr(LEARNING_RATE, iter, steps);
+            let loss = train::train_step(&model, &mut opt, &params, &batch, recipe, lr).unwrap();
+            let reference = want.double_value(&[iter as i64 - 1]);
+            let rel = (loss - reference).abs() / reference.abs();
+            assert!(rel < 1e-5, "{name} step {iter}: loss {loss} vs reference {reference} (relative {rel:e})");
+            worst_loss = worst_loss.max(rel);
+        }
+        // The reference also lists the stored-but-unused decoder `self_attn` / `norm1`: they
+        // get no gradient there, so they must have come through the steps unchanged.
+        let prefix = format!("{name}.");
+        let initial = WeightFile::open(&dir.path().join("os-agdo.safetensors")).unwrap();
+        let ours: std::collections::BTreeMap<&str, (&Tensor, &Tensor)> =
+            params.iter().zip(&before).map(|((n, t), b)| (n.as_str(), (t, b))).collect();
+        let (mut worst, mut moved, mut compared) = (0.0f64, 0.0f64, 0);
+        for key in expected.shapes().keys().filter(|k| k.starts_with(&prefix) && !k.ends_with(".loss")) {
+            let var = &key[prefix.len()..];
+            let reference = tensor_of(&expected, key);
+            match ours.get(var) {
+                Some((t, start)) => {
+                    let d = max_diff(&t.detach(), &reference);
+                    assert!(d < 1e-5, "{name}: {var} differs from the reference by {d:e} after {steps} steps");
+                    worst = worst.max(d);
+                    moved = moved.max(max_diff(&t.detach(), start));
+                    compared += 1;
+                }
+                None => {
+                    assert!(
+                        var.contains(".self_attn.") || var.contains(".norm1."),
+                        "{name}: {var} does not train here"
+                    );
+                    assert_eq!(max_diff(&reference, &tensor_of(&initial, var)), 0.0, "{name}: unused {var} moved");
+                }
+            }
+        }
+        assert_eq!(compared, params.len(), "{name}: every trainable tensor here is in the reference");
+        assert!(moved > 1e-3, "{name}: the weights barely moved ({moved:e}), the check proves little");
+        println!(
+            "train-step parity {name}: {steps} steps, loss max relative diff {worst_loss:.2e}, \
+             {} trainable tensors max abs diff {worst:.2e} (largest update {moved:.2e})",
+            params.len()
+        );
+    }
 }

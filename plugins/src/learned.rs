@@ -3,13 +3,15 @@
 //! (DINOv2, merge, DefoSEM) and the ORB keypoints run once and are reused by every prompt
 //! asked of that frame (cache keyed on the frame id and its pixels); only the requested
 //! affordances go through the prompt learner, text encoder and decoder; OOAL's text features
-//! are computed once per model. OS-AGDO refines its maps with OEKFM (ORB on the grayscale
-//! 224x224 photo, not on the normalised tensor as the released code did) unless `no_oekfm`.
+//! are computed once per model. OS-AGDO refines its maps with OEKFM unless `no_oekfm`: ORB on
+//! the grayscale 224x224 photo, or with option `oekfm_input=released` on the normalised tensor
+//! times 255 cast to uint8 as the released code did.
 //! Every libtorch or OpenCV failure comes back as a [`GroundingError`], never a panic.
 
 use crate::models::network::elapsed_ms;
-use crate::models::oekfm::{self, OrbParams};
+use crate::models::oekfm::{self, OekfmInput, OrbParams};
 use crate::models::preprocess;
+use crate::models::weights::WeightsHash;
 use crate::models::{GroundingModel, ModelError, ModelKind, StageTimes, VisualFeatures};
 use agdo_core::{Affordance, Frame, Grounding, GroundingError, GroundingPlugin, Heatmap, PluginConfig, PluginRegistry};
 use std::sync::Mutex;
@@ -104,15 +106,17 @@ struct State {
 pub struct LearnedPlugin {
     kind: ModelKind,
     vocabulary: Vec<Affordance>,
-    weights_hash: Option<String>,
+    weights_hash: Option<std::sync::Arc<WeightsHash>>,
     use_oekfm: bool,
     orb: OrbParams,
+    oekfm_input: OekfmInput,
     state: Mutex<State>,
 }
 
 impl LearnedPlugin {
     /// Build from the typed plugin configuration (`weights` required; `precision`, `device`,
-    /// `no_oekfm`; option `orb_features` overrides the ORB keypoint budget).
+    /// `no_oekfm`; option `orb_features` overrides the ORB keypoint budget, option
+    /// `oekfm_input` = `photo` or `released` picks what ORB looks at).
     pub fn from_config(kind: ModelKind, cfg: &PluginConfig) -> Result<Self, GroundingError> {
         let plugin = kind.name().to_owned();
         let path = cfg.weights.as_ref().ok_or_else(|| GroundingError::MissingConfig {
@@ -134,8 +138,13 @@ impl LearnedPlugin {
                 reason: format!("option orb_features `{v}` is not a count"),
             })?;
         }
+        let oekfm_input = match cfg.options.get("oekfm_input") {
+            Some(v) => v.parse().map_err(|reason| GroundingError::Backend { plugin: plugin.clone(), reason })?,
+            None => OekfmInput::Photo,
+        };
         let mut plugin = Self::from_model(model, !cfg.no_oekfm).map_err(|e| weights_err(e.to_string()))?;
         plugin.orb = orb;
+        plugin.oekfm_input = oekfm_input;
         Ok(plugin)
     }
 
@@ -149,9 +158,10 @@ impl LearnedPlugin {
         Ok(Self {
             kind: model.kind(),
             vocabulary,
-            weights_hash: model.weights_hash().map(str::to_owned),
+            weights_hash: model.weights_hash_handle(),
             use_oekfm: use_oekfm && model.kind() == ModelKind::OsAgdo,
             orb: OrbParams::default(),
+            oekfm_input: OekfmInput::Photo,
             state: Mutex::new(State { model, frame: None, ooal_text: None, fixed_keypoints: None, times: None }),
         })
     }
@@ -167,6 +177,16 @@ impl LearnedPlugin {
     /// Wall time of each stage of the last grounding call (visual stages 0 on a cached frame).
     pub fn last_stage_times(&self) -> Option<StageTimes> {
         self.state.lock().ok().and_then(|s| s.times)
+    }
+
+    /// What ORB looks at in OEKFM.
+    pub fn oekfm_input(&self) -> OekfmInput {
+        self.oekfm_input
+    }
+
+    /// The OEKFM keypoints of the frame grounded last (`None` without OEKFM).
+    pub fn last_keypoints(&self) -> Option<Vec<[f32; 2]>> {
+        self.state.lock().ok().and_then(|s| s.frame.as_ref().and_then(|f| f.keypoints.clone()))
     }
 
     /// Whether OEKFM refines the answers.
@@ -230,7 +250,10 @@ impl LearnedPlugin {
             let keypoints = match (&state.fixed_keypoints, self.use_oekfm) {
                 (_, false) => None,
                 (Some(fixed), true) => Some(fixed.clone()),
-                (None, true) => Some(oekfm::orb_keypoints(&prepared.rgb, &self.orb)?),
+                (None, true) => Some(match self.oekfm_input {
+                    OekfmInput::Photo => oekfm::orb_keypoints(&prepared.rgb, &self.orb)?,
+                    OekfmInput::Released => oekfm::orb_keypoints(&oekfm::released_image(&prepared.tensor)?, &self.orb)?,
+                }),
             };
             times.orb = elapsed_ms(started);
             tracing::debug!(
@@ -310,6 +333,6 @@ impl GroundingPlugin for LearnedPlugin {
     }
 
     fn weights_hash(&self) -> Option<String> {
-        self.weights_hash.clone()
+        self.weights_hash.as_ref().and_then(|h| h.get()).map(str::to_owned)
     }
 }

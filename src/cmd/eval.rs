@@ -2,15 +2,19 @@
 //! KLD, SIM and NSS as the OS-AGDO / OOAL evaluation defines them (`agdo_core::eval`): mean,
 //! per affordance and per object, printed as a table; with `--out`, also `eval.json` and
 //! overlay pictures of the best and worst images by KLD (prediction | ground truth).
+//! `--oekfm-input released` runs OS-AGDO's ORB the way the released code did, to re-score
+//! published checkpoints as their tables were made; eval.json records the mode.
 //! The helpers here (plugin specs, panels, tables) are shared with `agdo compare`.
 
 use agdo_core::dataset::{Dataset, TestEntry};
 use agdo_core::eval::{self, EvalReport, GroupScore, SampleScore};
 use agdo_core::overlay::heatmap_overlay;
 use agdo_core::{GroundingPlugin, Heatmap, PluginConfig, Precision};
+use agdo_plugins::models::{ModelKind, OekfmInput};
 use anyhow::{Context, Result, anyhow};
 use clap::Args;
 use image::RgbImage;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
@@ -34,6 +38,10 @@ pub struct EvalArgs {
     /// Skip the OEKFM keypoint refinement (OS-AGDO).
     #[arg(long)]
     pub no_oekfm: bool,
+    /// What ORB looks at in OEKFM (OS-AGDO): photo, or released (the normalised input times
+    /// 255 cast to uint8, as the released code did, to re-score published checkpoints).
+    #[arg(long, default_value = "photo")]
+    pub oekfm_input: OekfmInput,
     /// Compute device: cpu, cuda or cuda:N.
     #[arg(long)]
     pub device: Option<String>,
@@ -71,11 +79,22 @@ impl PluginSpec {
 
 /// Build a plugin from the binary's registry.
 pub fn create_plugin(spec: &PluginSpec, device: Option<&str>, no_oekfm: bool) -> Result<Box<dyn GroundingPlugin>> {
+    create_plugin_with(spec, device, no_oekfm, BTreeMap::new())
+}
+
+/// [`create_plugin`] with plugin options (e.g. `oekfm_input`).
+pub fn create_plugin_with(
+    spec: &PluginSpec,
+    device: Option<&str>,
+    no_oekfm: bool,
+    options: BTreeMap<String, String>,
+) -> Result<Box<dyn GroundingPlugin>> {
     let cfg = PluginConfig {
         weights: spec.weights.clone(),
         precision: Precision::Fp32,
         device: device.map(str::to_owned),
         no_oekfm,
+        options,
         ..Default::default()
     };
     crate::plugins::registry().create(&spec.name, &cfg).with_context(|| format!("creating plugin `{}`", spec.name))
@@ -174,7 +193,10 @@ fn write_cases(
 pub fn run(args: EvalArgs) -> Result<ExitCode> {
     let spec = PluginSpec { name: args.plugin.clone(), weights: args.weights.clone() };
     let dataset = Dataset::open(&args.data).with_context(|| format!("opening data set {}", args.data.display()))?;
-    let plugin = create_plugin(&spec, args.device.as_deref(), args.no_oekfm)?;
+    // Only OS-AGDO has OEKFM; the mode is recorded in eval.json where it applies.
+    let oekfm_input = (spec.name == ModelKind::OsAgdo.name() && !args.no_oekfm).then_some(args.oekfm_input);
+    let options = oekfm_input.iter().map(|m| ("oekfm_input".to_owned(), m.name().to_owned())).collect();
+    let plugin = create_plugin_with(&spec, args.device.as_deref(), args.no_oekfm, options)?;
     let bar = image_bar(dataset.test.len());
     let started = std::time::Instant::now();
     let report = eval::evaluate_plugin(plugin.as_ref(), &dataset, |p| {
@@ -186,17 +208,22 @@ pub fn run(args: EvalArgs) -> Result<ExitCode> {
     .with_context(|| format!("evaluating {} on {}", spec.label(), args.data.display()))?;
     bar.finish_and_clear();
     println!(
-        "{} on {} test images of {} in {:.1} s",
+        "{} on {} test images of {} in {:.1} s{}",
         spec.label(),
         report.mean.count,
         args.data.display(),
-        started.elapsed().as_secs_f64()
+        started.elapsed().as_secs_f64(),
+        oekfm_input.map(|m| format!(" (OEKFM input: {m})")).unwrap_or_default()
     );
     print_table(&report);
     if let Some(out) = &args.out {
         std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
         let json = out.join("eval.json");
-        let text = serde_json::to_string_pretty(&report)?;
+        let mut value = serde_json::to_value(&report)?;
+        if let (Some(mode), Some(map)) = (oekfm_input, value.as_object_mut()) {
+            map.insert("oekfm_input".into(), mode.name().into());
+        }
+        let text = serde_json::to_string_pretty(&value)?;
         std::fs::write(&json, text).with_context(|| format!("writing {}", json.display()))?;
         let ranked = report.ranked_by_kld();
         let n = args.cases.min(ranked.len());

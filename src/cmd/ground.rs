@@ -5,6 +5,7 @@
 //! prompts each file gets the prompt in its name.
 
 use agdo_core::{Affordance, Frame, Heatmap, PluginConfig, Precision};
+use agdo_plugins::models::{ModelKind, OekfmInput};
 use anyhow::{Context, Result};
 use clap::Args;
 use std::path::{Path, PathBuf};
@@ -33,6 +34,10 @@ pub struct GroundArgs {
     /// Skip the OEKFM keypoint refinement (OS-AGDO).
     #[arg(long)]
     pub no_oekfm: bool,
+    /// What ORB looks at in OEKFM (OS-AGDO): photo, or released (the normalised input times
+    /// 255 cast to uint8, as the released code did).
+    #[arg(long, default_value = "photo")]
+    pub oekfm_input: OekfmInput,
     /// Numeric precision: fp32 or bf16.
     #[arg(long, default_value = "fp32")]
     pub precision: Precision,
@@ -48,13 +53,16 @@ pub fn run(args: GroundArgs) -> Result<ExitCode> {
         .map(|p| Affordance::new(p).with_context(|| format!("prompt `{p}`")))
         .collect::<Result<Vec<_>>>()?;
     let rgb = image::open(&args.image).with_context(|| format!("reading image {}", args.image.display()))?.to_rgb8();
-    let cfg = PluginConfig {
+    let mut cfg = PluginConfig {
         weights: args.weights.clone(),
         precision: args.precision,
         device: args.device.clone(),
         no_oekfm: args.no_oekfm,
         ..Default::default()
     };
+    if args.plugin == ModelKind::OsAgdo.name() {
+        cfg.options.insert("oekfm_input".into(), args.oekfm_input.name().to_owned());
+    }
     let spinner = indicatif::ProgressBar::new_spinner();
     spinner.enable_steady_tick(std::time::Duration::from_millis(120));
     spinner.set_message(format!("loading {}", args.plugin));

@@ -5,7 +5,7 @@
 //! iterations and keeps `best.safetensors` by KLD; checkpoints load in `agdo ground`.
 
 use agdo_plugins::learned::parse_device;
-use agdo_plugins::models::{ModelKind, OrbParams};
+use agdo_plugins::models::{ModelKind, OekfmInput, OrbParams};
 use agdo_plugins::train::{self, Init, Recipe, TrainEvent, TrainOptions};
 use anyhow::{Context, Result, anyhow, bail};
 use clap::Args;
@@ -50,6 +50,10 @@ pub struct TrainArgs {
     /// ORB keypoint budget of OEKFM (600 as in the released training code).
     #[arg(long, default_value_t = OrbParams::default().features)]
     pub orb_features: i32,
+    /// What ORB looks at in OEKFM: photo, or released (the normalised input times 255 cast
+    /// to uint8, as the released code did).
+    #[arg(long, default_value = "photo")]
+    pub oekfm_input: OekfmInput,
     /// Skip the evaluation of the starting weights.
     #[arg(long)]
     pub no_initial_eval: bool,
@@ -72,6 +76,7 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     opts.device = parse_device(args.device.as_deref()).map_err(|e| anyhow!("--device: {e}"))?;
     opts.eval_at_start = !args.no_initial_eval;
     opts.orb.features = args.orb_features;
+    opts.oekfm_input = args.oekfm_input;
 
     let bar = indicatif::ProgressBar::new(0).with_style(
         indicatif::ProgressStyle::with_template("{bar:36} {pos}/{len} it {msg} [{elapsed_precise} < {eta}]")

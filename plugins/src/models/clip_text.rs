@@ -1,6 +1,7 @@
 //! The CLIP ViT-B/16 text transformer (Radford et al. 2021), prefix `aff_text_encoder.`, fed
 //! with prompt embeddings as in CoOp's `TextEncoder`: add `positional_embedding`, pre-norm
-//! residual blocks with causal multi-head attention (`attn.in_proj_weight`, `out_proj`) and a
+//! residual blocks with causal multi-head attention (`attn.in_proj_weight`, `out_proj`; one
+//! fused scaled-dot-product call with the causal mask built in) and a
 //! QuickGELU MLP (`mlp.c_fc`, `mlp.c_proj`), LayerNorm eps 1e-5, `ln_final`, the token at the
 //! end-of-text position, times `text_projection`.
 //!
@@ -10,9 +11,9 @@
 
 use super::ModelError;
 use super::config::TextConfig;
-use super::layers::{LayerNorm, Linear, TchResult, merge_heads, split_heads};
-use tch::nn::{self, Init};
-use tch::{Kind, Tensor};
+use super::layers::{LayerNorm, Linear, TchResult, Vars};
+use tch::Tensor;
+use tch::nn::Init;
 
 const LN_EPS: f64 = 1e-5;
 
@@ -29,18 +30,18 @@ struct ResidualBlock {
 }
 
 impl ResidualBlock {
-    fn new(vs: &nn::Path, cfg: &TextConfig) -> TchResult<Self> {
+    fn new(vs: &Vars, cfg: &TextConfig) -> TchResult<Self> {
         let attn = vs / "attn";
         let bound = 1.0 / (cfg.width as f64).sqrt();
         let mlp = vs / "mlp";
         Ok(Self {
             ln_1: LayerNorm::new(&(vs / "ln_1"), cfg.width, LN_EPS)?,
-            in_proj_weight: attn.f_var(
+            in_proj_weight: attn.var(
                 "in_proj_weight",
                 &[3 * cfg.width, cfg.width],
                 Init::Uniform { lo: -bound, up: bound },
             )?,
-            in_proj_bias: attn.f_var("in_proj_bias", &[3 * cfg.width], Init::Const(0.0))?,
+            in_proj_bias: attn.var("in_proj_bias", &[3 * cfg.width], Init::Const(0.0))?,
             out_proj: Linear::new(&(&attn / "out_proj"), cfg.width, cfg.width)?,
             ln_2: LayerNorm::new(&(vs / "ln_2"), cfg.width, LN_EPS)?,
             c_fc: Linear::new(&(&mlp / "c_fc"), cfg.width, cfg.mlp)?,
@@ -49,22 +50,23 @@ impl ResidualBlock {
         })
     }
 
-    fn attention(&self, x: &Tensor, mask: &Tensor) -> TchResult<Tensor> {
-        let qkv = x.f_linear(&self.in_proj_weight, Some(&self.in_proj_bias))?.f_chunk(3, -1)?;
-        let [q, k, v] = &qkv[..] else {
-            return Err(tch::TchError::Shape(format!("in_proj output split into {} parts", qkv.len())));
-        };
-        let d = x.size()[2] / self.heads;
-        let q = split_heads(q, self.heads)?.f_mul_scalar((d as f64).powf(-0.5))?;
-        let k = split_heads(k, self.heads)?;
-        let v = split_heads(v, self.heads)?;
-        let scores = q.f_matmul(&k.f_transpose(-2, -1)?)?.f_add(mask)?;
-        let out = scores.f_softmax(-1, None::<Kind>)?.f_matmul(&v)?;
-        self.out_proj.forward(&merge_heads(&out)?)
+    /// Causal multi-head attention as one fused scaled-dot-product call.
+    fn attention(&self, x: &Tensor) -> TchResult<Tensor> {
+        let size = x.size();
+        let (k, l, w) = (size[0], size[1], size[2]);
+        let d = w / self.heads;
+        let qkv = x
+            .f_linear(&self.in_proj_weight, Some(&self.in_proj_bias))?
+            .f_reshape([k, l, 3, self.heads, d])?
+            .f_permute([2, 0, 3, 1, 4])?;
+        let (q, key, v) = (qkv.f_select(0, 0)?, qkv.f_select(0, 1)?, qkv.f_select(0, 2)?);
+        let scale = (d as f64).powf(-0.5);
+        let out = Tensor::f_scaled_dot_product_attention(&q, &key, &v, None::<Tensor>, 0.0, true, scale, false)?;
+        self.out_proj.forward(&out.f_transpose(1, 2)?.f_reshape([k, l, w])?)
     }
 
-    fn forward(&self, x: &Tensor, mask: &Tensor) -> TchResult<Tensor> {
-        let x = x.f_add(&self.attention(&self.ln_1.forward(x)?, mask)?)?;
+    fn forward(&self, x: &Tensor) -> TchResult<Tensor> {
+        let x = x.f_add(&self.attention(&self.ln_1.forward(x)?)?)?;
         let h = self.c_fc.forward(&self.ln_2.forward(&x)?)?;
         let h = h.f_mul(&h.f_mul_scalar(1.702)?.f_sigmoid()?)?;
         x.f_add(&self.c_proj.forward(&h)?)
@@ -82,19 +84,19 @@ pub struct ClipText {
 }
 
 impl ClipText {
-    pub fn new(vs: &nn::Path, cfg: &TextConfig) -> TchResult<Self> {
+    pub fn new(vs: &Vars, cfg: &TextConfig) -> TchResult<Self> {
         let res = vs / "transformer" / "resblocks";
         let blocks = (0..cfg.layers).map(|i| ResidualBlock::new(&(&res / i), cfg)).collect::<TchResult<Vec<_>>>()?;
         let proj_std = (cfg.width as f64).powf(-0.5);
         Ok(Self {
             blocks,
-            positional_embedding: vs.f_var(
+            positional_embedding: vs.var(
                 "positional_embedding",
                 &[cfg.context_length, cfg.width],
                 Init::Randn { mean: 0.0, stdev: 0.01 },
             )?,
             ln_final: LayerNorm::new(&(vs / "ln_final"), cfg.width, LN_EPS)?,
-            text_projection: vs.f_var(
+            text_projection: vs.var(
                 "text_projection",
                 &[cfg.width, cfg.embed_dim],
                 Init::Randn { mean: 0.0, stdev: proj_std },
@@ -121,10 +123,9 @@ impl ClipText {
         }
         let len = last + 1;
         let x = prompts.f_narrow(1, 0, len)?.f_add(&self.positional_embedding.f_narrow(0, 0, len)?)?;
-        let mask = Tensor::f_full([len, len], f64::NEG_INFINITY, (x.kind(), x.device()))?.f_triu(1)?;
         let mut x = x;
         for block in &self.blocks {
-            x = block.forward(&x, &mask)?;
+            x = block.forward(&x)?;
         }
         let x = self.ln_final.forward(&x)?;
         let pooled = eot

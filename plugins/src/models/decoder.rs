@@ -12,8 +12,8 @@
 
 use super::ModelError;
 use super::config::{INPUT_SIZE, ModelConfig};
-use super::layers::{LayerNorm, Linear, TchResult, merge_heads, split_heads};
-use tch::nn::{self, Init};
+use super::layers::{LayerNorm, Linear, TchResult, Vars, merge_heads, split_heads};
+use tch::nn::Init;
 use tch::{Kind, Tensor};
 
 const LN_EPS: f64 = 1e-5;
@@ -54,13 +54,13 @@ struct DecoderLayer {
 }
 
 impl DecoderLayer {
-    fn new(vs: &nn::Path, cfg: &ModelConfig, unused_tensors: bool) -> TchResult<Self> {
+    fn new(vs: &Vars, cfg: &ModelConfig, unused_tensors: bool) -> TchResult<Self> {
         let c = cfg.dim;
         let a = vs / "multihead_attn";
         if unused_tensors {
             let sa = vs / "self_attn";
-            let _ = sa.f_var("in_proj_weight", &[3 * c, c], Init::Randn { mean: 0.0, stdev: 0.02 })?;
-            let _ = sa.f_var("in_proj_bias", &[3 * c], Init::Const(0.0))?;
+            let _ = sa.var("in_proj_weight", &[3 * c, c], Init::Randn { mean: 0.0, stdev: 0.02 })?;
+            let _ = sa.var("in_proj_bias", &[3 * c], Init::Const(0.0))?;
             Linear::new(&(&sa / "out_proj"), c, c)?;
             LayerNorm::new(&(vs / "norm1"), c, LN_EPS)?;
         }
@@ -96,7 +96,7 @@ pub struct ClsGuidedDecoder {
 impl ClsGuidedDecoder {
     /// Create the variables under `vs` (`seg_decoder/decoder`). With `unused_tensors`, also the
     /// stored but unused `self_attn` and `norm1` of each layer.
-    pub fn new(vs: &nn::Path, cfg: &ModelConfig, unused_tensors: bool) -> TchResult<Self> {
+    pub fn new(vs: &Vars, cfg: &ModelConfig, unused_tensors: bool) -> TchResult<Self> {
         let layers_vs = vs / "layers";
         let layers = (0..cfg.decoder_layers)
             .map(|i| DecoderLayer::new(&(&layers_vs / i), cfg, unused_tensors))

@@ -8,9 +8,8 @@
 
 use super::ModelError;
 use super::config::{INPUT_SIZE, ModelConfig};
-use super::layers::{Conv2d, GroupNorm, TchResult};
+use super::layers::{Conv2d, GroupNorm, TchResult, Vars};
 use tch::Tensor;
-use tch::nn;
 
 /// Constant added to the channel attention (0.5 in the paper, 0.6 in the checkpoints).
 pub const CHANNEL_OFFSET: f64 = 0.6;
@@ -32,7 +31,7 @@ pub struct DefoSem {
 }
 
 impl DefoSem {
-    pub fn new(vs: &nn::Path, cfg: &ModelConfig) -> TchResult<Self> {
+    pub fn new(vs: &Vars, cfg: &ModelConfig) -> TchResult<Self> {
         let lp = vs / "label_processor";
         let ca = vs / "channel_att";
         Ok(Self {

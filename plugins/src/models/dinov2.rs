@@ -8,9 +8,9 @@
 
 use super::ModelError;
 use super::config::DinoConfig;
-use super::layers::{Conv2d, LayerNorm, Linear, TchResult};
+use super::layers::{Conv2d, LayerNorm, Linear, TchResult, Vars};
 use std::sync::Mutex;
-use tch::nn::{self, Init};
+use tch::nn::Init;
 use tch::{Kind, Tensor};
 
 /// Offset DINOv2 adds to the patch-grid size before computing the resampling scale.
@@ -25,17 +25,18 @@ struct Attention {
 }
 
 impl Attention {
+    /// Fused scaled-dot-product attention (libtorch's flash kernel on the CPU): q, k and v
+    /// are strided views of the qkv projection, the (N, N) scores are never stored, and the
+    /// output comes back in (B, N, H, D) order, so merging the heads needs no copy.
     fn forward(&self, x: &Tensor) -> TchResult<Tensor> {
         let size = x.size();
         let (b, n, c) = (size[0], size[1], size[2]);
         let d = c / self.heads;
         let qkv = self.qkv.forward(x)?.f_reshape([b, n, 3, self.heads, d])?.f_permute([2, 0, 3, 1, 4])?;
-        let q = qkv.f_select(0, 0)?.f_mul_scalar((d as f64).powf(-0.5))?;
-        let k = qkv.f_select(0, 1)?;
-        let v = qkv.f_select(0, 2)?;
-        let attn = q.f_matmul(&k.f_transpose(-2, -1)?)?.f_softmax(-1, None::<Kind>)?;
-        let out = attn.f_matmul(&v)?.f_transpose(1, 2)?.f_reshape([b, n, c])?;
-        self.proj.forward(&out)
+        let (q, k, v) = (qkv.f_select(0, 0)?, qkv.f_select(0, 1)?, qkv.f_select(0, 2)?);
+        let scale = (d as f64).powf(-0.5);
+        let out = Tensor::f_scaled_dot_product_attention(&q, &k, &v, None::<Tensor>, 0.0, false, scale, false)?;
+        self.proj.forward(&out.f_transpose(1, 2)?.f_reshape([b, n, c])?)
     }
 }
 
@@ -51,7 +52,7 @@ struct Block {
 }
 
 impl Block {
-    fn new(vs: &nn::Path, cfg: &DinoConfig) -> TchResult<Self> {
+    fn new(vs: &Vars, cfg: &DinoConfig) -> TchResult<Self> {
         let attn = vs / "attn";
         let mlp = vs / "mlp";
         Ok(Self {
@@ -61,18 +62,20 @@ impl Block {
                 proj: Linear::new(&(&attn / "proj"), cfg.dim, cfg.dim)?,
                 heads: cfg.heads,
             },
-            ls1: (vs / "ls1").f_var("gamma", &[cfg.dim], Init::Const(1e-5))?,
+            ls1: (vs / "ls1").var("gamma", &[cfg.dim], Init::Const(1e-5))?,
             norm2: LayerNorm::new(&(vs / "norm2"), cfg.dim, LN_EPS)?,
             fc1: Linear::new(&(&mlp / "fc1"), cfg.dim, cfg.mlp)?,
             fc2: Linear::new(&(&mlp / "fc2"), cfg.mlp, cfg.dim)?,
-            ls2: (vs / "ls2").f_var("gamma", &[cfg.dim], Init::Const(1e-5))?,
+            ls2: (vs / "ls2").var("gamma", &[cfg.dim], Init::Const(1e-5))?,
         })
     }
 
+    /// `x + ls1 * attn(norm1(x))`, then `x + ls2 * mlp(norm2(x))`, each residual one fused
+    /// multiply-add.
     fn forward(&self, x: &Tensor) -> TchResult<Tensor> {
-        let x = x.f_add(&self.attn.forward(&self.norm1.forward(x)?)?.f_mul(&self.ls1)?)?;
+        let x = x.f_addcmul(&self.attn.forward(&self.norm1.forward(x)?)?, &self.ls1)?;
         let h = self.fc2.forward(&self.fc1.forward(&self.norm2.forward(&x)?)?.f_gelu("none")?)?;
-        x.f_add(&h.f_mul(&self.ls2)?)
+        x.f_addcmul(&h, &self.ls2)
     }
 }
 
@@ -102,22 +105,22 @@ pub struct DinoV2 {
 impl DinoV2 {
     /// Create the variables under `vs` (`dino_model`). With `unused_tensors`, also the stored
     /// but unused `mask_token`, so that a saved random model has every upstream name.
-    pub fn new(vs: &nn::Path, cfg: &DinoConfig, unused_tensors: bool) -> TchResult<Self> {
+    pub fn new(vs: &Vars, cfg: &DinoConfig, unused_tensors: bool) -> TchResult<Self> {
         let blocks_vs = vs / "blocks";
         let blocks = (0..cfg.depth).map(|i| Block::new(&(&blocks_vs / i), cfg)).collect::<TchResult<Vec<_>>>()?;
         let tokens = 1 + cfg.pos_grid * cfg.pos_grid;
         let init = Init::Randn { mean: 0.0, stdev: 0.02 };
         let model = Self {
             patch_embed: Conv2d::new(&(vs / "patch_embed" / "proj"), 3, cfg.dim, cfg.patch, cfg.patch, 0)?,
-            cls_token: vs.f_var("cls_token", &[1, 1, cfg.dim], init)?,
-            pos_embed: vs.f_var("pos_embed", &[1, tokens, cfg.dim], init)?,
+            cls_token: vs.var("cls_token", &[1, 1, cfg.dim], init)?,
+            pos_embed: vs.var("pos_embed", &[1, tokens, cfg.dim], init)?,
             blocks,
             norm: LayerNorm::new(&(vs / "norm"), cfg.dim, LN_EPS)?,
             cfg: cfg.clone(),
             pos_cache: Mutex::new(Vec::new()),
         };
         if unused_tensors {
-            let _ = vs.f_zeros_no_train("mask_token", &[1, cfg.dim])?;
+            let _ = vs.buffer("mask_token", &[1, cfg.dim])?;
         }
         Ok(model)
     }
@@ -160,6 +163,17 @@ impl DinoV2 {
         Ok(full)
     }
 
+    /// The patch embedding (a `patch` x `patch` convolution with the same stride) as one
+    /// matrix product: the image cut into (B, gh * gw, 3 * patch * patch) rows in the
+    /// convolution weight's (channel, row, column) order, times the flattened weight.
+    fn patch_tokens(&self, image: &Tensor, gh: i64, gw: i64) -> TchResult<Tensor> {
+        let (b, p, d) = (image.size()[0], self.cfg.patch, self.cfg.dim);
+        let image = image.f_narrow(2, 0, gh * p)?.f_narrow(3, 0, gw * p)?;
+        let rows =
+            image.f_reshape([b, 3, gh, p, gw, p])?.f_permute([0, 2, 4, 1, 3, 5])?.f_reshape([b, gh * gw, 3 * p * p])?;
+        rows.f_linear(&self.patch_embed.weight.f_reshape([d, 3 * p * p])?, Some(&self.patch_embed.bias))
+    }
+
     /// Outputs of the last `n` blocks, each through the final norm, oldest first.
     pub fn last_blocks(&self, image: &Tensor, n: i64) -> Result<Vec<BlockOutput>, ModelError> {
         let size = image.size();
@@ -167,7 +181,7 @@ impl DinoV2 {
             return Err(ModelError::Input(format!("DINOv2 expects (B, 3, H, W), got {size:?}")));
         }
         let (b, gh, gw) = (size[0], size[2] / self.cfg.patch, size[3] / self.cfg.patch);
-        let tokens = self.patch_embed.forward(&image.f_to_kind(self.kind())?)?.f_flatten(2, 3)?.f_transpose(1, 2)?;
+        let tokens = self.patch_tokens(&image.f_to_kind(self.kind())?, gh, gw)?;
         let cls = self.cls_token.f_expand([b, 1, self.cfg.dim], false)?;
         let mut x = Tensor::f_cat(&[cls, tokens], 1)?.f_add(&self.position_embedding(gh, gw)?)?;
         let first = self.blocks.len() as i64 - n;

@@ -1,14 +1,73 @@
 //! Building blocks of the grounding networks: linear, layer-norm, convolution and group-norm
-//! layers whose weights live in a tch `VarStore` under the PyTorch names `weight` and `bias`.
+//! layers whose weights live in a tch `VarStore` under the PyTorch names `weight` and `bias`,
+//! and [`Vars`], through which every block gets its variables: taken from a weight file as
+//! they are (see `weights::WeightSource`), or created with their random initialisation.
 //! Every forward uses the fallible `f_*` libtorch calls, so a shape mismatch comes back as an
 //! error instead of a panic. Random initialisation follows PyTorch's defaults (uniform
 //! +-1/sqrt(fan_in) for linear and convolution layers, ones and zeros for norms).
 
+use super::weights::WeightSource;
 use tch::nn::{self, Init};
 use tch::{TchError, Tensor};
 
 /// Result of a libtorch call.
 pub type TchResult<T> = Result<T, TchError>;
+
+/// A place in the variable tree (`dino_model.blocks.3.attn`), and where its variables come
+/// from: a weight file, or their initialisation.
+#[derive(Clone)]
+pub struct Vars<'a> {
+    path: nn::Path<'a>,
+    source: Option<&'a WeightSource<'a>>,
+}
+
+impl std::fmt::Debug for Vars<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Vars").field("path", &self.path.path("")).field("from_file", &self.source.is_some()).finish()
+    }
+}
+
+impl<'a> Vars<'a> {
+    /// The root of `vs`; variables come from `source` when given, else from their init.
+    pub fn root(vs: &'a nn::VarStore, source: Option<&'a WeightSource<'a>>) -> Self {
+        Self { path: vs.root(), source }
+    }
+
+    /// The sub-tree `name`.
+    pub fn sub<T: ToString>(&self, name: T) -> Self {
+        Self { path: self.path.sub(name), source: self.source }
+    }
+
+    /// A trainable variable: the stored tensor, or a new one initialised with `init`.
+    pub fn var(&self, name: &str, dims: &[i64], init: Init) -> TchResult<Tensor> {
+        match self.source {
+            Some(source) => Ok(self.path.add(name, source.take(&self.path.path(name), dims)?, true)),
+            None => self.path.f_var(name, dims, init),
+        }
+    }
+
+    /// A stored buffer that never trains: the stored tensor, or zeros.
+    pub fn buffer(&self, name: &str, dims: &[i64]) -> TchResult<Tensor> {
+        match self.source {
+            Some(source) => Ok(self.path.add(name, source.take(&self.path.path(name), dims)?, false)),
+            None => self.path.f_zeros_no_train(name, dims),
+        }
+    }
+}
+
+impl<'a, T: ToString> std::ops::Div<T> for Vars<'a> {
+    type Output = Vars<'a>;
+    fn div(self, name: T) -> Vars<'a> {
+        self.sub(name)
+    }
+}
+
+impl<'a, T: ToString> std::ops::Div<T> for &Vars<'a> {
+    type Output = Vars<'a>;
+    fn div(self, name: T) -> Vars<'a> {
+        self.sub(name)
+    }
+}
 
 fn fan_in_uniform(fan_in: i64) -> Init {
     let bound = 1.0 / (fan_in.max(1) as f64).sqrt();
@@ -23,10 +82,10 @@ pub struct Linear {
 }
 
 impl Linear {
-    pub fn new(vs: &nn::Path, in_dim: i64, out_dim: i64) -> TchResult<Self> {
+    pub fn new(vs: &Vars, in_dim: i64, out_dim: i64) -> TchResult<Self> {
         Ok(Self {
-            weight: vs.f_var("weight", &[out_dim, in_dim], fan_in_uniform(in_dim))?,
-            bias: vs.f_var("bias", &[out_dim], fan_in_uniform(in_dim))?,
+            weight: vs.var("weight", &[out_dim, in_dim], fan_in_uniform(in_dim))?,
+            bias: vs.var("bias", &[out_dim], fan_in_uniform(in_dim))?,
         })
     }
 
@@ -45,10 +104,10 @@ pub struct LayerNorm {
 }
 
 impl LayerNorm {
-    pub fn new(vs: &nn::Path, dim: i64, eps: f64) -> TchResult<Self> {
+    pub fn new(vs: &Vars, dim: i64, eps: f64) -> TchResult<Self> {
         Ok(Self {
-            weight: vs.f_var("weight", &[dim], Init::Const(1.0))?,
-            bias: vs.f_var("bias", &[dim], Init::Const(0.0))?,
+            weight: vs.var("weight", &[dim], Init::Const(1.0))?,
+            bias: vs.var("bias", &[dim], Init::Const(0.0))?,
             dim,
             eps,
         })
@@ -69,11 +128,11 @@ pub struct Conv2d {
 }
 
 impl Conv2d {
-    pub fn new(vs: &nn::Path, in_ch: i64, out_ch: i64, kernel: i64, stride: i64, padding: i64) -> TchResult<Self> {
+    pub fn new(vs: &Vars, in_ch: i64, out_ch: i64, kernel: i64, stride: i64, padding: i64) -> TchResult<Self> {
         let fan_in = in_ch * kernel * kernel;
         Ok(Self {
-            weight: vs.f_var("weight", &[out_ch, in_ch, kernel, kernel], fan_in_uniform(fan_in))?,
-            bias: vs.f_var("bias", &[out_ch], fan_in_uniform(fan_in))?,
+            weight: vs.var("weight", &[out_ch, in_ch, kernel, kernel], fan_in_uniform(fan_in))?,
+            bias: vs.var("bias", &[out_ch], fan_in_uniform(fan_in))?,
             stride,
             padding,
         })
@@ -93,10 +152,10 @@ pub struct GroupNorm {
 }
 
 impl GroupNorm {
-    pub fn new(vs: &nn::Path, groups: i64, channels: i64) -> TchResult<Self> {
+    pub fn new(vs: &Vars, groups: i64, channels: i64) -> TchResult<Self> {
         Ok(Self {
-            weight: vs.f_var("weight", &[channels], Init::Const(1.0))?,
-            bias: vs.f_var("bias", &[channels], Init::Const(0.0))?,
+            weight: vs.var("weight", &[channels], Init::Const(1.0))?,
+            bias: vs.var("bias", &[channels], Init::Const(0.0))?,
             groups,
         })
     }

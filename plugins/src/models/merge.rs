@@ -7,8 +7,8 @@
 use super::ModelError;
 use super::config::ModelConfig;
 use super::dinov2::BlockOutput;
-use super::layers::{LayerNorm, Linear, TchResult};
-use tch::nn::{self, Init};
+use super::layers::{LayerNorm, Linear, TchResult, Vars};
+use tch::nn::Init;
 use tch::{Kind, Tensor};
 
 const LN_EPS: f64 = 1e-5;
@@ -29,7 +29,7 @@ pub struct FeatureMerge {
 impl FeatureMerge {
     /// Create the variables at the model root (`lln_linear`, `lln_norm`, `merge_weight`,
     /// `embedder`, `lln_norm_1`, `linear_cls`).
-    pub fn new(root: &nn::Path, cfg: &ModelConfig) -> TchResult<Self> {
+    pub fn new(root: &Vars, cfg: &ModelConfig) -> TchResult<Self> {
         let d = cfg.dino.dim;
         let (lin, norm) = (root / "lln_linear", root / "lln_norm");
         let emb = root / "embedder";
@@ -38,11 +38,7 @@ impl FeatureMerge {
             lln_norm: (0..cfg.merge_layers)
                 .map(|i| LayerNorm::new(&(&norm / i), d, LN_EPS))
                 .collect::<TchResult<_>>()?,
-            merge_weight: root.f_var(
-                "merge_weight",
-                &[cfg.merge_layers],
-                Init::Const(1.0 / cfg.merge_layers as f64),
-            )?,
+            merge_weight: root.var("merge_weight", &[cfg.merge_layers], Init::Const(1.0 / cfg.merge_layers as f64))?,
             embedder_norm: LayerNorm::new(&(&emb / "norm"), d, LN_EPS)?,
             embedder_fc1: Linear::new(&(&emb / "fc1"), d, cfg.embed_hidden)?,
             embedder_fc2: Linear::new(&(&emb / "fc2"), cfg.embed_hidden, cfg.dim)?,

@@ -29,7 +29,7 @@ pub mod weights;
 pub use config::{DinoConfig, INPUT_SIZE, ModelConfig, ModelKind, TextConfig};
 pub use model::GroundingModel;
 pub use network::{GroundingNetwork, StageTimes, VisualFeatures};
-pub use oekfm::OrbParams;
+pub use oekfm::{OekfmInput, OrbParams};
 
 use std::path::PathBuf;
 

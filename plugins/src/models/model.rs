@@ -1,17 +1,20 @@
 //! A grounding model that owns its weights: the `VarStore` (names = upstream PyTorch names,
 //! so an optimizer can take the trainable subset by prefix), the assembled network, the
-//! affordance vocabulary and the precision. It loads a weight file, creates a randomly
-//! initialised model of any size (prompt buffers built from a random token embedding and the
-//! real CLIP BPE tokens) and saves itself as safetensors with metadata.
+//! affordance vocabulary and the precision. It loads a weight file (memory-mapped in fp32 on
+//! the CPU, converted once tensor by tensor in bf16; never initialised first), creates a
+//! randomly initialised model of any size (prompt buffers built from a random token embedding
+//! and the real CLIP BPE tokens) and saves itself as safetensors with metadata.
 
 use super::ModelError;
 use super::config::{ModelConfig, ModelKind};
+use super::layers::Vars;
 use super::network::GroundingNetwork;
 use super::tokenizer::ClipTokenizer;
-use super::weights::{self, FORMAT, WeightFile};
+use super::weights::{self, FORMAT, WeightFile, WeightSource, WeightsHash};
 use agdo_core::Precision;
 use std::collections::HashMap;
 use std::path::Path;
+use std::sync::Arc;
 use tch::{Device, Kind, Tensor, nn};
 
 /// Name prefixes of the parts trained by the released recipe (everything else is frozen:
@@ -29,7 +32,16 @@ pub struct GroundingModel {
     network: GroundingNetwork,
     affordances: Vec<String>,
     precision: Precision,
-    weights_hash: Option<String>,
+    weights_hash: Option<Arc<WeightsHash>>,
+    mapped: bool,
+}
+
+/// The tensor kind of a precision.
+pub fn precision_kind(precision: Precision) -> Kind {
+    match precision {
+        Precision::Fp32 => Kind::Float,
+        Precision::Bf16 => Kind::BFloat16,
+    }
 }
 
 impl GroundingModel {
@@ -51,12 +63,14 @@ impl GroundingModel {
             });
         }
         let vs = nn::VarStore::new(device);
-        let network = GroundingNetwork::new(&vs.root(), &cfg, &affordances, &ClipTokenizer::new(), false)?;
-        weights::copy_into(&vs, &file)?;
-        let mut model =
-            Self { vs, network, affordances, precision: Precision::Fp32, weights_hash: Some(file.sha256()) };
-        model.set_precision(precision);
-        tracing::debug!(kind = kind.name(), tensors = model.vs.len(), "weights loaded");
+        let source = WeightSource::new(&file, precision_kind(precision), device)?;
+        let mapped = source.is_mapped();
+        let network =
+            GroundingNetwork::new(&Vars::root(&vs, Some(&source)), &cfg, &affordances, &ClipTokenizer::new(), false)?;
+        source.finish()?;
+        let weights_hash = Some(Arc::new(WeightsHash::new(path)));
+        let model = Self { vs, network, affordances, precision, weights_hash, mapped };
+        tracing::debug!(kind = kind.name(), tensors = model.vs.len(), mapped, "weights loaded");
         Ok(model)
     }
 
@@ -67,11 +81,12 @@ impl GroundingModel {
         tch::manual_seed(seed);
         let tokenizer = ClipTokenizer::new();
         let vs = nn::VarStore::new(device);
-        let network = GroundingNetwork::new(&vs.root(), cfg, affordances, &tokenizer, true)?;
+        let network = GroundingNetwork::new(&Vars::root(&vs, None), cfg, affordances, &tokenizer, true)?;
         let token_embedding =
             Tensor::f_randn([CLIP_VOCAB, cfg.text.width], (Kind::Float, device))?.f_mul_scalar(0.02)?;
         network.prompt_learner.fill_from_token_embedding(&token_embedding, affordances, &tokenizer)?;
-        Ok(Self { vs, network, affordances: affordances.to_vec(), precision: Precision::Fp32, weights_hash: None })
+        let affordances = affordances.to_vec();
+        Ok(Self { vs, network, affordances, precision: Precision::Fp32, weights_hash: None, mapped: false })
     }
 
     /// Save every tensor (f32) with metadata: format, model kind, affordances, head counts.
@@ -132,9 +147,19 @@ impl GroundingModel {
         self.network.kind()
     }
 
-    /// SHA-256 of the weight file this model was loaded from.
+    /// SHA-256 of the weight file this model was loaded from (computed on first use).
     pub fn weights_hash(&self) -> Option<&str> {
-        self.weights_hash.as_deref()
+        self.weights_hash.as_ref().and_then(|h| h.get())
+    }
+
+    /// The lazily computed hash, to share with an adapter.
+    pub fn weights_hash_handle(&self) -> Option<Arc<WeightsHash>> {
+        self.weights_hash.clone()
+    }
+
+    /// Whether the weights are views into the memory-mapped weight file (fp32 on the CPU).
+    pub fn is_mapped(&self) -> bool {
+        self.mapped
     }
 
     pub fn var_store(&self) -> &nn::VarStore {

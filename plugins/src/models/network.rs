@@ -12,11 +12,11 @@ use super::config::{ModelConfig, ModelKind};
 use super::decoder::{self, ClsGuidedDecoder};
 use super::defosem::DefoSem;
 use super::dinov2::DinoV2;
-use super::layers::{LayerNorm, TchResult};
+use super::layers::{LayerNorm, TchResult, Vars};
 use super::merge::FeatureMerge;
 use super::prompt::PromptLearner;
 use super::tokenizer::ClipTokenizer;
-use tch::{Kind, Tensor, nn};
+use tch::{Kind, Tensor};
 
 /// Output of the visual stage for a batch of images.
 #[derive(Debug)]
@@ -115,7 +115,7 @@ impl GroundingNetwork {
     /// order) give the end-of-text positions. With `unused_tensors`, also the stored but
     /// unused upstream tensors (`mask_token`, decoder `self_attn` / `norm1`).
     pub fn new(
-        root: &nn::Path,
+        root: &Vars,
         cfg: &ModelConfig,
         affordances: &[String],
         tokenizer: &ClipTokenizer,

@@ -5,9 +5,12 @@
 //! the image, clipped to [0, 2]; M' = 1 + (M - min M) / (max M - min M + 1e-8) lies in [1, 2]
 //! and the refined heatmap is clamp(M' * heat, 0, 1).
 //!
-//! Known difference: the released code ran ORB on the ImageNet-normalised tensor times 255
-//! cast to uint8 (values wrap); here ORB runs on the photo itself. Fixed keypoints can be
-//! given instead of ORB (parity tests, replay).
+//! What ORB looks at ([`OekfmInput`]): by default the photo itself (`photo`). The released
+//! code ran it on the ImageNet-normalised network input times 255 cast to uint8, the values
+//! truncated toward zero and wrapped modulo 256 as a C cast does (`released`, see
+//! [`released_image`]), with its 600 features: that mode re-scores published checkpoints the
+//! way their tables were made. Fixed keypoints can be given instead of ORB (parity tests,
+//! replay).
 
 use super::ModelError;
 use opencv::core::{KeyPoint, Mat, Vec3b, Vector, no_array};
@@ -33,6 +36,65 @@ impl Default for OrbParams {
     fn default() -> Self {
         Self { features: 600, scale_factor: 1.2, levels: 8 }
     }
+}
+
+/// The picture ORB looks at in OEKFM.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum OekfmInput {
+    /// The 224x224 photo.
+    #[default]
+    Photo,
+    /// The normalised network input times 255 cast to uint8, as the released code did.
+    Released,
+}
+
+impl OekfmInput {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Photo => "photo",
+            Self::Released => "released",
+        }
+    }
+}
+
+impl std::str::FromStr for OekfmInput {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "photo" => Ok(Self::Photo),
+            "released" => Ok(Self::Released),
+            other => Err(format!("unknown OEKFM input `{other}` (expected photo or released)")),
+        }
+    }
+}
+
+impl std::fmt::Display for OekfmInput {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// The 8-bit RGB picture the released code gave ORB: every value of the ImageNet-normalised
+/// (1, 3, H, W) input times 255 in f32, truncated toward zero and wrapped modulo 256
+/// (`(x * 255).astype(uint8)` on x86: -1.7 becomes 255, 300.2 becomes 44).
+pub fn released_image(normalised: &Tensor) -> Result<image::RgbImage, ModelError> {
+    let (h, w) = match normalised.size().as_slice() {
+        [1, 3, h, w] => (*h, *w),
+        other => return Err(ModelError::Input(format!("expected a (1, 3, H, W) input tensor, got {other:?}"))),
+    };
+    let hwc = normalised
+        .f_to_kind(Kind::Float)?
+        .f_squeeze_dim(0)?
+        .f_permute([1, 2, 0])?
+        .f_contiguous()?
+        .f_to(tch::Device::Cpu)?;
+    let n = (h * w * 3) as usize;
+    let mut values = vec![0f32; n];
+    hwc.f_copy_data(&mut values, n)?;
+    // `as i32` truncates toward zero (the values stay far inside i32), `as u8` wraps.
+    let bytes = values.iter().map(|&v| (v * 255.0) as i32 as u8).collect();
+    image::RgbImage::from_raw(w as u32, h as u32, bytes)
+        .ok_or_else(|| ModelError::Input("image buffer has the wrong size".into()))
 }
 
 /// ORB keypoint positions (x, y) on the grayscale version of an 8-bit RGB image.
@@ -115,6 +177,15 @@ mod tests {
         assert!(m.iter().all(|&v| (1.0..=2.0).contains(&v)));
         let none = keypoint_map(&[], 8, 8);
         assert!(none.iter().all(|&v| v == 1.0));
+    }
+
+    #[test]
+    fn released_image_truncates_and_wraps_like_a_c_cast() {
+        let values = [-1.7f32 / 255.0, 300.2 / 255.0, 0.5 / 255.0, 2.0];
+        let t = Tensor::from_slice(&[values, values, values].concat()).reshape([1, 3, 1, 4]);
+        let img = released_image(&t).unwrap();
+        let reds: Vec<u8> = (0..4).map(|x| img.get_pixel(x, 0).0[0]).collect();
+        assert_eq!(reds, vec![255, 44, 0, 254]);
     }
 
     #[test]

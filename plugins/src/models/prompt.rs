@@ -7,9 +7,9 @@
 
 use super::ModelError;
 use super::config::{ModelConfig, ModelKind};
-use super::layers::{Linear, TchResult};
+use super::layers::{Linear, TchResult, Vars};
 use super::tokenizer::ClipTokenizer;
-use tch::nn::{self, Init};
+use tch::nn::Init;
 use tch::{Kind, Tensor};
 
 /// CoOp or CoCoOp prompt learner.
@@ -26,7 +26,7 @@ pub struct PromptLearner {
 impl PromptLearner {
     /// Create the variables under `vs` (`prompt_learner`); the prefix and suffix are
     /// non-trainable buffers, as in the checkpoint.
-    pub fn new(vs: &nn::Path, cfg: &ModelConfig) -> TchResult<Self> {
+    pub fn new(vs: &Vars, cfg: &ModelConfig) -> TchResult<Self> {
         let (k, w, n) = (cfg.n_affordances, cfg.text.width, cfg.n_ctx);
         let meta_net = match cfg.kind {
             ModelKind::OsAgdo => {
@@ -39,10 +39,10 @@ impl PromptLearner {
             ModelKind::Ooal => None,
         };
         Ok(Self {
-            ctx: vs.f_var("ctx", &[n, w], Init::Randn { mean: 0.0, stdev: 0.02 })?,
+            ctx: vs.var("ctx", &[n, w], Init::Randn { mean: 0.0, stdev: 0.02 })?,
             meta_net,
-            token_prefix: vs.f_zeros_no_train("token_prefix", &[k, 1, w])?,
-            token_suffix: vs.f_zeros_no_train("token_suffix", &[k, cfg.text.context_length - 1 - n, w])?,
+            token_prefix: vs.buffer("token_prefix", &[k, 1, w])?,
+            token_suffix: vs.buffer("token_suffix", &[k, cfg.text.context_length - 1 - n, w])?,
             n_ctx: n,
         })
     }

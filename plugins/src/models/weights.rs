@@ -1,21 +1,36 @@
 //! Weight files: safetensors with the upstream PyTorch names (as written by
 //! `tools/export_checkpoint.py`, `tools/export_backbones.py` or [`save_var_store`]) and
 //! metadata `model` (`os-agdo` / `ooal`), `affordances` (a JSON list in channel order; the
-//! AGDDO15 list when absent) and the head / group counts. Loading checks every variable of the
-//! model against the file and lists all missing and mis-shaped tensors at once; stored tensors
-//! the model does not use (the decoder's `self_attn` / `norm1`, `mask_token`) are accepted.
+//! AGDDO15 list when absent) and the head / group counts.
+//!
+//! Opening a file reads its header only. A model takes its variables from a [`WeightSource`]
+//! as it builds them, so no variable is ever initialised and then overwritten: in fp32 on the
+//! CPU the file is memory-mapped by libtorch (private, read-only pages) and every variable is a
+//! view into the mapping, so the page cache holds the only copy of the weights; in another
+//! precision or on another device each tensor is read on its own and converted once. Every
+//! variable of the model is checked against the file and all missing and mis-shaped tensors
+//! are listed at once; stored tensors the model does not use (the decoder's `self_attn` /
+//! `norm1`, `mask_token`, training state) are accepted. The SHA-256 of the file is computed on
+//! first use, not at load.
 
 use super::ModelError;
 use super::config::ModelKind;
-use safetensors::{Dtype, SafeTensors, View};
+use safetensors::tensor::Metadata;
+use safetensors::{Dtype, View};
 use sha2::{Digest, Sha256};
 use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};
+use std::io::Read;
+use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
-use tch::{Kind, Tensor, nn};
+use std::sync::{Mutex, OnceLock};
+use tch::{Device, Kind, TchError, Tensor, nn};
 
 /// Format tag written into the metadata.
 pub const FORMAT: &str = "agdo-grounding-1";
+
+/// Largest header a weight file may have (the safetensors limit).
+const MAX_HEADER: u64 = 100_000_000;
 
 #[derive(Debug, Clone)]
 struct StoredTensor {
@@ -25,11 +40,24 @@ struct StoredTensor {
     end: usize,
 }
 
-/// A safetensors weight file read into memory.
+/// The libtorch kind of a stored dtype.
+fn kind_of(dtype: Dtype) -> Option<Kind> {
+    match dtype {
+        Dtype::F32 => Some(Kind::Float),
+        Dtype::F16 => Some(Kind::Half),
+        Dtype::BF16 => Some(Kind::BFloat16),
+        Dtype::F64 => Some(Kind::Double),
+        Dtype::I64 => Some(Kind::Int64),
+        Dtype::U8 => Some(Kind::Uint8),
+        _ => None,
+    }
+}
+
+/// An indexed safetensors weight file (its header; tensors are read or mapped on demand).
 pub struct WeightFile {
     pub path: PathBuf,
-    bytes: Vec<u8>,
-    data_start: usize,
+    len: u64,
+    data_start: u64,
     tensors: BTreeMap<String, StoredTensor>,
     metadata: HashMap<String, String>,
 }
@@ -41,12 +69,29 @@ impl std::fmt::Debug for WeightFile {
 }
 
 impl WeightFile {
-    /// Read and index a safetensors file.
+    /// Read and check the header of a safetensors file.
     pub fn open(path: &Path) -> Result<Self, ModelError> {
         let read_err = |reason: String| ModelError::Read { path: path.to_owned(), reason };
-        let bytes = std::fs::read(path).map_err(|e| read_err(e.to_string()))?;
-        let (header_len, meta) =
-            SafeTensors::read_metadata(&bytes).map_err(|e| read_err(format!("not a safetensors file: {e}")))?;
+        let mut file = std::fs::File::open(path).map_err(|e| read_err(e.to_string()))?;
+        let len = file.metadata().map_err(|e| read_err(e.to_string()))?.len();
+        let mut n = [0u8; 8];
+        file.read_exact(&mut n).map_err(|_| read_err("not a safetensors file: shorter than its header".into()))?;
+        let header_len = u64::from_le_bytes(n);
+        if header_len > MAX_HEADER || 8 + header_len > len {
+            return Err(read_err(format!("not a safetensors file: a {header_len}-byte header in {len} bytes")));
+        }
+        let mut header = vec![0u8; header_len as usize];
+        file.read_exact(&mut header).map_err(|e| read_err(e.to_string()))?;
+        let meta: Metadata =
+            serde_json::from_slice(&header).map_err(|e| read_err(format!("not a safetensors file: {e}")))?;
+        let data_start = 8 + header_len;
+        if data_start + meta.data_len() as u64 != len {
+            return Err(read_err(format!(
+                "the header describes {} bytes of tensors but the file holds {}",
+                meta.data_len(),
+                len - data_start
+            )));
+        }
         let mut tensors = BTreeMap::new();
         for (name, info) in meta.tensors() {
             let shape = info.shape.iter().map(|&d| d as i64).collect();
@@ -54,7 +99,7 @@ impl WeightFile {
             tensors.insert(name, StoredTensor { dtype: info.dtype, shape, start, end });
         }
         let metadata = meta.metadata().clone().unwrap_or_default();
-        Ok(Self { path: path.to_owned(), data_start: 8 + header_len, bytes, tensors, metadata })
+        Ok(Self { path: path.to_owned(), len, data_start, tensors, metadata })
     }
 
     /// Stored tensor names and shapes.
@@ -67,35 +112,48 @@ impl WeightFile {
         &self.metadata
     }
 
-    /// SHA-256 of the whole file, hex.
-    pub fn sha256(&self) -> String {
-        Sha256::digest(&self.bytes).iter().map(|b| format!("{b:02x}")).collect()
+    /// Size of the file in bytes.
+    pub fn len(&self) -> u64 {
+        self.len
     }
 
-    /// One stored tensor on the CPU in its stored kind.
-    pub fn tensor(&self, name: &str) -> Result<Tensor, ModelError> {
+    /// Whether the file holds no tensor data.
+    pub fn is_empty(&self) -> bool {
+        self.len == self.data_start
+    }
+
+    /// SHA-256 of the whole file, hex (reads the file).
+    pub fn sha256(&self) -> Result<String, ModelError> {
+        sha256_file(&self.path)
+    }
+
+    fn stored(&self, name: &str) -> Result<(&StoredTensor, Kind), ModelError> {
         let t = self
             .tensors
             .get(name)
             .ok_or_else(|| ModelError::WeightsMismatch { missing: vec![name.to_owned()], misshaped: vec![] })?;
-        let kind = match t.dtype {
-            Dtype::F32 => Kind::Float,
-            Dtype::F16 => Kind::Half,
-            Dtype::BF16 => Kind::BFloat16,
-            Dtype::F64 => Kind::Double,
-            Dtype::I64 => Kind::Int64,
-            Dtype::U8 => Kind::Uint8,
-            other => {
-                return Err(ModelError::Read {
-                    path: self.path.clone(),
-                    reason: format!("tensor {name} has unsupported dtype {other:?}"),
-                });
-            }
-        };
-        let data = self.bytes.get(self.data_start + t.start..self.data_start + t.end).ok_or_else(|| {
-            ModelError::Read { path: self.path.clone(), reason: format!("tensor {name} lies outside the file") }
+        let kind = kind_of(t.dtype).ok_or_else(|| ModelError::Read {
+            path: self.path.clone(),
+            reason: format!("tensor {name} has unsupported dtype {:?}", t.dtype),
         })?;
-        Ok(Tensor::f_from_data_size(data, &t.shape, kind)?)
+        Ok((t, kind))
+    }
+
+    /// The bytes of one stored tensor, read from the file.
+    fn read_bytes(&self, file: &std::fs::File, name: &str, t: &StoredTensor) -> Result<Vec<u8>, ModelError> {
+        let mut data = vec![0u8; t.end - t.start];
+        file.read_exact_at(&mut data, self.data_start + t.start as u64)
+            .map_err(|e| ModelError::Read { path: self.path.clone(), reason: format!("reading tensor {name}: {e}") })?;
+        Ok(data)
+    }
+
+    /// One stored tensor on the CPU in its stored kind (read from the file).
+    pub fn tensor(&self, name: &str) -> Result<Tensor, ModelError> {
+        let (t, kind) = self.stored(name)?;
+        let file = std::fs::File::open(&self.path)
+            .map_err(|e| ModelError::Read { path: self.path.clone(), reason: e.to_string() })?;
+        let data = self.read_bytes(&file, name, t)?;
+        Ok(Tensor::f_from_data_size(&data, &t.shape, kind)?)
     }
 
     /// The model kind: metadata `model`, else OS-AGDO when DefoSEM tensors are stored.
@@ -138,33 +196,159 @@ impl WeightFile {
     }
 }
 
-/// Copy the file's tensors into every variable of `vs`, after checking names and shapes.
-pub fn copy_into(vs: &nn::VarStore, file: &WeightFile) -> Result<(), ModelError> {
-    let vars: BTreeMap<String, Tensor> = vs.variables().into_iter().collect();
-    let mut missing = Vec::new();
-    let mut misshaped = Vec::new();
-    for (name, var) in &vars {
-        match file.tensors.get(name) {
-            None => missing.push(name.clone()),
-            Some(t) if t.shape != var.size() => {
-                misshaped.push(format!("{name}: stored {:?}, expected {:?}", t.shape, var.size()));
+/// SHA-256 of a file, hex, read in 1 MiB pieces.
+pub fn sha256_file(path: &Path) -> Result<String, ModelError> {
+    let err = |e: std::io::Error| ModelError::Read { path: path.to_owned(), reason: e.to_string() };
+    let mut file = std::fs::File::open(path).map_err(err)?;
+    let mut hasher = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = file.read(&mut buf).map_err(err)?;
+        if n == 0 {
+            break;
+        }
+        hasher.update(&buf[..n]);
+    }
+    Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// The SHA-256 of a weight file, computed on first use (hashing 0.5 GB takes a while).
+#[derive(Debug)]
+pub struct WeightsHash {
+    path: PathBuf,
+    value: OnceLock<Option<String>>,
+}
+
+impl WeightsHash {
+    pub fn new(path: &Path) -> Self {
+        Self { path: path.to_owned(), value: OnceLock::new() }
+    }
+
+    /// The hash, or `None` when the file can no longer be read.
+    pub fn get(&self) -> Option<&str> {
+        self.value
+            .get_or_init(|| match sha256_file(&self.path) {
+                Ok(h) => Some(h),
+                Err(e) => {
+                    tracing::warn!(error = %e, "weights hash");
+                    None
+                }
+            })
+            .as_deref()
+    }
+}
+
+/// What a model asked of a source that the file could not give.
+#[derive(Debug, Default)]
+struct Problems {
+    missing: Vec<String>,
+    misshaped: Vec<String>,
+    unreadable: Vec<String>,
+}
+
+/// How a source gets at the tensor bytes.
+enum Access {
+    /// The whole file as one u8 tensor, memory-mapped by libtorch (private mapping).
+    Mapped(Tensor),
+    /// Positional reads, one tensor at a time.
+    Read(std::fs::File),
+}
+
+/// The variables of a model being built, taken from a weight file: floating tensors in
+/// `kind` on `device`. See the module documentation.
+pub struct WeightSource<'f> {
+    file: &'f WeightFile,
+    kind: Kind,
+    device: Device,
+    access: Access,
+    problems: Mutex<Problems>,
+}
+
+impl<'f> WeightSource<'f> {
+    /// A source giving floating tensors in `kind` on `device`: mapped for fp32 on the CPU,
+    /// read and converted tensor by tensor otherwise.
+    pub fn new(file: &'f WeightFile, kind: Kind, device: Device) -> Result<Self, ModelError> {
+        let read_err = |reason: String| ModelError::Read { path: file.path.clone(), reason };
+        let mapped = match (kind, device, file.path.to_str()) {
+            (Kind::Float, Device::Cpu, Some(path)) if file.len > 0 => {
+                Some(Tensor::f_from_file(path, false, Some(file.len as i64), (Kind::Uint8, Device::Cpu))?)
             }
-            Some(_) => {}
+            _ => None,
+        };
+        let access = match mapped {
+            Some(t) => Access::Mapped(t),
+            None => Access::Read(std::fs::File::open(&file.path).map_err(|e| read_err(e.to_string()))?),
+        };
+        Ok(Self { file, kind, device, access, problems: Mutex::new(Problems::default()) })
+    }
+
+    /// Whether the variables are views into the memory-mapped file.
+    pub fn is_mapped(&self) -> bool {
+        matches!(self.access, Access::Mapped(_))
+    }
+
+    fn note(&self, f: impl FnOnce(&mut Problems)) {
+        if let Ok(mut p) = self.problems.lock() {
+            f(&mut p);
         }
     }
-    if !missing.is_empty() || !misshaped.is_empty() {
-        return Err(ModelError::WeightsMismatch { missing, misshaped });
+
+    /// The stored tensor `name` with shape `dims`, floating kinds converted to the source's
+    /// kind. A missing, mis-shaped or unreadable tensor is noted (see [`Self::finish`]) and an
+    /// uninitialised placeholder of the asked shape is returned, so that building goes on and
+    /// every problem is listed at once.
+    pub fn take(&self, name: &str, dims: &[i64]) -> Result<Tensor, TchError> {
+        let placeholder = || Tensor::f_empty(dims, (self.kind, self.device));
+        let Some(t) = self.file.tensors.get(name) else {
+            self.note(|p| p.missing.push(name.to_owned()));
+            return placeholder();
+        };
+        if t.shape != dims {
+            self.note(|p| p.misshaped.push(format!("{name}: stored {:?}, expected {dims:?}", t.shape)));
+            return placeholder();
+        }
+        let Some(stored) = kind_of(t.dtype) else {
+            self.note(|p| p.unreadable.push(format!("{name}: unsupported dtype {:?}", t.dtype)));
+            return placeholder();
+        };
+        let floating = matches!(stored, Kind::Float | Kind::Half | Kind::BFloat16 | Kind::Double);
+        let want = if floating { self.kind } else { stored };
+        let numel: i64 = dims.iter().product();
+        if numel == 0 {
+            return Tensor::f_zeros(dims, (want, self.device));
+        }
+        let tensor = match &self.access {
+            Access::Mapped(whole) => {
+                let offset = self.file.data_start + t.start as u64;
+                let bytes = whole.f_narrow(0, offset as i64, (t.end - t.start) as i64)?;
+                // A view needs the offset aligned to the element size; else copy to a fresh buffer.
+                let bytes =
+                    if offset % stored.elt_size_in_bytes() as u64 == 0 { bytes } else { bytes.f_detach_copy()? };
+                bytes.f_view_dtype(stored)?.f_view(dims)?
+            }
+            Access::Read(file) => match self.file.read_bytes(file, name, t) {
+                Ok(data) => Tensor::f_from_data_size(&data, dims, stored)?,
+                Err(e) => {
+                    self.note(|p| p.unreadable.push(e.to_string()));
+                    return placeholder();
+                }
+            },
+        };
+        tensor.f_to_kind(want)?.f_to(self.device)
     }
-    let _guard = tch::no_grad_guard();
-    for (name, var) in &vars {
-        let stored = file.tensor(name)?.f_to_kind(var.kind())?.f_to(var.device())?;
-        var.shallow_clone().f_copy_(&stored)?;
+
+    /// Everything that could not be taken, as one error naming every tensor.
+    pub fn finish(self) -> Result<(), ModelError> {
+        let p = self.problems.into_inner().unwrap_or_default();
+        if let Some(first) = p.unreadable.first() {
+            return Err(ModelError::Read { path: self.file.path.clone(), reason: first.clone() });
+        }
+        if p.missing.is_empty() && p.misshaped.is_empty() {
+            Ok(())
+        } else {
+            Err(ModelError::WeightsMismatch { missing: p.missing, misshaped: p.misshaped })
+        }
     }
-    let unused: Vec<&String> = file.tensors.keys().filter(|k| !vars.contains_key(*k)).collect();
-    if !unused.is_empty() {
-        tracing::debug!(count = unused.len(), names = ?unused, "stored tensors the model does not use");
-    }
-    Ok(())
 }
 
 /// Tensor bytes for the safetensors writer.

@@ -17,10 +17,10 @@ pub mod checkpoint;
 pub mod optim;
 mod trainer;
 
-pub use trainer::train;
+pub use trainer::{Batch, batch_loss, train, train_step, trainable_params};
 
 use crate::models::model::TRAINABLE_PREFIXES;
-use crate::models::{ModelConfig, ModelError, ModelKind, OrbParams};
+use crate::models::{ModelConfig, ModelError, ModelKind, OekfmInput, OrbParams};
 use agdo_core::eval::{EvalError, EvalReport, GroupScore};
 use std::path::PathBuf;
 
@@ -154,6 +154,8 @@ pub struct TrainOptions {
     /// Evaluate the starting weights before the first iteration (not when resuming).
     pub eval_at_start: bool,
     pub orb: OrbParams,
+    /// What ORB looks at in OEKFM, in training and in the evaluations.
+    pub oekfm_input: OekfmInput,
 }
 
 impl TrainOptions {
@@ -172,6 +174,7 @@ impl TrainOptions {
             device: tch::Device::Cpu,
             eval_at_start: true,
             orb: OrbParams::default(),
+            oekfm_input: OekfmInput::Photo,
         }
     }
 }

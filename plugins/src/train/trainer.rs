@@ -1,5 +1,7 @@
 //! The training loop of the one-shot recipe (see the module above): one augmented one-shot
-//! example per iteration, BCE on all K maps, a Nesterov SGD step at the cosine learning rate,
+//! example per iteration, BCE on all K maps, a Nesterov SGD step at the cosine learning rate
+//! ([`train_step`], also what the train-step parity test against the PyTorch reference
+//! trainer of `tools/reference/train_step.py` runs),
 //! and at every evaluation point a checkpoint (`last.safetensors`) that is loaded back through
 //! the grounding plugin and scored on the test split, the best by KLD copied to
 //! `best.safetensors`. Every evaluation is appended to `train_log.jsonl` and written in full to
@@ -9,11 +11,11 @@ use super::augment::{CropFlip, PreparedExample, example_for_iteration};
 use super::checkpoint::{self, TrainState};
 use super::optim::{LEARNING_RATE, NesterovSgd, cosine_lr};
 use super::{
-    BEST_CHECKPOINT, DEFAULT_ITERATIONS, EvalPoint, Init, LAST_CHECKPOINT, LOG_FILE, TrainError, TrainEvent,
+    BEST_CHECKPOINT, DEFAULT_ITERATIONS, EvalPoint, Init, LAST_CHECKPOINT, LOG_FILE, Recipe, TrainError, TrainEvent,
     TrainOptions, TrainSummary,
 };
 use crate::learned::LearnedPlugin;
-use crate::models::{GroundingModel, ModelKind, oekfm};
+use crate::models::{GroundingModel, ModelKind, OekfmInput, oekfm};
 use agdo_core::dataset::{CHANNELS, Dataset};
 use agdo_core::eval::{self, EvalReport};
 use agdo_core::vocab::AGDDO15_AFFORDANCES;
@@ -111,23 +113,70 @@ fn start(opts: &TrainOptions) -> Result<(GroundingModel, TrainState, BTreeMap<St
     Ok((model, state, momentum))
 }
 
-/// BCE between all K maps (after OEKFM for OS-AGDO) and the labels of one augmented example.
-fn loss_of(
+/// One training input: a normalised image (1, 3, 224, 224), its label maps (1, K, 224, 224)
+/// in [0, 1], and OEKFM's keypoints (OS-AGDO).
+#[derive(Debug)]
+pub struct Batch {
+    pub image: Tensor,
+    pub labels: Tensor,
+    pub keypoints: Vec<[f32; 2]>,
+}
+
+/// The batch of one augmented example: its crop and flip, ORB on the picture `oekfm_input`
+/// names (OS-AGDO only).
+fn batch_of(
     model: &GroundingModel,
     example: &PreparedExample,
     cf: CropFlip,
-    state: &TrainState,
     opts: &TrainOptions,
-) -> Result<Tensor, TrainError> {
+) -> Result<Batch, TrainError> {
     let aug = example.augment(cf)?;
+    let keypoints = match (model.kind(), opts.oekfm_input) {
+        (ModelKind::Ooal, _) => Vec::new(),
+        (ModelKind::OsAgdo, OekfmInput::Photo) => oekfm::orb_keypoints(&aug.rgb, &opts.orb)?,
+        (ModelKind::OsAgdo, OekfmInput::Released) => {
+            oekfm::orb_keypoints(&oekfm::released_image(&aug.image)?, &opts.orb)?
+        }
+    };
+    Ok(Batch { image: aug.image, labels: aug.labels, keypoints })
+}
+
+/// BCE between all K maps (after OEKFM for OS-AGDO) and the labels; DefoSEM is fed the labels
+/// when the recipe says so.
+pub fn batch_loss(model: &GroundingModel, batch: &Batch, recipe: Recipe) -> Result<Tensor, TrainError> {
     let channels: Vec<i64> = (0..model.config().n_affordances).collect();
-    let label = state.recipe.feeds_ground_truth().then_some(&aug.labels);
-    let heat = model.network().forward(&aug.image, &channels, label)?;
+    let label = recipe.feeds_ground_truth().then_some(&batch.labels);
+    let heat = model.network().forward(&batch.image, &channels, label)?;
     let pred = match model.kind() {
-        ModelKind::OsAgdo => oekfm::refine(&heat, &oekfm::orb_keypoints(&aug.rgb, &opts.orb)?)?,
+        ModelKind::OsAgdo => oekfm::refine(&heat, &batch.keypoints)?,
         ModelKind::Ooal => heat,
     };
-    Ok(pred.f_binary_cross_entropy(&aug.labels, None::<Tensor>, Reduction::Mean)?)
+    Ok(pred.f_binary_cross_entropy(&batch.labels, None::<Tensor>, Reduction::Mean)?)
+}
+
+/// One training step at learning rate `lr`: the loss of `batch`, its gradients for `params`
+/// (the trainable variables), one optimizer update. Returns the loss before the update.
+pub fn train_step(
+    model: &GroundingModel,
+    opt: &mut NesterovSgd,
+    params: &[(String, Tensor)],
+    batch: &Batch,
+    recipe: Recipe,
+    lr: f64,
+) -> Result<f64, TrainError> {
+    let loss = batch_loss(model, batch, recipe)?;
+    NesterovSgd::zero_grad(params)?;
+    loss.f_backward()?;
+    opt.step(params, lr)?;
+    Ok(loss.f_double_value(&[])?)
+}
+
+/// The variables that train under `recipe`, sorted by name, with gradients switched on for
+/// them and off for every other.
+pub fn trainable_params(model: &GroundingModel, recipe: Recipe) -> Result<Vec<(String, Tensor)>, TrainError> {
+    let prefixes = recipe.trainable_prefixes();
+    model.set_trainable(&prefixes)?;
+    Ok(model.variables_with_prefix(&prefixes).into_iter().filter(|(_, t)| t.requires_grad()).collect())
 }
 
 /// Load a checkpoint through the plugin, as `agdo ground` would, and score the test split.
@@ -135,6 +184,7 @@ fn evaluate(path: &Path, dataset: &Dataset, opts: &TrainOptions) -> Result<EvalR
     let mut cfg =
         PluginConfig { weights: Some(path.to_owned()), device: Some(device_name(opts.device)), ..Default::default() };
     cfg.options.insert("orb_features".into(), opts.orb.features.to_string());
+    cfg.options.insert("oekfm_input".into(), opts.oekfm_input.name().to_owned());
     let plugin = LearnedPlugin::from_config(opts.kind, &cfg)?;
     Ok(eval::evaluate_plugin(&plugin, dataset, |_| {})?)
 }
@@ -165,7 +215,11 @@ impl Run<'_> {
         if improved {
             state.best = Some((report.mean.kld, state.iter));
             checkpoint::save(model, state, &opt.buffers, &self.last)?;
-            std::fs::copy(&self.last, &self.best_path).map_err(|e| io_err(&self.best_path, e))?;
+            // Copied beside and renamed into place: a weight file may be memory-mapped by a
+            // process grounding with it, and must never be rewritten in place.
+            let partial = self.best_path.with_extension("safetensors.partial");
+            std::fs::copy(&self.last, &partial).map_err(|e| io_err(&partial, e))?;
+            std::fs::rename(&partial, &self.best_path).map_err(|e| io_err(&self.best_path, e))?;
             self.best_written = true;
         }
         on_event(TrainEvent::Evaluated { iter: state.iter, report: &report, best: improved });
@@ -196,10 +250,7 @@ pub fn train(opts: &TrainOptions, mut on_event: impl FnMut(TrainEvent<'_>)) -> R
         return Err(TrainError::Options(format!("{}: no one-shot training examples", opts.data.display())));
     }
     let (model, mut state, momentum) = start(opts)?;
-    let prefixes = state.recipe.trainable_prefixes();
-    model.set_trainable(&prefixes)?;
-    let params: Vec<(String, Tensor)> =
-        model.variables_with_prefix(&prefixes).into_iter().filter(|(_, t)| t.requires_grad()).collect();
+    let params = trainable_params(&model, state.recipe)?;
     let parameters: i64 = params.iter().map(|(_, t)| t.numel() as i64).sum();
     let examples = dataset
         .one_shot
@@ -241,11 +292,8 @@ pub fn train(opts: &TrainOptions, mut on_event: impl FnMut(TrainEvent<'_>)) -> R
     for iter in start_iter + 1..=end {
         let lr = cosine_lr(LEARNING_RATE, iter, state.total);
         let example = &examples[example_for_iteration(state.seed, iter, examples.len())];
-        let loss = loss_of(&model, example, CropFlip::for_iteration(state.seed, iter), &state, opts)?;
-        NesterovSgd::zero_grad(&params)?;
-        loss.f_backward()?;
-        opt.step(&params, lr)?;
-        let value = loss.f_double_value(&[])?;
+        let batch = batch_of(&model, example, CropFlip::for_iteration(state.seed, iter), opts)?;
+        let value = train_step(&model, &mut opt, &params, &batch, state.recipe, lr)?;
         if !value.is_finite() {
             return Err(TrainError::NonFiniteLoss { iter, loss: value });
         }

@@ -1,0 +1,54 @@
+//! bench tests: `agdo bench ground` on tiny random weights with the PyTorch reference writes
+//! the JSON the README and the issue describe (every case, the matmul peak, load time, peak
+//! RSS, the ratio to the reference) and its parity figures hold: fp32 within 1e-5 of the
+//! reference, bf16 SIM near 1. Timings themselves are not asserted.
+
+use crate::common::{agdo, text};
+
+#[test]
+fn bench_ground_reports_every_case_against_the_reference() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("bench.json");
+    let out = agdo(&[
+        "bench",
+        "ground",
+        "--size",
+        "tiny",
+        "--steps",
+        "3",
+        "--warmup",
+        "1",
+        "--threads",
+        "1",
+        "--reference",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    let (stdout, stderr) = text(&out);
+    assert!(out.status.success(), "agdo bench ground failed:\n{stdout}\n{stderr}");
+    println!("{stdout}");
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!((r["size"].as_str(), r["threads"].as_i64()), (Some("tiny"), Some(1)));
+    for key in ["load_ms", "peak_rss_mb", "reference_ms_median"] {
+        assert!(r[key].as_f64().is_some_and(|v| v > 0.0), "{key}: {}", r[key]);
+    }
+    for p in ["fp32", "bf16"] {
+        assert!(r["matmul_peak_gflops"][p].as_f64().is_some_and(|v| v > 1.0), "{p} peak");
+    }
+    let cases = r["cases"].as_array().unwrap();
+    let shape: Vec<(&str, u64)> =
+        cases.iter().map(|c| (c["precision"].as_str().unwrap(), c["prompts"].as_u64().unwrap())).collect();
+    assert_eq!(shape, vec![("fp32", 1), ("fp32", 15), ("bf16", 1), ("bf16", 15)]);
+    for c in cases {
+        for key in ["step_ms_median", "step_ms_p90", "gflop", "percent_of_peak", "ratio_to_reference"] {
+            assert!(c[key].as_f64().is_some_and(|v| v > 0.0), "{key}: {c}");
+        }
+        assert!(c["step_ms_p90"].as_f64() >= c["step_ms_median"].as_f64());
+    }
+    // Fifteen prompts cost more than one.
+    assert!(cases[1]["gflop"].as_f64() > cases[0]["gflop"].as_f64());
+    let fp32 = r["parity"]["fp32"]["max_abs_diff"].as_f64().unwrap();
+    assert!(fp32 < 1e-5, "fp32 differs from the reference by {fp32:e}");
+    let bf16 = r["parity"]["bf16"]["sim_min"].as_f64().unwrap();
+    assert!(bf16 > 0.98, "bf16 SIM against the reference {bf16}");
+}
