@@ -76,12 +76,19 @@ struct FrameKey {
 
 impl FrameKey {
     fn of(frame: &Frame) -> Self {
-        // FNV-1a over the pixels: cheap next to a forward pass, and catches a reused id.
-        let pixels = frame
-            .rgb
-            .as_raw()
-            .iter()
-            .fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3));
+        // FNV-1a over the pixels, eight bytes at a time: well under a millisecond for a
+        // 640x480 frame, and catches a reused id.
+        let raw = frame.rgb.as_raw();
+        let chunks = raw.chunks_exact(8);
+        let tail = chunks.remainder();
+        let step = |h: u64, v: u64| (h ^ v).wrapping_mul(0x100_0000_01b3);
+        let mut pixels = 0xcbf2_9ce4_8422_2325u64;
+        for c in chunks {
+            pixels = step(pixels, u64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]));
+        }
+        for &b in tail {
+            pixels = step(pixels, u64::from(b));
+        }
         Self { id: frame.id, width: frame.rgb.width(), height: frame.rgb.height(), pixels }
     }
 }

@@ -7,7 +7,7 @@
 //! (3x3 conv), `label_processor.2` (GroupNorm 16) and ReLU; at inference it is all zeros.
 
 use super::ModelError;
-use super::config::{INPUT_SIZE, ModelConfig};
+use super::config::ModelConfig;
 use super::layers::{Conv2d, GroupNorm, TchResult, Vars};
 use tch::Tensor;
 
@@ -54,16 +54,14 @@ impl DefoSem {
             return Err(ModelError::Input(format!("DefoSEM expects {} tokens, got {n}", self.grid * self.grid)));
         }
         let x = dense.f_transpose(1, 2)?.f_reshape([b, c, self.grid, self.grid])?;
-        let zeros;
-        let label = match label {
-            Some(l) => l.f_to_kind(x.kind())?,
-            None => {
-                zeros = Tensor::f_zeros([b, self.label_channels, INPUT_SIZE, INPUT_SIZE], (x.kind(), x.device()))?;
-                zeros.shallow_clone()
-            }
+        // Resizing and pooling zeros gives zeros: without a label the pooled grid is built as is.
+        let l = match label {
+            Some(label) => label
+                .f_to_kind(x.kind())?
+                .f_upsample_bilinear2d([LABEL_RESIZE, LABEL_RESIZE], false, None, None)?
+                .f_adaptive_avg_pool2d([self.grid, self.grid])?,
+            None => Tensor::f_zeros([b, self.label_channels, self.grid, self.grid], (x.kind(), x.device()))?,
         };
-        let l = label.f_upsample_bilinear2d([LABEL_RESIZE, LABEL_RESIZE], false, None, None)?;
-        let l = l.f_adaptive_avg_pool2d([self.grid, self.grid])?;
         let l = self.label_norm.forward(&self.label_conv.forward(&l)?)?.f_relu()?;
         let wc = self
             .channel_expand

@@ -139,12 +139,17 @@ impl WeightFile {
         Ok((t, kind))
     }
 
-    /// The bytes of one stored tensor, read from the file.
-    fn read_bytes(&self, file: &std::fs::File, name: &str, t: &StoredTensor) -> Result<Vec<u8>, ModelError> {
-        let mut data = vec![0u8; t.end - t.start];
-        file.read_exact_at(&mut data, self.data_start + t.start as u64)
-            .map_err(|e| ModelError::Read { path: self.path.clone(), reason: format!("reading tensor {name}: {e}") })?;
-        Ok(data)
+    /// Read the bytes of one stored tensor into `buf` (resized to fit).
+    fn read_into(
+        &self,
+        file: &std::fs::File,
+        name: &str,
+        t: &StoredTensor,
+        buf: &mut Vec<u8>,
+    ) -> Result<(), ModelError> {
+        buf.resize(t.end - t.start, 0);
+        file.read_exact_at(buf, self.data_start + t.start as u64)
+            .map_err(|e| ModelError::Read { path: self.path.clone(), reason: format!("reading tensor {name}: {e}") })
     }
 
     /// One stored tensor on the CPU in its stored kind (read from the file).
@@ -152,7 +157,8 @@ impl WeightFile {
         let (t, kind) = self.stored(name)?;
         let file = std::fs::File::open(&self.path)
             .map_err(|e| ModelError::Read { path: self.path.clone(), reason: e.to_string() })?;
-        let data = self.read_bytes(&file, name, t)?;
+        let mut data = Vec::new();
+        self.read_into(&file, name, t, &mut data)?;
         Ok(Tensor::f_from_data_size(&data, &t.shape, kind)?)
     }
 
@@ -250,8 +256,8 @@ struct Problems {
 enum Access {
     /// The whole file as one u8 tensor, memory-mapped by libtorch (private mapping).
     Mapped(Tensor),
-    /// Positional reads, one tensor at a time.
-    Read(std::fs::File),
+    /// Positional reads, one tensor at a time, into one reused buffer.
+    Read(std::fs::File, Mutex<Vec<u8>>),
 }
 
 /// The variables of a model being built, taken from a weight file: floating tensors in
@@ -277,7 +283,10 @@ impl<'f> WeightSource<'f> {
         };
         let access = match mapped {
             Some(t) => Access::Mapped(t),
-            None => Access::Read(std::fs::File::open(&file.path).map_err(|e| read_err(e.to_string()))?),
+            None => {
+                let f = std::fs::File::open(&file.path).map_err(|e| read_err(e.to_string()))?;
+                Access::Read(f, Mutex::new(Vec::new()))
+            }
         };
         Ok(Self { file, kind, device, access, problems: Mutex::new(Problems::default()) })
     }
@@ -322,17 +331,23 @@ impl<'f> WeightSource<'f> {
                 let offset = self.file.data_start + t.start as u64;
                 let bytes = whole.f_narrow(0, offset as i64, (t.end - t.start) as i64)?;
                 // A view needs the offset aligned to the element size; else copy to a fresh buffer.
-                let bytes =
-                    if offset % stored.elt_size_in_bytes() as u64 == 0 { bytes } else { bytes.f_detach_copy()? };
+                let bytes = if offset.is_multiple_of(stored.elt_size_in_bytes() as u64) {
+                    bytes
+                } else {
+                    bytes.f_detach_copy()?
+                };
                 bytes.f_view_dtype(stored)?.f_view(dims)?
             }
-            Access::Read(file) => match self.file.read_bytes(file, name, t) {
-                Ok(data) => Tensor::f_from_data_size(&data, dims, stored)?,
-                Err(e) => {
-                    self.note(|p| p.unreadable.push(e.to_string()));
-                    return placeholder();
+            Access::Read(file, buf) => {
+                let mut buf = buf.lock().map_err(|_| TchError::Kind("weight read buffer poisoned".into()))?;
+                match self.file.read_into(file, name, t, &mut buf) {
+                    Ok(()) => Tensor::f_from_data_size(&buf, dims, stored)?,
+                    Err(e) => {
+                        self.note(|p| p.unreadable.push(e.to_string()));
+                        return placeholder();
+                    }
                 }
-            },
+            }
         };
         tensor.f_to_kind(want)?.f_to(self.device)
     }
