@@ -3,13 +3,16 @@
 //! (DINOv2, merge, DefoSEM) and the ORB keypoints run once and are reused by every prompt
 //! asked of that frame (cache keyed on the frame id and its pixels); only the requested
 //! affordances go through the prompt learner, text encoder and decoder; OOAL's text features
-//! are computed once per model. OS-AGDO refines its maps with OEKFM (ORB on the grayscale
-//! 224x224 photo, not on the normalised tensor as the released code did) unless `no_oekfm`.
+//! are computed once per model. OS-AGDO refines its maps with OEKFM unless `no_oekfm`: ORB on
+//! the grayscale 224x224 photo, or with option `oekfm_input=released` on the normalised tensor
+//! times 255 cast to uint8 as the released code did.
 //! Every libtorch or OpenCV failure comes back as a [`GroundingError`], never a panic.
 
-use crate::models::oekfm::{self, OrbParams};
+use crate::models::network::elapsed_ms;
+use crate::models::oekfm::{self, OekfmInput, OrbParams};
 use crate::models::preprocess;
-use crate::models::{GroundingModel, ModelError, ModelKind, VisualFeatures};
+use crate::models::weights::WeightsHash;
+use crate::models::{GroundingModel, ModelError, ModelKind, StageTimes, VisualFeatures};
 use agdo_core::{Affordance, Frame, Grounding, GroundingError, GroundingPlugin, Heatmap, PluginConfig, PluginRegistry};
 use std::sync::Mutex;
 use tch::{Device, Kind, Tensor};
@@ -73,12 +76,19 @@ struct FrameKey {
 
 impl FrameKey {
     fn of(frame: &Frame) -> Self {
-        // FNV-1a over the pixels: cheap next to a forward pass, and catches a reused id.
-        let pixels = frame
-            .rgb
-            .as_raw()
-            .iter()
-            .fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3));
+        // FNV-1a over the pixels, eight bytes at a time: well under a millisecond for a
+        // 640x480 frame, and catches a reused id.
+        let raw = frame.rgb.as_raw();
+        let chunks = raw.chunks_exact(8);
+        let tail = chunks.remainder();
+        let step = |h: u64, v: u64| (h ^ v).wrapping_mul(0x100_0000_01b3);
+        let mut pixels = 0xcbf2_9ce4_8422_2325u64;
+        for c in chunks {
+            pixels = step(pixels, u64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]));
+        }
+        for &b in tail {
+            pixels = step(pixels, u64::from(b));
+        }
         Self { id: frame.id, width: frame.rgb.width(), height: frame.rgb.height(), pixels }
     }
 }
@@ -95,21 +105,25 @@ struct State {
     /// OOAL text features of every channel (K, C), computed on first use.
     ooal_text: Option<Tensor>,
     fixed_keypoints: Option<Vec<[f32; 2]>>,
+    /// Stage times of the last grounding call.
+    times: Option<StageTimes>,
 }
 
 /// OS-AGDO or OOAL behind the grounding-plugin contract.
 pub struct LearnedPlugin {
     kind: ModelKind,
     vocabulary: Vec<Affordance>,
-    weights_hash: Option<String>,
+    weights_hash: Option<std::sync::Arc<WeightsHash>>,
     use_oekfm: bool,
     orb: OrbParams,
+    oekfm_input: OekfmInput,
     state: Mutex<State>,
 }
 
 impl LearnedPlugin {
     /// Build from the typed plugin configuration (`weights` required; `precision`, `device`,
-    /// `no_oekfm`; option `orb_features` overrides the ORB keypoint budget).
+    /// `no_oekfm`; option `orb_features` overrides the ORB keypoint budget, option
+    /// `oekfm_input` = `photo` or `released` picks what ORB looks at).
     pub fn from_config(kind: ModelKind, cfg: &PluginConfig) -> Result<Self, GroundingError> {
         let plugin = kind.name().to_owned();
         let path = cfg.weights.as_ref().ok_or_else(|| GroundingError::MissingConfig {
@@ -131,8 +145,13 @@ impl LearnedPlugin {
                 reason: format!("option orb_features `{v}` is not a count"),
             })?;
         }
+        let oekfm_input = match cfg.options.get("oekfm_input") {
+            Some(v) => v.parse().map_err(|reason| GroundingError::Backend { plugin: plugin.clone(), reason })?,
+            None => OekfmInput::Photo,
+        };
         let mut plugin = Self::from_model(model, !cfg.no_oekfm).map_err(|e| weights_err(e.to_string()))?;
         plugin.orb = orb;
+        plugin.oekfm_input = oekfm_input;
         Ok(plugin)
     }
 
@@ -146,10 +165,11 @@ impl LearnedPlugin {
         Ok(Self {
             kind: model.kind(),
             vocabulary,
-            weights_hash: model.weights_hash().map(str::to_owned),
+            weights_hash: model.weights_hash_handle(),
             use_oekfm: use_oekfm && model.kind() == ModelKind::OsAgdo,
             orb: OrbParams::default(),
-            state: Mutex::new(State { model, frame: None, ooal_text: None, fixed_keypoints: None }),
+            oekfm_input: OekfmInput::Photo,
+            state: Mutex::new(State { model, frame: None, ooal_text: None, fixed_keypoints: None, times: None }),
         })
     }
 
@@ -159,6 +179,21 @@ impl LearnedPlugin {
             state.fixed_keypoints = keypoints;
             state.frame = None;
         }
+    }
+
+    /// Wall time of each stage of the last grounding call (visual stages 0 on a cached frame).
+    pub fn last_stage_times(&self) -> Option<StageTimes> {
+        self.state.lock().ok().and_then(|s| s.times)
+    }
+
+    /// What ORB looks at in OEKFM.
+    pub fn oekfm_input(&self) -> OekfmInput {
+        self.oekfm_input
+    }
+
+    /// The OEKFM keypoints of the frame grounded last (`None` without OEKFM).
+    pub fn last_keypoints(&self) -> Option<Vec<[f32; 2]>> {
+        self.state.lock().ok().and_then(|s| s.frame.as_ref().and_then(|f| f.keypoints.clone()))
     }
 
     /// Whether OEKFM refines the answers.
@@ -187,7 +222,9 @@ impl LearnedPlugin {
             prompts.iter().filter_map(|p| self.vocabulary.iter().position(|v| v == p)).map(|i| i as i64).collect();
         let mut state = self.state.lock().map_err(|_| self.backend("model state poisoned by an earlier failure"))?;
         let _no_grad = tch::no_grad_guard();
-        let (raw, refined) = self.run(&mut state, frame, &channels).map_err(|e| self.backend(e))?;
+        let mut times = StageTimes::default();
+        let (raw, refined) = self.run(&mut state, frame, &channels, &mut times).map_err(|e| self.backend(e))?;
+        let started = std::time::Instant::now();
         let mut out = Vec::with_capacity(prompts.len());
         for (i, prompt) in prompts.iter().enumerate() {
             let raw_map = to_heatmap(&raw, i as i64).map_err(|e| self.backend(e))?;
@@ -197,23 +234,37 @@ impl LearnedPlugin {
             };
             out.push(StagedGrounding { prompt: prompt.clone(), raw: raw_map, refined: refined_map });
         }
+        times.output = elapsed_ms(started);
+        state.times = Some(times);
         Ok(out)
     }
 
-    fn run(&self, state: &mut State, frame: &Frame, channels: &[i64]) -> Result<(Tensor, Option<Tensor>), ModelError> {
+    fn run(
+        &self,
+        state: &mut State,
+        frame: &Frame,
+        channels: &[i64],
+        times: &mut StageTimes,
+    ) -> Result<(Tensor, Option<Tensor>), ModelError> {
         let key = FrameKey::of(frame);
         if state.frame.as_ref().map(|c| c.key) != Some(key) {
             let started = std::time::Instant::now();
             let device = state.model.device();
             let prepared = preprocess::prepare(&frame.rgb, device)?;
-            let visual = state.model.network().visual(&prepared.tensor, None)?;
+            times.preprocess = elapsed_ms(started);
+            let visual = state.model.network().visual_timed(&prepared.tensor, None, times)?;
+            let started = std::time::Instant::now();
             let keypoints = match (&state.fixed_keypoints, self.use_oekfm) {
                 (_, false) => None,
                 (Some(fixed), true) => Some(fixed.clone()),
-                (None, true) => Some(oekfm::orb_keypoints(&prepared.rgb, &self.orb)?),
+                (None, true) => Some(match self.oekfm_input {
+                    OekfmInput::Photo => oekfm::orb_keypoints(&prepared.rgb, &self.orb)?,
+                    OekfmInput::Released => oekfm::orb_keypoints(&oekfm::released_image(&prepared.tensor)?, &self.orb)?,
+                }),
             };
+            times.orb = elapsed_ms(started);
             tracing::debug!(
-                ms = started.elapsed().as_secs_f64() * 1e3,
+                ms = times.preprocess + times.backbone + times.merge + times.defosem + times.orb,
                 keypoints = keypoints.as_ref().map(Vec::len),
                 "visual stage"
             );
@@ -235,13 +286,24 @@ impl LearnedPlugin {
                 all.f_index_select(0, &index)?.f_unsqueeze(0)?
             }
         };
+        times.text = elapsed_ms(started);
+        let started = std::time::Instant::now();
         let decoded = net.decode(&text, &cache.visual)?;
+        times.decoder = elapsed_ms(started);
+        let started = std::time::Instant::now();
         let raw = net.heatmaps(&decoded, &cache.visual)?.f_select(0, 0)?;
+        times.head = elapsed_ms(started);
+        let started = std::time::Instant::now();
         let refined = match &cache.keypoints {
             Some(kps) => Some(oekfm::refine(&raw, kps)?),
             None => None,
         };
-        tracing::debug!(ms = started.elapsed().as_secs_f64() * 1e3, prompts = channels.len(), "text, decoder and head");
+        times.oekfm = elapsed_ms(started);
+        tracing::debug!(
+            ms = times.text + times.decoder + times.head + times.oekfm,
+            prompts = channels.len(),
+            "text, decoder and head"
+        );
         Ok((raw, refined))
     }
 }
@@ -278,6 +340,6 @@ impl GroundingPlugin for LearnedPlugin {
     }
 
     fn weights_hash(&self) -> Option<String> {
-        self.weights_hash.clone()
+        self.weights_hash.as_ref().and_then(|h| h.get()).map(str::to_owned)
     }
 }
