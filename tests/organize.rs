@@ -22,9 +22,9 @@ fn commands(events: &[Value]) -> Vec<Value> {
 }
 
 #[test]
-fn demo_completes_three_categories_with_simulated_arms() {
+fn still_demo_completes_three_categories_with_simulated_arms() {
     let dir = tempfile::tempdir().unwrap();
-    let out = agdo(&["demo", "--categories", "shorts,socks,tissue", "--out", dir.path().to_str().unwrap()]);
+    let out = agdo(&["demo", "--still", "--categories", "shorts,socks,tissue", "--out", dir.path().to_str().unwrap()]);
     let (stdout, stderr) = text(&out);
     assert!(out.status.success(), "{stdout}{stderr}");
     for c in ["shorts", "socks", "tissue"] {
@@ -43,7 +43,7 @@ fn demo_completes_three_categories_with_simulated_arms() {
 #[test]
 fn every_command_carries_its_provenance() {
     let dir = tempfile::tempdir().unwrap();
-    let out = agdo(&["demo", "--categories", "shorts", "--out", dir.path().to_str().unwrap()]);
+    let out = agdo(&["demo", "--still", "--categories", "shorts", "--out", dir.path().to_str().unwrap()]);
     assert!(out.status.success(), "{:?}", text(&out));
     let events = record::read_jsonl(&dir.path().join("shorts/run/record.jsonl")).unwrap();
     let cmds = commands(&events);
@@ -189,7 +189,7 @@ fn replay_reproduces_the_golden_run() {
     let golden = repo("tests/golden/runs/shorts");
     if std::env::var_os("AGDO_BLESS").is_some() {
         let dir = tempfile::tempdir().unwrap();
-        let out = agdo(&["demo", "--categories", "shorts", "--out", dir.path().to_str().unwrap()]);
+        let out = agdo(&["demo", "--still", "--categories", "shorts", "--out", dir.path().to_str().unwrap()]);
         assert!(out.status.success(), "{:?}", text(&out));
         let run = dir.path().join("shorts/run");
         let _ = std::fs::remove_dir_all(&golden);

@@ -13,3 +13,4 @@ mod remote;
 mod robots;
 mod strategies;
 mod train;
+mod world;

@@ -374,7 +374,8 @@ impl<'a> OrganizeExecutor<'a> {
             (StepAction::Pull, _) => {
                 let centre = self.object_centre(ctx.frame).unwrap_or([self.tcp.left[0], 0.0]);
                 out.extend(m.take(&f, &takes));
-                let pulls: Vec<_> = takes.iter().map(|&(a, p, s, y)| (a, [p[0], p[1], s + m.lift], centre, y)).collect();
+                let pulls: Vec<_> =
+                    takes.iter().map(|&(a, p, s, y)| (a, [p[0], p[1], s + m.lift], centre, y)).collect();
                 let (stages, ends) = m.pull(&f, &pulls, if keeps_holding { 0.08 } else { 0.0 });
                 out.extend(stages);
                 if !keeps_holding {

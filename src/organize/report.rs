@@ -1,5 +1,6 @@
-//! The self-contained HTML report of a run: the steps as a timeline with their overlay
-//! pictures (embedded as data URIs), decisions, grasp points and command outcomes, built from
+//! The self-contained HTML report of a run: the score of the end state (runs in the simulated
+//! cell), the steps as a timeline with their overlay pictures and the frames before and after
+//! each step (embedded as data URIs), decisions, grasp points and command outcomes, built from
 //! the run record so that it can be regenerated from any run directory.
 
 use base64::Engine;
@@ -31,6 +32,54 @@ fn image_tag(run_dir: &Path, rel: &str) -> String {
     }
 }
 
+/// A frame of the run (`frames/<id>/rgb.png`) at half size, embedded.
+fn frame_tag(run_dir: &Path, id: u64, label: &str) -> String {
+    let path = run_dir.join("frames").join(id.to_string()).join("rgb.png");
+    let Ok(img) = image::open(&path) else { return String::new() };
+    let small = img.resize(img.width() / 2, img.height() / 2, image::imageops::FilterType::Triangle);
+    let mut png = std::io::Cursor::new(Vec::new());
+    if small.write_to(&mut png, image::ImageFormat::Png).is_err() {
+        return String::new();
+    }
+    format!(
+        "<figure><img alt=\"frame {id}\" src=\"data:image/png;base64,{}\"><figcaption>{} (frame {id})</figcaption></figure>",
+        base64::engine::general_purpose::STANDARD.encode(png.into_inner()),
+        encode_text(label)
+    )
+}
+
+/// The score block of a run in the simulated cell.
+fn score_block(scored: &Value) -> String {
+    let reached = scored["success"] == true;
+    let mut out = format!(
+        "<h2 class=\"{}\">score: {}</h2>",
+        if reached { "good" } else { "bad" },
+        if reached { "goal reached".to_owned() } else { format!("goal not reached: {}", field(scored, "failure")) }
+    );
+    if let Some(goal) = scored.get("goal").and_then(Value::as_str) {
+        let _ = write!(out, "<p>{}</p>", encode_text(goal));
+    }
+    if let Some(checks) = scored["checks"].as_array() {
+        out.push_str("<table><tr><th>threshold</th><th>limit</th><th>measured</th><th></th></tr>");
+        for c in checks {
+            let _ = write!(
+                out,
+                "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+                encode_text(field(c, "threshold")),
+                c["limit"],
+                c["value"],
+                if c["passed"] == true { "passed" } else { "failed" }
+            );
+        }
+        out.push_str("</table>");
+    }
+    if let Some(m) = scored["measures"].as_object() {
+        let list: Vec<String> = m.iter().map(|(k, v)| format!("{k} {v}")).collect();
+        let _ = write!(out, "<p class=\"measures\">{}</p>", encode_text(&list.join(", ")));
+    }
+    out
+}
+
 /// The report as HTML text.
 pub fn render(run_dir: &Path, events: &[Value]) -> String {
     let started = events.iter().find(|e| e["event"] == "run_started").cloned().unwrap_or(Value::Null);
@@ -52,6 +101,9 @@ pub fn render(run_dir: &Path, events: &[Value]) -> String {
         encode_text(outcome),
         encode_text(if outcome == "succeeded" { field(&finished, "plan") } else { field(&finished, "reason") }),
     );
+    if let Some(scored) = events.iter().rev().find(|e| e["event"] == "scored") {
+        body.push_str(&score_block(scored));
+    }
     body.push_str("<ol class=\"timeline\">");
     for e in events {
         match e["event"].as_str().unwrap_or("") {
@@ -100,6 +152,14 @@ pub fn render(run_dir: &Path, events: &[Value]) -> String {
                 if let Some(rel) = detail.get("overlay").and_then(Value::as_str) {
                     body.push_str(&image_tag(run_dir, rel));
                 }
+                if let (Some(before), Some(after)) =
+                    (detail["frames"]["before"].as_u64(), detail["frames"]["after"].as_u64())
+                {
+                    body.push_str("<div class=\"frames\">");
+                    body.push_str(&frame_tag(run_dir, before, "before"));
+                    body.push_str(&frame_tag(run_dir, after, "after"));
+                    body.push_str("</div>");
+                }
                 if let Some(grasps) = detail.get("grasps").and_then(Value::as_object) {
                     body.push_str("<table><tr><th>arm</th><th>pixel</th><th>world point (m)</th></tr>");
                     for (arm, g) in grasps {
@@ -138,6 +198,8 @@ pub fn render(run_dir: &Path, events: &[Value]) -> String {
          li.abandon_plan,li.bad,li.failed,li.infeasible,li.aborted,li.rejected{{border-color:#c22}}\
          img{{max-width:100%;display:block;margin:.4em 0}} td.succeeded{{color:#2a2}} td.failed{{color:#c22}}\
          table{{border-collapse:collapse}} td,th{{padding:.1em .6em;text-align:left}} h2 small{{color:#666;font-weight:normal}}\
+         .frames{{display:flex;gap:.5em}} figure{{margin:0}} figcaption{{color:#666;font-size:.9em}}\
+         h2.good{{color:#2a2}} h2.bad{{color:#c22}}\
          </style></head><body>{body}</body></html>\n"
     )
 }

@@ -14,6 +14,7 @@
 //! - `layers_median`: median number of cloth layers over the final footprint (a fold stacks);
 //! - `area_change`: relative change of the cloth's surface area (the cloth neither tore nor
 //!   stretched);
+//! - `height_max`: how high the cloth's highest point stands above the table, metres;
 //! - `lifted`: fraction of the cloth more than 3 cm above the table (hung on the rail);
 //! - `moved`: distance of the cloth's centroid from where it started, metres;
 //! - `off_box`: fraction of the cloth no longer on its box (a tissue pulled out).
@@ -263,6 +264,7 @@ pub fn score(goal: &Goal, t: &PlacedTemplate<'_>, start: &[[f64; 3]], end: &[[f6
     m.insert("layers_max".to_owned(), layers.last().copied().map(f64::from).unwrap_or(0.0));
     let area = |v: &[[f64; 3]]| crate::world::mesh::ClothMesh::area_3d_of(t.triangles, v);
     m.insert("area_change".to_owned(), (area(end) / area(start).max(1e-12) - 1.0).abs());
+    m.insert("height_max".to_owned(), end.iter().map(|p| p[2] - t.table_z).fold(0.0, f64::max));
     let lifted = end.iter().filter(|p| p[2] > t.table_z + 0.03).count() as f64 / end.len().max(1) as f64;
     m.insert("lifted".to_owned(), lifted);
     let centroid = |v: &[[f64; 3]]| {

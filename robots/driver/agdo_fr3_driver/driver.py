@@ -37,6 +37,10 @@ class ArmDriver:
         self.motion_result: list = []
         self.gripper_seen = (0.0, False)
         self.seq = 0
+        self.session = session
+        # Key prefix of a simulated cell's grasp queryables, when the arms are simulated
+        # without cloth (see `_grasp_in_world`).
+        self.world_grasp = None
         self.last_state_ok = time.monotonic()
         self.planner_alive = lambda: True
         self.status_pub = session.declare_publisher(
@@ -138,6 +142,9 @@ class ArmDriver:
                 self.fired = []
                 self.start_motion(mapping.motion(self.franky, cmd, targets, self.fired))
                 self.motion_cmd = cmd
+            elif kind == "gripper_grasp" and self.world_grasp is not None:
+                self.gripper_future = self._grasp_in_world(cmd["action"])
+                self.gripper_cmd = cmd
             else:
                 self.gripper_future = mapping.gripper_call(self.gripper, cmd["action"])
                 self.gripper_cmd = cmd
@@ -146,6 +153,32 @@ class ArmDriver:
             return plane.reply(cid, self.arm, True, last_status="aborted")
         self.publish(cid, "executing")
         return plane.reply(cid, self.arm, True, last_status="accepted")
+
+    def _grasp_in_world(self, action):
+        """A simulator whose fingers meet no cloth (franky-sim beside the simulated cell): ask
+        the cell's world what lies between the fingers, then close to that width, as a real
+        hand stops on the cloth it holds. Returns a future like franky's."""
+        future = _Pending()
+
+        def work():
+            try:
+                replies = self.session.get(
+                    f"{self.world_grasp}/{self.arm}", payload=json.dumps({"opening": self.gripper_seen[0]}), timeout=120.0
+                )
+                answer = None
+                for reply in replies:
+                    if reply.ok is not None:
+                        answer = json.loads(reply.ok.payload.to_bytes())
+                    break
+                if answer is None:
+                    raise RuntimeError("the simulated cell did not answer")
+                width = max(float(answer.get("width", 0.0)), 0.0)
+                future.follow(self.gripper.move_async(width, action["speed"]))
+            except Exception as e:  # noqa: BLE001 - any failure aborts the gripper command
+                future.fail(e)
+
+        threading.Thread(target=work, daemon=True, name=f"{self.arm}-world-grasp").start()
+        return future
 
     def start_motion(self, motion):
         """Run the motion synchronously in a worker thread; its end (or exception) is the outcome."""
@@ -254,6 +287,35 @@ class ArmDriver:
                 self._stop_quietly()
         self.token.undeclare()
         self.queryable.undeclare()
+
+
+class _Pending:
+    """A future for a gripper action that starts once an answer arrives."""
+
+    def __init__(self):
+        self._inner = None
+        self._error = None
+        self._set = threading.Event()
+
+    def follow(self, inner):
+        self._inner = inner
+        self._set.set()
+
+    def fail(self, error):
+        self._error = error
+        self._set.set()
+
+    def wait(self, timeout):
+        if not self._set.is_set():
+            return False
+        if self._error is not None:
+            return True
+        return self._inner.wait(timeout)
+
+    def get(self):
+        if self._error is not None:
+            raise self._error
+        return self._inner.get()
 
 
 class RigDriver:

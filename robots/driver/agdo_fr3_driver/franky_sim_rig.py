@@ -6,6 +6,7 @@ standard input closes."""
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 import threading
@@ -32,6 +33,11 @@ def main(argv=None):
     p.add_argument("--rig", required=True)
     p.add_argument("--prefix", default="agdo")
     p.add_argument("--listen", required=True, help="zenoh endpoint, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--safety", default=None, help="safety envelope as JSON (fields of robots/zenoh.example.json5 `safety`)")
+    p.add_argument(
+        "--world-grasp", default=None,
+        help="key prefix of a simulated cell's grasp queryables (e.g. agdo/fsim/world/grasp): grasps close on what its cloth puts between the fingers",
+    )
     p.add_argument("-v", "--verbose", action="store_true")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING)
@@ -51,7 +57,10 @@ def main(argv=None):
             }
             settle()
             session = zenoh.open(settings_mod.zenoh_config(cfg))
-            rig = RigDriver(session, RigKeys(cfg["prefix"], cfg["rig"]), arms, franky, Envelope(), state_rate_hz=30.0)
+            envelope = Envelope(json.loads(args.safety) if args.safety else None)
+            rig = RigDriver(session, RigKeys(cfg["prefix"], cfg["rig"]), arms, franky, envelope, state_rate_hz=30.0)
+            for d in rig.drivers:
+                d.world_grasp = args.world_grasp
             rig.start()
             print("ready", flush=True)
             stop = threading.Event()

@@ -1,0 +1,196 @@
+//! The closed loop in the simulated cell: `agdo organize --world` against the MuJoCo world,
+//! the in-process simulated arms it mirrors (and the franky-sim rig through the Python
+//! driver), frames taken after every motion once the cloth settled, grasp verification, and
+//! the score of the end state. The assertions are physical: positions of the grasps, the
+//! cloth's footprint, area and layers from the world's vertices, the settled state of every
+//! frame grounded on.
+
+use crate::common::{agdo, repo, text};
+use agdo_core::record;
+use serde_json::Value;
+use std::path::Path;
+
+fn organize_world(dir: &Path, category: &str, extra: &[&str]) -> (Vec<Value>, String) {
+    let out_dir = dir.join("run");
+    let mut args = vec!["organize", "--world", "--category", category, "--out", out_dir.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    let out = agdo(&args);
+    let (stdout, stderr) = text(&out);
+    let log = format!("{stdout}{stderr}");
+    let events = record::read_jsonl(&out_dir.join("record.jsonl")).unwrap_or_else(|e| panic!("{e}: {log}"));
+    (events, log)
+}
+
+fn executed<'a>(events: &'a [Value], step: &str) -> Vec<&'a Value> {
+    events.iter().filter(|e| e["event"] == "step_executed" && e["step"] == step).collect()
+}
+
+fn grasp_points(e: &Value) -> Vec<[f64; 3]> {
+    let g = e["detail"]["grasps"].as_object().unwrap();
+    g.values().map(|v| serde_json::from_value(v["point_world"].clone()).unwrap()).collect()
+}
+
+fn scored(events: &[Value]) -> &Value {
+    events.iter().find(|e| e["event"] == "scored").expect("a scored event")
+}
+
+/// Every grounding was on a frame of the world with the cloth settled and the arms still.
+fn assert_grounded_at_rest(events: &[Value]) {
+    let steps: Vec<&Value> = events.iter().filter(|e| e["event"] == "step" && !e["frame"].is_null()).collect();
+    assert!(!steps.is_empty());
+    for s in steps {
+        let c = &s["capture"];
+        assert_eq!(c["settled"], true, "step {} grounded on a frame with the cloth moving: {s}", s["step"]);
+        assert_eq!(c["arms_still"], true, "step {} grounded while the arms moved: {s}", s["step"]);
+        assert!(c["stamp_ms"].as_u64().unwrap() > 0);
+    }
+}
+
+#[test]
+fn a_towel_is_folded_in_quarters_in_the_closed_loop() {
+    let dir = tempfile::tempdir().unwrap();
+    let (events, log) = organize_world(dir.path(), "towel", &[]);
+    assert_eq!(events.iter().find(|e| e["event"] == "run_finished").unwrap()["outcome"], "succeeded", "{log}");
+    assert_grounded_at_rest(&events);
+    // The second fold grasps elsewhere than the first: the frames follow the folds.
+    let first = grasp_points(executed(&events, "pick_right")[0]);
+    let second = grasp_points(executed(&events, "pick_top")[0]);
+    let nearest = |p: [f64; 3], set: &[[f64; 3]]| {
+        set.iter().map(|q| (p[0] - q[0]).hypot(p[1] - q[1])).fold(f64::INFINITY, f64::min)
+    };
+    for p in &second {
+        assert!(nearest(*p, &first) > 0.05, "second fold grasp {p:?} within 5 cm of the first ({first:?})");
+    }
+    // What the world says about the cloth at the end.
+    let s = scored(&events);
+    assert_eq!(s["success"], true, "{s}");
+    let m = &s["measures"];
+    let coverage = m["coverage"].as_f64().unwrap();
+    assert!((0.15..0.35).contains(&coverage), "footprint {coverage} of the start, a quarter expected");
+    assert!(m["area_change"].as_f64().unwrap() < 0.05, "cloth area not preserved: {m}");
+    assert!(m["layers_median"].as_f64().unwrap() >= 3.0, "layers do not stack: {m}");
+    assert!(m["height_max"].as_f64().unwrap() > 3.0 * 0.003, "four layers of 3 mm stand higher: {m}");
+    // Each step shows the frame it grounded on and the one after it.
+    for step in ["pick_right", "place_left", "pick_top", "place_bottom"] {
+        let f = &executed(&events, step)[0]["detail"]["frames"];
+        for which in ["before", "after"] {
+            let id = f[which].as_u64().unwrap_or_else(|| panic!("{step}: no {which} frame"));
+            assert!(dir.path().join(format!("run/frames/{id}/rgb.png")).exists());
+        }
+    }
+    let html = std::fs::read_to_string(dir.path().join("run/report.html")).unwrap();
+    assert!(html.contains("goal reached"), "the report shows the score");
+}
+
+#[test]
+fn a_short_t_shirt_gets_its_sleeves_in_and_is_folded_in_half() {
+    let dir = tempfile::tempdir().unwrap();
+    let (events, log) = organize_world(dir.path(), "short_T-shirt", &[]);
+    assert_eq!(events.iter().find(|e| e["event"] == "run_finished").unwrap()["outcome"], "succeeded", "{log}");
+    assert_grounded_at_rest(&events);
+    let sleeves = grasp_points(executed(&events, "grasp_sleeves")[0]);
+    let shoulders = grasp_points(executed(&events, "grasp_shoulders")[0]);
+    // Sleeves far out on both sides; the shoulders nearer the middle.
+    let spread = |v: &[[f64; 3]]| (v[0][1] - v[1][1]).abs();
+    assert!(spread(&sleeves) > 0.45 && spread(&shoulders) < 0.3, "{sleeves:?} {shoulders:?}");
+    let m = &scored(&events)["measures"];
+    assert_eq!(scored(&events)["success"], true, "{m}");
+    assert!(m["coverage"].as_f64().unwrap() < 0.55, "{m}");
+    assert!(m["layers_median"].as_f64().unwrap() >= 2.0, "{m}");
+    assert!(m["area_change"].as_f64().unwrap() < 0.05, "{m}");
+}
+
+/// A strategy of one towel fold with two plans: plan A retries its grasp once, then plan B.
+const MISS_STRATEGY: &str = r#"
+category: towel
+plans:
+  - id: A
+    steps:
+      - { id: pick_a, prompt: pick, arms: both, regions: 2, action: grasp, side: right, retries: 1 }
+      - { id: place_a, prompt: place, arms: both, regions: 2, action: place, side: left, continues: pick_a }
+  - id: B
+    steps:
+      - { id: pick_b, prompt: pick, arms: both, regions: 2, action: grasp, side: right }
+      - { id: place_b, prompt: place, arms: both, regions: 2, action: place, side: left, continues: pick_b }
+goal:
+  ideal: [{ line: vertical_centre, moving: right }]
+  success: { coverage_max: 0.7, layers_median_min: 2 }
+"#;
+
+/// Pick answers (pixels of the cell's 640 x 480 view): twice on the bare table right of the
+/// towel, then on its right corners; the place on its left corners.
+const MISS_SCRIPT: &str = r#"
+size: [640, 480]
+prompts:
+  pick:
+    - blobs: [{ x: 600, y: 150, sigma: 6 }, { x: 600, y: 330, sigma: 6, peak: 0.95 }]
+    - blobs: [{ x: 600, y: 150, sigma: 6 }, { x: 600, y: 330, sigma: 6, peak: 0.95 }]
+    - blobs: [{ x: 455, y: 150, sigma: 6 }, { x: 455, y: 330, sigma: 6, peak: 0.95 }]
+  place:
+    - blobs: [{ x: 185, y: 150, sigma: 6 }, { x: 185, y: 330, sigma: 6, peak: 0.95 }]
+"#;
+
+#[test]
+fn a_missed_grasp_is_caught_before_any_place_then_retried_then_the_alternative_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let strategies = dir.path().join("strategies");
+    std::fs::create_dir_all(&strategies).unwrap();
+    std::fs::write(strategies.join("towel.yaml"), MISS_STRATEGY).unwrap();
+    let script = dir.path().join("script.yaml");
+    std::fs::write(&script, MISS_SCRIPT).unwrap();
+    let (events, log) = organize_world(
+        dir.path(),
+        "towel",
+        &["--plugin", "scripted", "--script", script.to_str().unwrap(), "--strategies", strategies.to_str().unwrap()],
+    );
+    // Plan A: both attempts close on the bare table; each miss is recorded with the widths.
+    let a = executed(&events, "pick_a");
+    assert_eq!(a.len(), 2, "{log}");
+    for attempt in &a {
+        assert_eq!(attempt["outcome"], "infeasible", "{attempt}");
+        assert!(attempt["reason"].as_str().unwrap().contains("grasp missed"), "{attempt}");
+        let check = &attempt["detail"]["grasp_check"];
+        assert_eq!(check["held"], false);
+        for (_, w) in check["widths_m"].as_object().unwrap() {
+            assert!(w.as_f64().unwrap() < check["min_width_m"].as_f64().unwrap());
+        }
+        // Nothing after the grasp ran: no lift with an empty gripper, and no fold.
+        let phases: Vec<&str> =
+            attempt["detail"]["commands"].as_array().unwrap().iter().map(|c| c["phase"].as_str().unwrap()).collect();
+        assert!(!phases.contains(&"lift") && !phases.contains(&"fold"), "{phases:?}");
+        assert!(attempt["detail"]["recovery"].as_array().unwrap().iter().any(|c| c["phase"] == "release"));
+    }
+    assert!(executed(&events, "place_a").is_empty(), "plan A never placed");
+    assert!(events.iter().any(|e| e["event"] == "plan_abandoned" && e["plan"] == "A"));
+    // Plan B grasps the towel, checks it holds, and folds it.
+    let b = executed(&events, "pick_b");
+    assert_eq!(b[0]["outcome"], "done", "{log}");
+    assert_eq!(b[0]["detail"]["grasp_check"]["held"], true);
+    let place = executed(&events, "place_b");
+    assert_eq!(place[0]["outcome"], "done");
+    // Every fold in the record follows a grasp check that found cloth.
+    let folds = events
+        .iter()
+        .filter(|e| e["event"] == "step_executed")
+        .filter(|e| e["detail"]["commands"].as_array().is_some_and(|c| c.iter().any(|c| c["phase"] == "fold")))
+        .count();
+    assert_eq!(folds, 1);
+    let s = scored(&events);
+    assert_eq!(s["success"], true, "{s}");
+    assert!(s["measures"]["coverage"].as_f64().unwrap() < 0.7);
+}
+
+#[test]
+fn the_world_refuses_a_bad_scene_with_its_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("scene.json"), r#"{"schema": "agdo.world-scene/0"}"#).unwrap();
+    let out = std::process::Command::new(crate::common::python())
+        .args(["-m", "agdo_world", "--scene"])
+        .arg(dir.path().join("scene.json"))
+        .env("PYTHONPATH", repo("robots/world"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("schema") && err.contains("agdo.world-scene/1"), "{err}");
+}
