@@ -4,6 +4,7 @@
 
 mod assign;
 mod common;
+mod console;
 mod data;
 mod models;
 mod organize;

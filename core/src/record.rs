@@ -1,6 +1,9 @@
 //! The run record: JSON Lines, one event per decision, so that every command can be traced
 //! back to its step, prompt and plugin. Timings live under `timings_ms` and wall-clock stamps
-//! under `stamp`, which [`comparable`] strips to compare runs with golden records.
+//! under `stamp`, which [`comparable`] strips to compare runs with golden records. An
+//! observer can watch every event as it is written (a live view of the run), and a
+//! [`RecordInbox`] lets another thread add events (an operator's stop), written in order at
+//! the next emit or [`RunRecorder::drain_inbox`].
 
 use serde::Serialize;
 use serde_json::{Map, Value};
@@ -16,11 +19,44 @@ pub enum RecordError {
     NotObject(String),
 }
 
+type Queued = (String, Map<String, Value>);
+
+/// Called with every event once it is recorded; it must not block.
+pub type Observer = Box<dyn FnMut(&Value) + Send>;
+
+/// Adds events to a record from another thread; they are written at the recorder's next
+/// emit (or drain), before the event being emitted.
+#[derive(Debug, Clone)]
+pub struct RecordInbox(std::sync::mpsc::Sender<Queued>);
+
+impl RecordInbox {
+    /// Queue one event: `kind` goes in `"event"`; `fields` must be a JSON object. Returns
+    /// false when the recorder is gone or `fields` is not an object.
+    pub fn send(&self, kind: &str, fields: Value) -> bool {
+        match fields {
+            Value::Object(m) => self.0.send((kind.to_owned(), m)).is_ok(),
+            _ => false,
+        }
+    }
+}
+
 /// Collects events in memory and, when given a path, appends them to a JSON Lines file.
-#[derive(Debug, Default)]
+#[derive(Default)]
 pub struct RunRecorder {
     events: Vec<Value>,
     file: Option<(PathBuf, std::io::BufWriter<std::fs::File>)>,
+    observer: Option<Observer>,
+    inbox: Option<(std::sync::mpsc::Sender<Queued>, std::sync::mpsc::Receiver<Queued>)>,
+}
+
+impl std::fmt::Debug for RunRecorder {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RunRecorder")
+            .field("events", &self.events.len())
+            .field("file", &self.file.as_ref().map(|(p, _)| p))
+            .field("observer", &self.observer.is_some())
+            .finish()
+    }
 }
 
 impl RunRecorder {
@@ -32,15 +68,44 @@ impl RunRecorder {
     /// A recorder that also writes `path` (created or truncated).
     pub fn to_file(path: &Path) -> Result<Self, RecordError> {
         let file = std::fs::File::create(path).map_err(|source| RecordError::Io { path: path.to_owned(), source })?;
-        Ok(Self { events: Vec::new(), file: Some((path.to_owned(), std::io::BufWriter::new(file))) })
+        Ok(Self { file: Some((path.to_owned(), std::io::BufWriter::new(file))), ..Self::default() })
     }
 
-    /// Append one event: `kind` goes in `"event"`, `seq` is added.
+    /// Watch every event from now on.
+    pub fn set_observer(&mut self, observer: Observer) {
+        self.observer = Some(observer);
+    }
+
+    /// A handle through which other threads add events to this record.
+    pub fn inbox(&mut self) -> RecordInbox {
+        let (tx, _) = self.inbox.get_or_insert_with(std::sync::mpsc::channel);
+        RecordInbox(tx.clone())
+    }
+
+    /// Write the events queued in the inbox now.
+    pub fn drain_inbox(&mut self) -> Result<(), RecordError> {
+        let queued: Vec<_> = match &self.inbox {
+            Some((_, rx)) => rx.try_iter().collect(),
+            None => return Ok(()),
+        };
+        for (kind, fields) in queued {
+            self.push(&kind, fields)?;
+        }
+        Ok(())
+    }
+
+    /// Append one event: `kind` goes in `"event"`, `seq` is added. Events queued in the
+    /// inbox are written first.
     pub fn emit(&mut self, kind: &str, fields: impl Serialize) -> Result<(), RecordError> {
         let value = serde_json::to_value(fields).map_err(|e| RecordError::NotObject(e.to_string()))?;
         let Value::Object(fields) = value else {
             return Err(RecordError::NotObject(value.to_string()));
         };
+        self.drain_inbox()?;
+        self.push(kind, fields)
+    }
+
+    fn push(&mut self, kind: &str, fields: Map<String, Value>) -> Result<(), RecordError> {
         let mut obj = Map::new();
         obj.insert("seq".into(), Value::from(self.events.len()));
         obj.insert("event".into(), Value::from(kind));
@@ -51,6 +116,9 @@ impl RunRecorder {
             writeln!(w, "{line}")
                 .and_then(|_| w.flush())
                 .map_err(|source| RecordError::Io { path: path.clone(), source })?;
+        }
+        if let Some(observer) = &mut self.observer {
+            observer(&event);
         }
         self.events.push(event);
         Ok(())
@@ -105,4 +173,32 @@ pub fn diff(expected: &[Value], actual: &[Value]) -> Vec<String> {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+    use std::sync::{Arc, Mutex};
+
+    #[test]
+    fn observer_sees_every_event_and_inbox_events_come_before_the_next_emit() {
+        let mut rec = RunRecorder::in_memory();
+        let seen = Arc::new(Mutex::new(Vec::new()));
+        let s2 = seen.clone();
+        rec.set_observer(Box::new(move |e| s2.lock().unwrap().push(e["event"].as_str().unwrap_or("").to_owned())));
+        let inbox = rec.inbox();
+        rec.emit("a", json!({})).unwrap();
+        let thread_inbox = inbox.clone();
+        std::thread::spawn(move || assert!(thread_inbox.send("stop", json!({"by": "operator"})))).join().unwrap();
+        assert!(!inbox.send("bad", json!(3)), "a non-object is refused");
+        rec.emit("b", json!({"x": 1})).unwrap();
+        assert!(inbox.send("late", json!({})));
+        rec.drain_inbox().unwrap();
+        let kinds: Vec<&str> = rec.events().iter().map(|e| e["event"].as_str().unwrap()).collect();
+        assert_eq!(kinds, ["a", "stop", "b", "late"]);
+        assert_eq!(rec.events()[1]["by"], "operator");
+        assert_eq!(rec.events()[1]["seq"], 1);
+        assert_eq!(*seen.lock().unwrap(), ["a", "stop", "b", "late"]);
+    }
 }

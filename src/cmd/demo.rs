@@ -34,6 +34,9 @@ pub struct DemoArgs {
     /// demo organizes child-size ones (same picture, depth and camera height scaled).
     #[arg(long, default_value_t = 0.6)]
     pub scale: f64,
+    /// The operator's console, one page across the demo's runs (`--ui-hold` after the last).
+    #[command(flatten)]
+    pub ui: crate::console::UiArgs,
 }
 
 /// A calibration for a camera `height` metres above the table, looking straight down at
@@ -68,8 +71,10 @@ pub fn synth_scene(category: &str, seed: u64, scale: f64, dir: &Path) -> Result<
 }
 
 pub fn run(args: DemoArgs) -> Result<ExitCode> {
+    let console = args.ui.start()?;
     let mut rows = Vec::new();
-    for category in &args.categories {
+    for (i, category) in args.categories.iter().enumerate() {
+        let last = i + 1 == args.categories.len();
         let scene_dir = args.out.join(category);
         let (frame, calibration) = synth_scene(category, args.seed, args.scale, &scene_dir)?;
         let organize_args = OrganizeArgs {
@@ -89,9 +94,10 @@ pub fn run(args: DemoArgs) -> Result<ExitCode> {
             out: Some(scene_dir.join("run")),
             sim_speedup: 8.0,
             source: SourceArgs { strategies: None },
+            ui: crate::console::UiArgs { ui: args.ui.ui, ui_hold: if last { args.ui.ui_hold } else { 0.0 } },
         };
         let started = std::time::Instant::now();
-        let result = organize(&organize_args, category, None)?;
+        let result = organize(&organize_args, category, None, console.as_ref())?;
         print_summary(&result);
         rows.push((category.clone(), result, started.elapsed().as_secs_f64()));
     }

@@ -4,6 +4,8 @@
 //! directory: record, heatmaps, overlays, frames and an HTML report.
 
 use super::strategies::{SourceArgs, load_category};
+use crate::console::Console;
+use crate::console::state::RunInfo;
 use crate::organize::executor::{Confirmation, OrganizeExecutor};
 use crate::organize::frames::{CameraFrames, DirFrames, RecordedFrames};
 use crate::organize::link::RobotLink;
@@ -77,6 +79,8 @@ pub struct OrganizeArgs {
     pub sim_speedup: f64,
     #[command(flatten)]
     pub source: SourceArgs,
+    #[command(flatten)]
+    pub ui: crate::console::UiArgs,
 }
 
 /// Parse `key=value`.
@@ -201,8 +205,14 @@ pub struct RunResult {
 }
 
 /// Run `agdo organize` with parsed arguments; the category must already be chosen. With
-/// `recorded`, frames come from that run directory instead (`agdo replay`).
-pub fn organize(args: &OrganizeArgs, category: &str, recorded: Option<&Path>) -> Result<RunResult> {
+/// `recorded`, frames come from that run directory instead (`agdo replay`); with `console`,
+/// the run is shown live there (and its confirm gate and stop button act on it).
+pub fn organize(
+    args: &OrganizeArgs,
+    category: &str,
+    recorded: Option<&Path>,
+    console: Option<&Console>,
+) -> Result<RunResult> {
     let source = args.source.source();
     let strategy = load_category(&source, category)?;
     let calibration = Calibration::load(&args.calibration)?;
@@ -219,8 +229,8 @@ pub fn organize(args: &OrganizeArgs, category: &str, recorded: Option<&Path>) ->
         (None, Some(key)) => Box::new(CameraFrames::open(key, args.zenoh.as_deref(), Some(run_dir.clone()))?),
         (None, None) => bail!("give --frame DIR or --camera KEY"),
     };
-    if args.confirm && !std::io::stdin().is_terminal() {
-        bail!("--confirm needs a terminal to ask on");
+    if args.confirm && console.is_none() && !std::io::stdin().is_terminal() {
+        bail!("--confirm needs a terminal (or --ui) to ask on");
     }
     let (plugin, fallback) = make_plugin(
         &args.plugin,
@@ -254,6 +264,23 @@ pub fn organize(args: &OrganizeArgs, category: &str, recorded: Option<&Path>) ->
         })
     };
     let mut record = RunRecorder::to_file(&run_dir.join("record.jsonl"))?;
+    if let Some(c) = console {
+        let source = match (&args.frame, &args.camera) {
+            (Some(dir), _) => format!("frame directory {}", dir.display()),
+            (None, Some(key)) => format!("camera key {key}"),
+            (None, None) => "recorded frames".to_owned(),
+        };
+        let robot = if args.dry_run { "dry run".to_owned() } else { format!("{:?}", args.robot).to_lowercase() };
+        let info = RunInfo {
+            category: category.to_owned(),
+            plugin: plugin.name().to_owned(),
+            robot,
+            source,
+            confirm: args.confirm,
+            dry_run: args.dry_run,
+        };
+        c.attach(info, &strategy.plans, &run_dir, &mut record, link.as_ref().map(RobotLink::handle));
+    }
     record.emit(
         "run_config",
         json!({"category": category, "plugin": plugin.name(), "requested_plugin": args.plugin,
@@ -277,18 +304,25 @@ pub fn organize(args: &OrganizeArgs, category: &str, recorded: Option<&Path>) ->
         tag,
     );
     if args.confirm {
-        executor.confirm = Some(Box::new(ask_confirmation));
+        executor.confirm = Some(match console {
+            Some(c) => c.confirm_gate(std::io::stdin().is_terminal()),
+            None => Box::new(ask_confirmation),
+        });
     }
     let mut planner = Planner::new(plugin.as_ref());
     planner.heatmap_dir = Some(run_dir.join("heatmaps"));
     let summary = planner.run(&strategy, frames.as_mut(), &mut executor, &mut record)?;
     let commands_planned = executor.commands_planned;
     drop(executor);
+    let report = report::write(&run_dir, record.events()).context("writing the report")?;
+    if let Some(c) = console {
+        c.finish(&report);
+        c.hold(args.ui.ui_hold, &mut record);
+    }
     let commands_sent = link.as_ref().map(RobotLink::commands_sent).unwrap_or(0);
     if let Some(link) = link {
         link.close();
     }
-    let report = report::write(&run_dir, record.events()).context("writing the report")?;
     Ok(RunResult { summary, run_dir, report, commands_sent, commands_planned })
 }
 
@@ -339,7 +373,8 @@ pub fn run(args: OrganizeArgs) -> Result<ExitCode> {
     if !known.contains(&category) {
         bail!("unknown category `{category}`; known categories: {}", known.join(", "));
     }
-    let result = organize(&args, &category, None)?;
+    let console = args.ui.start()?;
+    let result = organize(&args, &category, None, console.as_ref())?;
     print_summary(&result);
     Ok(if result.summary.outcome == RunOutcome::Succeeded { ExitCode::SUCCESS } else { ExitCode::FAILURE })
 }

@@ -130,9 +130,10 @@ pub fn run(args: ReplayArgs) -> Result<ExitCode> {
         dry_run: false,
         out: Some(out),
         sim_speedup: 8.0,
+        ui: Default::default(),
         source: args.source.clone(),
     };
-    let result = organize(&organize_args, &category, Some(&args.run_dir))?;
+    let result = organize(&organize_args, &category, Some(&args.run_dir), None)?;
     print_summary(&result);
     let replayed = record::read_jsonl(&result.run_dir.join("record.jsonl"))?;
     let diff = differences(&decisions(&recorded), &decisions(&replayed));

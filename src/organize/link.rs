@@ -1,20 +1,100 @@
 //! The planner's link to the arms: a tokio runtime, a Zenoh session and the rig client, and
-//! for `--robot sim` an in-process simulated rig on a second loopback peer session.
+//! for `--robot sim` an in-process simulated rig on a second loopback peer session. A
+//! [`LinkHandle`] lets other threads (the operator's console) watch the arms and stop them
+//! through the same path as the executor's stop; once stopped, the link sends no further
+//! motion.
 
 use agdo_core::Arm;
 use agdo_core::geometry::Calibration;
-use agdo_robots::{Action, ClientOptions, Outcome, RigClient, RigKeys, SafetyEnvelope, SimOptions, SimRig};
-use anyhow::{Context, Result};
+use agdo_robots::{Action, ArmState, ClientOptions, Outcome, RigClient, RigKeys, SafetyEnvelope, SimOptions, SimRig};
+use anyhow::{Context, Result, bail};
 use nalgebra::Point3;
-use std::time::Duration;
+use std::sync::{Arc, Mutex, Weak};
+use std::time::{Duration, SystemTime};
 
 /// A connected rig.
 pub struct RobotLink {
     rt: tokio::runtime::Runtime,
-    client: Option<RigClient>,
+    client: Option<Arc<RigClient>>,
     sim: Option<SimRig>,
     sessions: Vec<zenoh::Session>,
+    /// Why the arms were stopped, once they were: no command is sent after that.
+    halted: Arc<Mutex<Option<String>>>,
     pub description: String,
+}
+
+/// What one arm looks like from the planner's side of the command plane.
+#[derive(Debug, Clone)]
+pub struct ArmView {
+    pub arm: Arm,
+    /// The newest state sample, if any came.
+    pub state: Option<ArmState>,
+    /// Age of that sample.
+    pub state_age: Option<Duration>,
+    /// Whether the driver's liveliness token is present.
+    pub driver_alive: bool,
+}
+
+/// When a stop went out and how it ended.
+#[derive(Debug, Clone)]
+pub struct StopReport {
+    /// When the stop commands were handed to the command plane.
+    pub sent_at: SystemTime,
+    /// When both drivers had answered.
+    pub answered_at: SystemTime,
+    /// The first failure of either arm, if any.
+    pub error: Option<String>,
+}
+
+/// A cloneable handle on a link, usable from any thread or runtime while the link is open.
+#[derive(Clone)]
+pub struct LinkHandle {
+    client: Weak<RigClient>,
+    rt: tokio::runtime::Handle,
+    halted: Arc<Mutex<Option<String>>>,
+}
+
+impl std::fmt::Debug for LinkHandle {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LinkHandle").field("open", &(self.client.strong_count() > 0)).finish()
+    }
+}
+
+impl LinkHandle {
+    /// Stop both arms (the executor's stop path) and latch the link so that it sends no
+    /// further command; the first reason given is kept.
+    pub async fn stop(&self, reason: &str) -> Result<StopReport> {
+        if let Ok(mut h) = self.halted.lock() {
+            h.get_or_insert_with(|| reason.to_owned());
+        }
+        let client = self.client.upgrade().context("the robot link is closed")?;
+        // The stop runs on the link's own runtime, whichever runtime awaits it.
+        let task = self.rt.spawn(async move {
+            let sent_at = SystemTime::now();
+            let result = client.stop_all().await;
+            (sent_at, SystemTime::now(), result.err().map(|e| e.to_string()))
+        });
+        let (sent_at, answered_at, error) = task.await.context("the stop task ended abnormally")?;
+        if let Some(e) = &error {
+            tracing::error!(error = %e, "stopping the arms failed");
+        }
+        Ok(StopReport { sent_at, answered_at, error })
+    }
+
+    /// Why the link was stopped, if it was.
+    pub fn halted(&self) -> Option<String> {
+        self.halted.lock().ok().and_then(|h| h.clone())
+    }
+
+    /// Both arms as the command plane shows them; `None` once the link is closed.
+    pub fn arms(&self) -> Option<[ArmView; 2]> {
+        let client = self.client.upgrade()?;
+        let view = |arm: Arm| {
+            let a = client.arm(arm);
+            ArmView { arm, state: a.state(), state_age: a.state_age(), driver_alive: a.driver_alive() }
+        };
+        Some([view(Arm::Left), view(Arm::Right)])
+    }
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime> {
@@ -36,9 +116,10 @@ impl RobotLink {
         })?;
         Ok(Self {
             rt,
-            client: Some(client),
+            client: Some(Arc::new(client)),
             sim: Some(sim),
             sessions,
+            halted: Arc::default(),
             description: format!("simulated rig `{rig}` (in process, x{speedup} speed)"),
         })
     }
@@ -56,20 +137,30 @@ impl RobotLink {
         })?;
         Ok(Self {
             rt,
-            client: Some(client),
+            client: Some(Arc::new(client)),
             sim: None,
             sessions: vec![session],
+            halted: Arc::default(),
             description: format!("rig `{rig}` over Zenoh"),
         })
     }
 
     fn client(&self) -> Result<&RigClient> {
-        self.client.as_ref().context("robot link is closed")
+        self.client.as_deref().context("robot link is closed")
+    }
+
+    /// A handle for other threads: arm states and the stop.
+    pub fn handle(&self) -> LinkHandle {
+        LinkHandle {
+            client: self.client.as_ref().map(Arc::downgrade).unwrap_or_default(),
+            rt: self.rt.handle().clone(),
+            halted: self.halted.clone(),
+        }
     }
 
     /// Commands put on the wire so far.
     pub fn commands_sent(&self) -> u64 {
-        self.client.as_ref().map(RigClient::commands_sent).unwrap_or(0)
+        self.client.as_deref().map(RigClient::commands_sent).unwrap_or(0)
     }
 
     /// The arm's TCP in the world frame, from its state stream.
@@ -86,6 +177,9 @@ impl RobotLink {
         timeout: Duration,
     ) -> Result<Vec<(Arm, Result<Outcome, agdo_robots::ClientError>)>> {
         let client = self.client()?;
+        if let Some(why) = self.halted.lock().ok().and_then(|h| h.clone()) {
+            bail!("the arms were stopped ({why}); no further command is sent");
+        }
         Ok(self.rt.block_on(async {
             let futures = actions
                 .into_iter()
@@ -96,8 +190,8 @@ impl RobotLink {
 
     /// Stop both arms; errors are logged, not returned (this runs on the failure path).
     pub fn stop_all(&self) {
-        if let Ok(client) = self.client()
-            && let Err(e) = self.rt.block_on(client.stop_all())
+        if self.client.is_some()
+            && let Err(e) = self.rt.block_on(self.handle().stop("the run stopped"))
         {
             tracing::error!(error = %e, "stopping the arms failed");
         }
