@@ -159,7 +159,8 @@ impl Browser {
                 return;
             }
             if Instant::now() > until {
-                let state = self.js("return JSON.stringify(window.agdo && window.agdo.run && window.agdo.run.steps)").await;
+                let state =
+                    self.js("return JSON.stringify(window.agdo && window.agdo.run && window.agdo.run.steps)").await;
                 panic!("timed out waiting for {what}; steps: {state}");
             }
             tokio::time::sleep(Duration::from_millis(25)).await;
@@ -242,11 +243,10 @@ async fn console_confirms_and_stops_a_run_in_a_real_browser() {
     browser.until("the first snapshot drawn", "return !!(window.agdo && window.agdo.firstRun !== null)").await;
     let load_wall_ms = t0.elapsed().as_secs_f64() * 1e3;
     let timing = browser
-        .js(
-            "const n = performance.getEntriesByType('navigation')[0]; \
+        .js("const n = performance.getEntriesByType('navigation')[0]; \
              return {load: n.loadEventEnd - n.startTime, first: window.agdo.firstRun, \
-                     bytes: performance.getEntriesByType('resource').reduce((s, r) => s + r.decodedBodySize, n.decodedBodySize)};",
-        )
+                     bytes: performance.getEntriesByType('resource').filter(r => r.initiatorType !== 'img') \
+                       .reduce((s, r) => s + r.decodedBodySize, n.decodedBodySize)};")
         .await;
     browser.until("control of the run", "return document.getElementById('role').dataset.role === 'control'").await;
 
@@ -290,11 +290,9 @@ async fn console_confirms_and_stops_a_run_in_a_real_browser() {
     browser.c().goto(&url).await.unwrap();
     browser.until("the viewer role", "return document.getElementById('role').dataset.role === 'viewer'").await;
     let viewer = browser
-        .js(
-            "return {role: document.getElementById('role').textContent, \
+        .js("return {role: document.getElementById('role').textContent, \
                      stop: document.getElementById('stop').disabled, \
-                     approve: document.querySelector('#gate button[data-choice=approve]').disabled};",
-        )
+                     approve: document.querySelector('#gate button[data-choice=approve]').disabled};")
         .await;
     assert!(viewer["role"].as_str().unwrap().contains("read-only"), "{viewer}");
     assert_eq!(viewer["stop"], true, "{viewer}");
@@ -342,8 +340,19 @@ async fn console_confirms_and_stops_a_run_in_a_real_browser() {
         sent.push(r["timings_ms"]["sent_after_click"].as_f64().unwrap());
         answered.push(r["timings_ms"]["answered_after_click"].as_f64().unwrap());
         if i == 0 {
-            // Both simulated arms say they stopped: no motion, no active command.
-            let arms = snapshot(port)["arms"].clone();
+            // Both simulated arms say they stopped: no motion, no active command (the
+            // console samples the state streams every 100 ms).
+            let stopped = |arms: &Value| {
+                ["left", "right"]
+                    .iter()
+                    .all(|a| arms[a]["state"]["mode"] != "move" && arms[a]["state"]["active_command"].is_null())
+            };
+            let until = Instant::now() + Duration::from_secs(3);
+            let mut arms = snapshot(port)["arms"].clone();
+            while !stopped(&arms) && Instant::now() < until {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+                arms = snapshot(port)["arms"].clone();
+            }
             for arm in ["left", "right"] {
                 let s = &arms[arm]["state"];
                 assert_ne!(s["mode"], "move", "{arm}: {s}");
@@ -354,7 +363,10 @@ async fn console_confirms_and_stops_a_run_in_a_real_browser() {
         }
     }
     browser
-        .until("the run failed after the stop", "return document.getElementById('run-state').dataset.state === 'failed';")
+        .until(
+            "the run failed after the stop",
+            "return document.getElementById('run-state').dataset.state === 'failed';",
+        )
         .await;
     browser
         .until(
@@ -362,7 +374,9 @@ async fn console_confirms_and_stops_a_run_in_a_real_browser() {
             "return document.querySelector('#graphs .node[data-step=\"pull_sheet\"]').dataset.state === 'failed';",
         )
         .await;
-    let dom_arms = browser.js("return [...document.querySelectorAll('.arm')].map(a => a.dataset.mode + ' ' + a.dataset.moving);").await;
+    let dom_arms = browser
+        .js("return [...document.querySelectorAll('.arm')].map(a => a.dataset.mode + ' ' + a.dataset.moving);")
+        .await;
     assert!(dom_arms.as_array().unwrap().iter().all(|m| !m.as_str().unwrap().starts_with("move")), "{dom_arms}");
     std::fs::write(run.join("console-stopped.png"), browser.c().screenshot().await.unwrap()).unwrap();
 
@@ -370,13 +384,17 @@ async fn console_confirms_and_stops_a_run_in_a_real_browser() {
     let until = Instant::now() + Duration::from_secs(10);
     let events = loop {
         let events = record::read_jsonl(&run.join("record.jsonl")).unwrap();
-        if events.iter().filter(|e| e["event"] == "operator_stop").count() == 20 || Instant::now() > until {
+        if events.iter().filter(|e| e["event"] == "arms_stopped").count() == 20 || Instant::now() > until {
             break events;
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
     };
-    let stops: Vec<usize> = events.iter().enumerate().filter(|(_, e)| e["event"] == "operator_stop").map(|(i, _)| i).collect();
+    let stops: Vec<usize> =
+        events.iter().enumerate().filter(|(_, e)| e["event"] == "operator_stop").map(|(i, _)| i).collect();
     assert_eq!(stops.len(), 20, "every click is recorded");
+    let answers: Vec<&Value> = events.iter().filter(|e| e["event"] == "arms_stopped").collect();
+    assert_eq!(answers.len(), 20, "and every stop's answer");
+    assert!(answers.iter().all(|e| e["arms"] == "both" && e["error"].is_null()), "{answers:?}");
     let failed = events
         .iter()
         .position(|e| e["event"] == "step_executed" && e["step"] == "pull_sheet" && e["outcome"] == "failed")
@@ -391,11 +409,13 @@ async fn console_confirms_and_stops_a_run_in_a_real_browser() {
     browser.close().await;
     drop(served);
 
+    let (first_sent, first_answered) = (sent[0], answered[0]);
     let (sent_median, answered_median) = (median(&mut sent), median(&mut answered));
     println!(
-        "console: page {page_bytes} bytes (browser counted {} decoded), loaded in {:.0} ms (load event {:.0} ms, \
+        "console: page {page_bytes} bytes (html, js, css; the browser decoded {} without images), loaded in {:.0} ms (load event {:.0} ms, \
          first snapshot drawn at {:.0} ms); stop over 20 clicks: click to stop sent median {sent_median:.1} ms, \
-         max {:.1} ms; click to both arms' answer median {answered_median:.1} ms, max {:.1} ms; screenshot {}",
+         max {:.1} ms; click to both arms' answer median {answered_median:.1} ms, max {:.1} ms; \
+         first click (during the motion) {first_sent:.1} ms sent, {first_answered:.1} ms answered; screenshot {}",
         timing["bytes"],
         load_wall_ms,
         timing["load"].as_f64().unwrap_or(f64::NAN),

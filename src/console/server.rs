@@ -196,8 +196,20 @@ async fn stop(State(shared): State<Arc<Shared>>, headers: HeaderMap, body: Optio
         Err(r) => return r,
     };
     shared.stop_requested.store(true, Ordering::SeqCst);
+    let clicked = body.and_then(|b| b.clicked_at_ms).filter(|c| c.is_finite());
+    let after = |t: SystemTime| clicked.map(|c| round3(epoch_ms(t) - c));
+    let record = |kind: &str, event: &Value| {
+        if let Ok(inbox) = shared.inbox.lock()
+            && let Some(inbox) = inbox.as_ref()
+        {
+            inbox.send(kind, event.clone());
+        }
+    };
+    // The request is recorded before the stop goes out, so it precedes what the stop causes.
+    let asked = json!({"source": "console", "client": &client[..8], "stamp": epoch_ms(received),
+                       "timings_ms": {"clicked_at": clicked, "received_after_click": after(received)}});
+    record("operator_stop", &asked);
     let link = shared.link.lock().ok().and_then(|l| l.clone());
-    // The stop goes out before anything else is done.
     let report = match &link {
         Some(l) => Some(l.stop("operator stop from the console").await),
         None => None,
@@ -207,8 +219,6 @@ async fn stop(State(shared): State<Arc<Shared>>, headers: HeaderMap, body: Optio
         v.stopping();
     }
     shared.push_run();
-    let clicked = body.and_then(|b| b.clicked_at_ms).filter(|c| c.is_finite());
-    let after = |t: SystemTime| clicked.map(|c| round3(epoch_ms(t) - c));
     let (arms, sent, answered, err) = match &report {
         Some(Ok(r)) => ("both", after(r.sent_at), after(r.answered_at), r.error.clone()),
         Some(Err(e)) => ("none", None, None, Some(format!("{e:#}"))),
@@ -216,15 +226,10 @@ async fn stop(State(shared): State<Arc<Shared>>, headers: HeaderMap, body: Optio
     };
     let event = json!({
         "source": "console", "client": &client[..8], "arms": arms, "error": err,
-        "stamp": epoch_ms(received),
         "timings_ms": {"clicked_at": clicked, "received_after_click": after(received),
                        "sent_after_click": sent, "answered_after_click": answered},
     });
-    if let Ok(inbox) = shared.inbox.lock()
-        && let Some(inbox) = inbox.as_ref()
-    {
-        inbox.send("operator_stop", event.clone());
-    }
+    record("arms_stopped", &event);
     let status = if report.as_ref().is_some_and(|r| r.as_ref().is_ok_and(|r| r.error.is_none())) {
         StatusCode::OK
     } else {
@@ -272,10 +277,7 @@ async fn confirm(State(shared): State<Arc<Shared>>, headers: HeaderMap, Json(bod
 
 /// `overlays/<name>.png` or `frames/<id>/rgb.png` of the current run; a frame id stands for
 /// the newest stored frame not after it (a still scene is stored once).
-async fn file(
-    State(shared): State<Arc<Shared>>,
-    UrlPath((run, path)): UrlPath<(u64, String)>,
-) -> Response {
+async fn file(State(shared): State<Arc<Shared>>, UrlPath((run, path)): UrlPath<(u64, String)>) -> Response {
     let (current, dir) = match (shared.view.lock(), shared.run_dir.lock()) {
         (Ok(v), Ok(d)) => (v.run, d.clone()),
         _ => return error(StatusCode::INTERNAL_SERVER_ERROR, "console state"),
@@ -296,10 +298,17 @@ async fn file(
             },
             Err(_) => return error(StatusCode::BAD_REQUEST, format!("frame id `{id}` is not a number")),
         },
-        _ => return error(StatusCode::NOT_FOUND, format!("no such file `{path}`: overlays/*.png or frames/<id>/rgb.png")),
+        _ => {
+            return error(
+                StatusCode::NOT_FOUND,
+                format!("no such file `{path}`: overlays/*.png or frames/<id>/rgb.png"),
+            );
+        }
     };
     match tokio::fs::read(&target).await {
-        Ok(bytes) => ([(header::CONTENT_TYPE, "image/png"), (header::CACHE_CONTROL, "no-cache")], bytes).into_response(),
+        Ok(bytes) => {
+            ([(header::CONTENT_TYPE, "image/png"), (header::CACHE_CONTROL, "no-cache")], bytes).into_response()
+        }
         Err(e) => error(StatusCode::NOT_FOUND, format!("{}: {e}", target.display())),
     }
 }

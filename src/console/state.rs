@@ -91,6 +91,11 @@ fn one_line(e: &Value) -> String {
             s("reason").map(|r| format!(": {r}")).unwrap_or_default()
         ),
         "operator_stop" => format!("stop from the {}", e["source"].as_str().unwrap_or("?")),
+        "arms_stopped" => format!(
+            "arms stopped: {} (sent {} ms after the click)",
+            e["arms"].as_str().unwrap_or("?"),
+            e["timings_ms"]["sent_after_click"]
+        ),
         _ => kind.to_owned(),
     }
 }

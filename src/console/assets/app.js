@@ -113,6 +113,7 @@ function drawFrame(run) {
   let solver = "-";
   if (run.gate) solver = "solved (awaiting confirmation)";
   else if (step && step.solver_status) solver = step.solver_status;
+  else if (step && step.grasps) solver = "solved";
   else if (step && step.outcome === "infeasible") solver = "infeasible";
   $("solver").textContent = solver;
   const list = $("grasps");
@@ -202,7 +203,7 @@ function drawArms(arms) {
     const dl = el("dl");
     const row = (k, v) => { dl.append(el("dt", {}, k)); dl.append(el("dd", { "data-field": k }, v)); };
     row("mode", s.mode || "-");
-    row("tcp", s.tcp ? vec(s.tcp.position) + " m" : "-");
+    row("tcp (base)", s.tcp ? vec(s.tcp.position) + " m" : "-");
     row("gripper", s.gripper ? `${fmt(s.gripper.width, 4)} m${s.gripper.is_grasped ? ", grasped" : ""}` : "-");
     row("command", s.active_command || "none");
     row("errors", s.errors && s.errors.length ? s.errors.join(", ") : "none");
