@@ -44,8 +44,14 @@ impl UiArgs {
     }
 }
 
+/// Where a gate's answer goes: the choice and who made it.
+type Answers = mpsc::Sender<(Confirmation, &'static str)>;
+
 /// An open `--confirm` question: the step and where its answer goes.
-type Gate = (String, mpsc::Sender<(Confirmation, &'static str)>);
+type Gate = (String, Answers);
+
+/// The gate the terminal answers, when one is open.
+type TerminalTarget = Arc<Mutex<Option<Answers>>>;
 
 /// State shared by the server, the record observer and the confirm gate.
 pub struct Shared {
@@ -142,7 +148,7 @@ fn arms_value(link: Option<&LinkHandle>) -> Value {
 pub struct Console {
     shared: Arc<Shared>,
     url: String,
-    terminal: Arc<Mutex<Option<mpsc::Sender<(Confirmation, &'static str)>>>>,
+    terminal: TerminalTarget,
     reader: std::sync::OnceLock<()>,
     /// Serves the page and polls the arms; dropped with the console.
     _rt: tokio::runtime::Runtime,
@@ -321,7 +327,7 @@ impl Console {
 }
 
 /// Reads answers from the terminal for whichever gate is open.
-fn spawn_terminal_reader(target: Arc<Mutex<Option<mpsc::Sender<(Confirmation, &'static str)>>>>) {
+fn spawn_terminal_reader(target: TerminalTarget) {
     std::thread::spawn(move || {
         let stdin = std::io::stdin();
         let mut line = String::new();
