@@ -3,7 +3,8 @@
 //! awaiting confirmation with the overlay loaded, approving moves it on, the stop button
 //! stops both arms during a motion (their state says so, the record has the stop), a second
 //! page is a read-only viewer; the stop latency over 20 clicks, the page's size and its load
-//! time are printed. Off loopback the console needs its token (401 without it).
+//! time are printed. Off loopback the console needs its token (401 without it). On a
+//! terminal, terminal and console answer the same confirm gate.
 
 use crate::common::{agdo, text};
 use agdo_core::record;
@@ -473,4 +474,98 @@ fn console_off_loopback_needs_its_token_and_follows_the_demo() {
     // A stop with the token but from no page is refused: only the controlling page acts.
     let (status, body) = http(port, "POST", "/api/stop", &[("x-agdo-token", &token)], "{}");
     assert_eq!(status, 403, "{body}");
+}
+
+/// The page's id from the `hello` event of an event stream held open on `stream`.
+fn hello_client(stream: &mut std::net::TcpStream, port: u16) -> String {
+    let req = format!("GET /events HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nAccept: text/event-stream\r\n\r\n");
+    stream.write_all(req.as_bytes()).unwrap();
+    stream.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    let mut seen = String::new();
+    let mut buf = [0u8; 4096];
+    loop {
+        let n = stream.read(&mut buf).unwrap();
+        assert!(n > 0, "event stream closed: {seen}");
+        seen.push_str(&String::from_utf8_lossy(&buf[..n]));
+        if let Some(at) = seen.find("\"client\":\"")
+            && seen.len() >= at + 10 + 32
+        {
+            return seen[at + 10..at + 10 + 32].to_owned();
+        }
+    }
+}
+
+#[test]
+fn terminal_and_console_answer_the_same_confirm_gate() {
+    // Through `script` the run has a terminal: it re-grounds the first step from the
+    // terminal, approves it from the console, and aborts the second from the terminal; the
+    // record is the terminal flow's.
+    let scene = tempfile::tempdir().unwrap();
+    let (frame, calibration) = synth_tissue(scene.path());
+    let run = scene.path().join("run");
+    let port = agdo_robots::config::free_loopback_port().unwrap();
+    let command = format!(
+        "{} organize --category tissue --frame {} --calibration {} --confirm --dry-run --ui 127.0.0.1:{port} --out {}",
+        env!("CARGO_BIN_EXE_agdo"),
+        frame.display(),
+        calibration.display(),
+        run.display()
+    );
+    let mut child = Command::new("script")
+        .args(["-qec", &command, "/dev/null"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("script(1) from util-linux");
+    let mut stdin = child.stdin.take().unwrap();
+    let mut stdout = child.stdout.take().unwrap();
+    let output = Arc::new(Mutex::new(String::new()));
+    let out2 = output.clone();
+    std::thread::spawn(move || {
+        let mut buf = [0u8; 4096];
+        while let Ok(n) = stdout.read(&mut buf) {
+            if n == 0 {
+                break;
+            }
+            out2.lock().unwrap().push_str(&String::from_utf8_lossy(&buf[..n]));
+        }
+    });
+    let prompts = |n: usize| {
+        let until = Instant::now() + Duration::from_secs(60);
+        while output.lock().unwrap().matches("(or answer on the console)?").count() < n {
+            assert!(Instant::now() < until, "no prompt {n}: {}", output.lock().unwrap());
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    };
+    prompts(1);
+    stdin.write_all(b"r\n").unwrap();
+    prompts(2);
+    let mut events = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    let client = hello_client(&mut events, port);
+    let body = r#"{"step": "pull_sheet", "choice": "approve"}"#;
+    let headers = [("content-type", "application/json"), ("x-agdo-client", client.as_str())];
+    let (status, answer) = http(port, "POST", "/api/confirm", &headers, body);
+    assert_eq!(status, 200, "{answer}");
+    prompts(3);
+    let (status, _) = http(port, "POST", "/api/confirm", &headers, r#"{"step": "pull_sheet", "choice": "skip"}"#);
+    assert_eq!(status, 409, "pull_sheet was answered; place_sheet is asked now");
+    stdin.write_all(b"b\n").unwrap();
+    assert!(child.wait().unwrap().code().is_some());
+    drop(events);
+    let stdout = output.lock().unwrap().clone();
+    assert!(stdout.contains("answered on the console: approve"), "{stdout}");
+    let events = record::read_jsonl(&run.join("record.jsonl")).unwrap();
+    let outcomes: Vec<(String, String)> = events
+        .iter()
+        .filter(|e| e["event"] == "step_executed")
+        .map(|e| (e["step"].as_str().unwrap().to_owned(), e["outcome"].as_str().unwrap().to_owned()))
+        .collect();
+    let expected: Vec<(String, String)> =
+        [("pull_sheet", "reground"), ("pull_sheet", "done"), ("place_sheet", "failed")]
+            .iter()
+            .map(|(a, b)| (a.to_string(), b.to_string()))
+            .collect();
+    assert_eq!(outcomes, expected);
+    let last = events.last().unwrap();
+    assert!(last["reason"].as_str().unwrap().contains("operator aborted the run"), "{last}");
 }

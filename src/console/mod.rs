@@ -326,7 +326,8 @@ impl Console {
     }
 }
 
-/// Reads answers from the terminal for whichever gate is open.
+/// Reads answers from the terminal for whichever gate is open; a line typed while none is
+/// open is ignored, so that no step is approved before it was shown.
 fn spawn_terminal_reader(target: TerminalTarget) {
     std::thread::spawn(move || {
         let stdin = std::io::stdin();
@@ -357,6 +358,8 @@ fn spawn_terminal_reader(target: TerminalTarget) {
                         *t = Some(tx);
                     }
                 }
+                // Typed ahead, before a question: no step is approved unseen.
+                (Some(_), None) if !eof => println!("no step awaits confirmation; `{}` ignored", line.trim()),
                 _ => {}
             }
             if eof {
