@@ -265,20 +265,7 @@ pub fn organize(
     };
     let mut record = RunRecorder::to_file(&run_dir.join("record.jsonl"))?;
     if let Some(c) = console {
-        let source = match (&args.frame, &args.camera) {
-            (Some(dir), _) => format!("frame directory {}", dir.display()),
-            (None, Some(key)) => format!("camera key {key}"),
-            (None, None) => "recorded frames".to_owned(),
-        };
-        let robot = if args.dry_run { "dry run".to_owned() } else { format!("{:?}", args.robot).to_lowercase() };
-        let info = RunInfo {
-            category: category.to_owned(),
-            plugin: plugin.name().to_owned(),
-            robot,
-            source,
-            confirm: args.confirm,
-            dry_run: args.dry_run,
-        };
+        let info = RunInfo::of(args, category, plugin.name());
         c.attach(info, &strategy.plans, &run_dir, &mut record, link.as_ref().map(RobotLink::handle));
     }
     record.emit(
