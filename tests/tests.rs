@@ -5,6 +5,7 @@
 mod assign;
 mod bench;
 mod common;
+mod console;
 mod data;
 mod models;
 mod organize;

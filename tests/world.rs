@@ -194,3 +194,67 @@ fn the_world_refuses_a_bad_scene_with_its_reason() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("schema") && err.contains("agdo.world-scene/1"), "{err}");
 }
+
+/// The franky-sim rig (the Python driver over two simulated FR3s speaking libfranka's
+/// protocol) with the world beside it: the driver closes each gripper on what the world says
+/// lies between its fingers. Shorts, plan A: the right leg onto the left.
+#[test]
+fn shorts_are_folded_through_the_franky_sim_rig() {
+    use std::io::{BufRead, BufReader};
+    use std::process::{Command, Stdio};
+    let dir = tempfile::tempdir().unwrap();
+    let port = agdo_robots::config::free_loopback_port().unwrap();
+    let safety =
+        r#"{"table_floor_z": -0.011, "workspace_min": [0.05, -0.75, -0.011], "workspace_max": [0.8, 0.75, 0.75]}"#;
+    let mut rig = Command::new(crate::common::python())
+        .args(["-m", "agdo_fr3_driver.franky_sim_rig", "--rig", "fsim", "--listen", &format!("tcp/127.0.0.1:{port}")])
+        .args(["--safety", safety, "--world-grasp", "agdo/fsim/world/grasp"])
+        .env("PYTHONPATH", repo("robots/driver"))
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("start the franky-sim rig");
+    let stdout = rig.stdout.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if line.trim() == "ready" {
+                let _ = tx.send(());
+            }
+        }
+    });
+    rx.recv_timeout(std::time::Duration::from_secs(120)).expect("the franky-sim rig printed `ready`");
+    let settings = dir.path().join("settings.json5");
+    std::fs::write(
+        &settings,
+        format!(
+            "{{prefix: \"agdo\", rig: \"fsim\", mode: \"peer\", connect: [\"tcp/127.0.0.1:{port}\"], listen: [], \
+             multicast_scouting: false, gossip: false, safety: {safety}}}"
+        ),
+    )
+    .unwrap();
+    let (events, log) = organize_world(
+        dir.path(),
+        "shorts",
+        &[
+            "--robot",
+            "zenoh",
+            "--zenoh",
+            settings.to_str().unwrap(),
+            "--settle-timeout",
+            "120",
+            "--state-timeout-ms",
+            "3000",
+        ],
+    );
+    drop(rig.stdin.take());
+    let _ = rig.wait();
+    assert_eq!(events.iter().find(|e| e["event"] == "run_finished").unwrap()["outcome"], "succeeded", "{log}");
+    assert_grounded_at_rest(&events);
+    let pick = executed(&events, "pick_right");
+    assert_eq!(pick[0]["detail"]["grasp_check"]["held"], true, "{log}");
+    let s = scored(&events);
+    assert_eq!(s["success"], true, "{s}");
+    assert!(s["measures"]["coverage"].as_f64().unwrap() < 0.65, "{s}");
+}

@@ -43,6 +43,9 @@ pub struct DemoArgs {
     /// FR3s side by side reaches about 0.55 m of table front to back there).
     #[arg(long, default_value_t = 0.6)]
     pub scale: f64,
+    /// The operator's console, one page across the demo's runs (`--ui-hold` after the last).
+    #[command(flatten)]
+    pub ui: crate::console::UiArgs,
 }
 
 /// A calibration for a camera `height` metres above the table, looking straight down at
@@ -94,6 +97,7 @@ pub fn demo_run_args(category: &str, plugin: &str, weights: Option<PathBuf>, out
         calibration: None,
         grasp_min_width: 0.0006,
         settle_timeout: 60.0,
+        state_timeout_ms: 300,
         robot: RobotKind::Sim,
         zenoh: None,
         confirm: false,
@@ -101,15 +105,19 @@ pub fn demo_run_args(category: &str, plugin: &str, weights: Option<PathBuf>, out
         out: Some(out),
         sim_speedup: 8.0,
         source: SourceArgs { strategies: None },
+        ui: Default::default(),
     }
 }
 
 pub fn run(args: DemoArgs) -> Result<ExitCode> {
+    let console = args.ui.start()?;
     let mut rows = Vec::new();
-    for category in &args.categories {
+    for (i, category) in args.categories.iter().enumerate() {
+        let last = i + 1 == args.categories.len();
         let scene_dir = args.out.join(category);
         let mut organize_args =
             demo_run_args(category, &args.plugin, args.weights.clone(), scene_dir.join("run"), args.seed);
+        organize_args.ui = crate::console::UiArgs { ui: args.ui.ui, ui_hold: if last { args.ui.ui_hold } else { 0.0 } };
         if args.still || args.dry_run {
             let (frame, calibration) = synth_scene(category, args.seed, args.scale, &scene_dir)?;
             organize_args.world = false;
@@ -118,7 +126,7 @@ pub fn run(args: DemoArgs) -> Result<ExitCode> {
             organize_args.dry_run = args.dry_run;
         }
         let started = std::time::Instant::now();
-        let result = organize(&organize_args, category, None)?;
+        let result = organize(&organize_args, category, None, console.as_ref())?;
         print_summary(&result);
         rows.push((category.clone(), result, started.elapsed().as_secs_f64()));
     }

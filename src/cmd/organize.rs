@@ -4,6 +4,8 @@
 //! directory: record, heatmaps, overlays, frames and an HTML report.
 
 use super::strategies::{SourceArgs, load_category};
+use crate::console::Console;
+use crate::console::state::RunInfo;
 use crate::organize::cell::SimCell;
 use crate::organize::executor::{Confirmation, OrganizeExecutor};
 use crate::organize::frames::{CameraFrames, DirFrames, RecordedFrames};
@@ -80,6 +82,9 @@ pub struct OrganizeArgs {
     /// How long to wait for a frame taken after the last motion with the scene at rest (s).
     #[arg(long, default_value_t = 60.0)]
     pub settle_timeout: f64,
+    /// How long an arm's state stream may pause before its command counts as lost (ms).
+    #[arg(long, default_value_t = 300)]
+    pub state_timeout_ms: u64,
     #[arg(long, value_enum, default_value = "sim")]
     pub robot: RobotKind,
     /// Zenoh settings file (endpoints, mode, TLS, access control) for `--robot zenoh` and `--camera`.
@@ -99,6 +104,8 @@ pub struct OrganizeArgs {
     pub sim_speedup: f64,
     #[command(flatten)]
     pub source: SourceArgs,
+    #[command(flatten)]
+    pub ui: crate::console::UiArgs,
 }
 
 /// Parse `key=value`.
@@ -233,12 +240,19 @@ pub struct RunResult {
     /// The score of the end state, for runs in the simulated cell.
     pub score: Option<agdo_core::score::Score>,
     /// Physics and rendering figures of the simulated cell.
+    #[allow(dead_code)]
     pub world: Option<agdo_robots::world::WorldState>,
 }
 
 /// Run `agdo organize` with parsed arguments; the category must already be chosen. With
-/// `recorded`, frames come from that run directory instead (`agdo replay`).
-pub fn organize(args: &OrganizeArgs, category: &str, recorded: Option<&Path>) -> Result<RunResult> {
+/// `recorded`, frames come from that run directory instead (`agdo replay`); with `console`,
+/// the run is shown live there (and its confirm gate and stop button act on it).
+pub fn organize(
+    args: &OrganizeArgs,
+    category: &str,
+    recorded: Option<&Path>,
+    console: Option<&Console>,
+) -> Result<RunResult> {
     let source = args.source.source();
     let strategy = load_category(&source, category)?;
     let run_dir = args.out.clone().unwrap_or_else(|| {
@@ -255,7 +269,12 @@ pub fn organize(args: &OrganizeArgs, category: &str, recorded: Option<&Path>) ->
     // The simulated cell writes its scene and calibration before anything else.
     let scene = if args.world {
         let options = agdo_core::world::SceneOptions { seed: args.seed, randomise: args.randomise, scale: args.scale };
-        Some(SimCell::write_scene(category, options, &run_dir)?)
+        // The world answers on the rig's keys: the in-process rig's, or the settings file's.
+        let keys = match (&args.zenoh, args.robot) {
+            (Some(path), RobotKind::Zenoh) => agdo_robots::Settings::load(path)?.keys()?,
+            _ => agdo_robots::RigKeys::new("agdo", crate::organize::cell::RIG)?,
+        };
+        Some(SimCell::write_scene(category, options, &run_dir, keys.prefix(), keys.rig())?)
     } else {
         None
     };
@@ -265,8 +284,8 @@ pub fn organize(args: &OrganizeArgs, category: &str, recorded: Option<&Path>) ->
         (None, None) => bail!("give --calibration FILE (or --world for the simulated cell)"),
     };
     let calibration = Calibration::load(&calibration_path)?;
-    if args.confirm && !std::io::stdin().is_terminal() {
-        bail!("--confirm needs a terminal to ask on");
+    if args.confirm && console.is_none() && !std::io::stdin().is_terminal() {
+        bail!("--confirm needs a terminal (or --ui) to ask on");
     }
     let (plugin, fallback) = make_plugin(
         &args.plugin,
@@ -320,7 +339,12 @@ pub fn organize(args: &OrganizeArgs, category: &str, recorded: Option<&Path>) ->
                 if let Some(port) = world_port {
                     s.connect.push(format!("tcp/127.0.0.1:{port}"));
                 }
-                RobotLink::zenoh(&s, envelope.clone())?
+                let options = agdo_robots::ClientOptions {
+                    envelope: envelope.clone(),
+                    state_stale_after: std::time::Duration::from_millis(args.state_timeout_ms.max(50)),
+                    ..Default::default()
+                };
+                RobotLink::zenoh_with(&s, options)?
             }
         })
     };
@@ -351,6 +375,10 @@ pub fn organize(args: &OrganizeArgs, category: &str, recorded: Option<&Path>) ->
         _ => bail!("give --frame DIR, --camera KEY or --world"),
     };
     let mut record = RunRecorder::to_file(&run_dir.join("record.jsonl"))?;
+    if let Some(c) = console {
+        let info = RunInfo::of(args, category, plugin.name());
+        c.attach(info, &strategy.plans, &run_dir, &mut record, link.as_ref().map(RobotLink::handle));
+    }
     record.emit(
         "run_config",
         json!({"category": category, "plugin": plugin.name(), "requested_plugin": args.plugin,
@@ -382,7 +410,10 @@ pub fn organize(args: &OrganizeArgs, category: &str, recorded: Option<&Path>) ->
         executor.motion.park = Some(crate::organize::motions::default_park());
     }
     if args.confirm {
-        executor.confirm = Some(Box::new(ask_confirmation));
+        executor.confirm = Some(match console {
+            Some(c) => c.confirm_gate(std::io::stdin().is_terminal()),
+            None => Box::new(ask_confirmation),
+        });
     }
     if cell.is_some() {
         let parked = executor.prepare().context("moving the arms out of the camera's view")?;
@@ -430,6 +461,11 @@ pub fn organize(args: &OrganizeArgs, category: &str, recorded: Option<&Path>) ->
             Err(e) => record.emit("scored", json!({"success": false, "failure": format!("{e:#}")}))?,
         }
     }
+    let report = report::write(&run_dir, record.events()).context("writing the report")?;
+    if let Some(c) = console {
+        c.finish(&report);
+        c.hold(args.ui.ui_hold, &mut record);
+    }
     let commands_sent = link.as_ref().map(RobotLink::commands_sent).unwrap_or(0);
     drop(frames);
     if let Some(c) = cell {
@@ -438,7 +474,6 @@ pub fn organize(args: &OrganizeArgs, category: &str, recorded: Option<&Path>) ->
     if let Some(link) = link {
         link.close();
     }
-    let report = report::write(&run_dir, record.events()).context("writing the report")?;
     Ok(RunResult { summary, run_dir, report, commands_sent, commands_planned, score, world })
 }
 
@@ -501,7 +536,8 @@ pub fn run(args: OrganizeArgs) -> Result<ExitCode> {
     if !known.contains(&category) {
         bail!("unknown category `{category}`; known categories: {}", known.join(", "));
     }
-    let result = organize(&args, &category, None)?;
+    let console = args.ui.start()?;
+    let result = organize(&args, &category, None, console.as_ref())?;
     print_summary(&result);
     Ok(if result.summary.outcome == RunOutcome::Succeeded { ExitCode::SUCCESS } else { ExitCode::FAILURE })
 }

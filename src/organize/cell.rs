@@ -26,9 +26,15 @@ pub struct SimCell {
 }
 
 impl SimCell {
-    /// Write the scene of `category` under `run_dir/scene`.
-    pub fn write_scene(category: &str, options: SceneOptions, run_dir: &Path) -> Result<(BuiltScene, PathBuf)> {
-        let keys = WorldKeys::new("agdo", RIG);
+    /// Write the scene of `category` under `run_dir/scene`, its world on the keys of `rig`.
+    pub fn write_scene(
+        category: &str,
+        options: SceneOptions,
+        run_dir: &Path,
+        prefix: &str,
+        rig: &str,
+    ) -> Result<(BuiltScene, PathBuf)> {
+        let keys = WorldKeys::new(prefix, rig);
         let built = scene::build(category, &CellLayout::default(), keys, options)
             .with_context(|| format!("building the simulated scene of `{category}`"))?;
         let dir = run_dir.join("scene");

@@ -383,14 +383,15 @@ impl<'a> OrganizeExecutor<'a> {
                 }
             }
             (StepAction::Roll, _) => {
-                // A roll is approximated by folding the tip over onto the body, 60 % of the way
-                // to the object's middle.
+                // A roll is approximated by folding the tip over onto the body, past its middle:
+                // the tip travels 1.2 times its distance to the middle (a fold at 0.3 of the
+                // length from the tip).
                 let centre = self.object_centre(ctx.frame).unwrap_or([self.tcp.left[0], 0.0]);
                 out.extend(m.take(&f, &takes));
                 let folds: Vec<_> = takes
                     .iter()
                     .map(|&(a, p, s, y)| {
-                        let target = [p[0] + 0.6 * (centre[0] - p[0]), p[1] + 0.6 * (centre[1] - p[1]), s];
+                        let target = [p[0] + 1.2 * (centre[0] - p[0]), p[1] + 1.2 * (centre[1] - p[1]), s];
                         (a, [p[0], p[1], s + m.lift], [p[0], p[1], s], target, y)
                     })
                     .collect();
@@ -527,9 +528,16 @@ impl StepExecutor for OrganizeExecutor<'_> {
         } else {
             vec![vec![]]
         };
+        // A fold the wrist cannot follow over a full half circle may over a flatter arc.
+        let folds = matches!(ctx.step.action, StepAction::Place | StepAction::Roll);
+        let arcs: &[f64] = if folds { &[1.0, 0.75, 0.55] } else { &[1.0] };
+        let tries: Vec<(Vec<Arm>, f64)> =
+            arcs.iter().flat_map(|&a| flips.iter().map(move |f| (f.clone(), a))).collect();
         let mut built = Err(String::new());
         let mut used_yaws = BTreeMap::new();
-        for flip in flips {
+        let mut used_arc = 1.0;
+        for (flip, arc) in tries {
+            self.motion.arc_height = arc;
             let yaws: BTreeMap<Arm, f64> = plan
                 .grasps
                 .iter()
@@ -543,6 +551,7 @@ impl StepExecutor for OrganizeExecutor<'_> {
                 Ok(b) => {
                     built = Ok(b);
                     used_yaws = yaws;
+                    used_arc = arc;
                     break;
                 }
                 Err(e) if first => built = Err(e),
@@ -611,6 +620,7 @@ impl StepExecutor for OrganizeExecutor<'_> {
                 "overlay": overlay, "grasps": grasps_json, "candidates": candidates,
                 "solver_status": plan.status, "solution": plan.solution, "grasp_check": check,
                 "yaw": used_yaws.iter().map(|(a, y)| (a.to_string(), *y)).collect::<BTreeMap<_, _>>(),
+                "arc_height": used_arc,
                 "commands": commands, "dry_run": self.link.is_none(),
                 "timings_ms": {"grasp_plan": plan_ms, "motion": sha_ms(t_exec), "grasp": plan.timings_ms},
             }),

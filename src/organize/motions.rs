@@ -46,6 +46,8 @@ pub struct MotionParams {
     /// Narrowest gripper width that counts as holding cloth (m): cloth is 1 to 3 mm thick
     /// per layer, fingers closed on nothing read about 0.
     pub grasp_min_width: f64,
+    /// Height of a fold's arc over its radius: 1 is a half circle.
+    pub arc_height: f64,
 }
 
 impl Default for MotionParams {
@@ -64,12 +66,15 @@ impl Default for MotionParams {
             pull_distance: 0.08,
             park: None,
             grasp_min_width: 0.0006,
+            arc_height: 1.0,
         }
     }
 }
 
-/// How far a retreat moves away from the arm's base as it rises (m).
+/// How far a retreat moves away from the arm's base as it rises (m) ...
 const RETREAT_OUTWARD: f64 = 0.06;
+/// ... when it starts nearer to the base than this (m, horizontally).
+const RETREAT_NEAR: f64 = 0.45;
 
 /// Park poses out of a downward camera's view: behind the cloth area and outside, high up.
 pub fn default_park() -> PerArm<[f64; 3]> {
@@ -159,9 +164,9 @@ impl MotionParams {
         ]
     }
 
-    /// Points of a fold: from `from` (the held point now), along the half circle about the
-    /// line halfway between `grasped` (where the cloth was taken) and `target`, ending
-    /// `release_height` above `target`. World frame.
+    /// Points of a fold: from `from` (the held point now), along the half circle (or, with
+    /// `arc_height` below 1, the half ellipse) about the line halfway between `grasped` (where
+    /// the cloth was taken) and `target`, ending `release_height` above `target`. World frame.
     pub fn fold_arc(&self, from: [f64; 3], grasped: [f64; 3], target: [f64; 3]) -> Vec<[f64; 3]> {
         let (dx, dy) = (target[0] - grasped[0], target[1] - grasped[1]);
         let r = 0.5 * (dx * dx + dy * dy).sqrt();
@@ -171,13 +176,16 @@ impl MotionParams {
             return vec![[from[0], from[1], from[2].max(end[2] + 0.05)], end];
         }
         let c = [0.5 * (grasped[0] + target[0]), 0.5 * (grasped[1] + target[1])];
-        let lifted = (from[2] - base_z).max(0.0).min(r);
-        let start = (lifted / r).asin();
+        // The arc's height: the circle's, or a flatter half ellipse where the arm cannot reach
+        // over a full one.
+        let height = r * self.arc_height.clamp(0.3, 1.0);
+        let lifted = (from[2] - base_z).max(0.0).min(height);
+        let start = (lifted / height).asin();
         let n = 8;
         let mut out = Vec::with_capacity(n + 1);
         for k in 1..=n {
             let t = start + (PI - start) * k as f64 / n as f64;
-            let h = (r * t.sin()).max(0.0);
+            let h = (height * t.sin()).max(0.0);
             let p = [c[0] - (dx / 2.0) * t.cos(), c[1] - (dy / 2.0) * t.cos(), base_z + h.max(self.release_height)];
             out.push(p);
         }
@@ -249,7 +257,7 @@ impl MotionParams {
             let b = f.calibration.world_from_base.get(a).translation.vector;
             let (dx, dy) = (p[0] - b.x, p[1] - b.y);
             let n = (dx * dx + dy * dy).sqrt().max(1e-6);
-            let out = RETREAT_OUTWARD;
+            let out = if n < RETREAT_NEAR { RETREAT_OUTWARD } else { 0.0 };
             let q = [p[0] + dx / n * out, p[1] + dy / n * out, p[2] + self.approach_height];
             self.mv(f.to_base(a, q), y, Vec::new())
         };

@@ -33,6 +33,8 @@ import numpy as np
 from . import scene as scene_mod
 
 ARMS = scene_mod.ARMS
+# An arm whose reported pose has not changed for this long (wall time) is still.
+STILL_AFTER_S = 0.3
 
 
 class PhysicsError(RuntimeError):
@@ -62,6 +64,7 @@ class Gripper:
         self.held: list[int] = []  # cloth vertex ids
         self.caught_width = 0.0
         self.narrowest = 0.08  # narrowest reported width since the catch
+        self.last_change = 0.0  # when the reported pose last changed
         self.last_sample = 0.0
 
     @property
@@ -70,9 +73,17 @@ class Gripper:
 
     def report(self, tcp_base_pos, tcp_quat, width, moving: bool):
         p = self.base + np.asarray(tcp_base_pos, dtype=float)
+        now = time.monotonic()
+        # Moving while the reported pose changes: some arm states report joint velocities only
+        # during motions, so the pose is the sure sign.
+        if self.latest is not None and (
+            np.linalg.norm(p - self.latest[0]) > 2e-4 or abs(_yaw_of(tcp_quat) - self.latest[1]) > 1e-3
+        ):
+            self.last_change = now
+        moving = moving or now - self.last_change < STILL_AFTER_S
         sample = (p, _yaw_of(tcp_quat), float(width), moving)
         self.latest = sample
-        self.last_sample = time.monotonic()
+        self.last_sample = now
         if self.pos is None:
             self.pos, self.yaw, self.width = p.copy(), sample[1], sample[2]
             return
@@ -82,7 +93,11 @@ class Gripper:
         return not self.path
 
     def still(self) -> bool:
-        return self.caught_up() and (self.latest is None or not self.latest[3])
+        if not self.caught_up():
+            return False
+        if self.latest is None:
+            return True
+        return time.monotonic() - self.last_change >= STILL_AFTER_S
 
 
 class ClothWorld:

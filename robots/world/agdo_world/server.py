@@ -83,8 +83,9 @@ class WorldNode:
         def on(sample):
             try:
                 s = json.loads(sample.payload.to_bytes())
-                # The arm moves while its joints do (a gripper command in progress is not motion).
-                moving = max(abs(v) for v in s["dq"]) > 1e-4
+                # The arm moves while its joints do, faster than a still arm's jitter (a gripper
+                # command in progress is not motion; the pose is checked too, see `Gripper`).
+                moving = max(abs(v) for v in s["dq"]) > 0.005
                 item = (arm, s["tcp"]["position"], s["tcp"]["orientation"], s["gripper"]["width"], moving)
             except (ValueError, KeyError, TypeError) as e:
                 log.warning("unreadable %s state: %s", arm, e)
@@ -136,7 +137,7 @@ class WorldNode:
                 })
                 continue
             g = w.grippers[arm]
-            if not (g.caught_up() and not (g.latest and g.latest[3])) and time.monotonic() - since < 60.0:
+            if not g.still() and time.monotonic() - since < 60.0:
                 keep.append((kind, arm, query, since))
                 continue
             opening = None

@@ -1,12 +1,311 @@
-//! `agdo bench task`.
+//! `agdo bench task`: a task benchmark for comparing grounding plugins on organizing itself,
+//! not only on heatmap metrics. For every category and seed it organizes a randomised scene
+//! (pose, size, look and initial wrinkles drawn from the seed) in the simulated cell, one
+//! `agdo organize --world --randomise` process per run (`--jobs` at once), reads each run's
+//! record, and writes `summary.json` (success per category, mean steps, failure reasons, mean
+//! measures) and `summary.html` (one row per category, one column per measure).
 
-use anyhow::{Result, bail};
+use agdo_core::record;
+use agdo_core::vocab::AGDDO15_CATEGORIES;
+use anyhow::{Context, Result, bail};
 use clap::Args;
+use serde_json::{Value, json};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 #[derive(Args, Debug)]
-pub struct TaskBenchArgs {}
+pub struct TaskBenchArgs {
+    /// Grounding plugin.
+    #[arg(long, default_value = "heuristic")]
+    pub plugin: String,
+    /// Weights of a learned plugin.
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// `all` or a comma-separated list of categories.
+    #[arg(long, default_value = "all")]
+    pub categories: String,
+    /// Seeded runs per category (seeds 1 to N).
+    #[arg(long, default_value_t = 5)]
+    pub seeds: u64,
+    /// Runs at once, each in its own process with its own world.
+    #[arg(long, default_value_t = 1)]
+    pub jobs: usize,
+    /// Folder for the runs and the summary.
+    #[arg(long, default_value = "runs/bench-task")]
+    pub out: PathBuf,
+}
 
-pub fn run(_args: TaskBenchArgs) -> Result<ExitCode> {
-    bail!("agdo bench task is not built yet")
+/// The outcome of one run, read back from its record.
+#[derive(Debug, Clone)]
+struct RunOutcome {
+    category: String,
+    seed: u64,
+    success: bool,
+    steps: usize,
+    failure: Option<String>,
+    measures: BTreeMap<String, f64>,
+    seconds: f64,
+}
+
+/// A short class of why a run did not reach its goal, for counting.
+fn failure_class(reason: &str) -> String {
+    let r = reason.to_lowercase();
+    let class = if r.contains("grasp missed") {
+        "grasp missed"
+    } else if r.contains("confidence") {
+        "low grounding confidence"
+    } else if r.contains("would cross") {
+        "arms would cross"
+    } else if r.contains("joint solution") || r.contains("reach") || r.contains("workspace") {
+        "out of the arms' reach"
+    } else if r.contains("no frame") || r.contains("at rest") {
+        "no settled frame"
+    } else if r.contains("simulated cell") || r.contains("world") {
+        "simulated cell failed"
+    } else if r.contains("separation") || r.contains("apart") {
+        "grippers too close"
+    } else if r.contains("no longer holds") {
+        "cloth dropped"
+    } else if let Some(rest) = r.strip_prefix("goal: ") {
+        return format!("goal: {}", rest.split_whitespace().next().unwrap_or("missed"));
+    } else {
+        "other"
+    };
+    class.to_owned()
+}
+
+fn read_run(dir: &Path, category: &str, seed: u64, seconds: f64) -> RunOutcome {
+    let mut out = RunOutcome {
+        category: category.to_owned(),
+        seed,
+        success: false,
+        steps: 0,
+        failure: None,
+        measures: BTreeMap::new(),
+        seconds,
+    };
+    let events = match record::read_jsonl(&dir.join("record.jsonl")) {
+        Ok(e) => e,
+        Err(e) => {
+            out.failure = Some(format!("no run record: {e}"));
+            return out;
+        }
+    };
+    out.steps = events.iter().filter(|e| e["event"] == "step_executed" && e["outcome"] == "done").count();
+    let finished = events.iter().rev().find(|e| e["event"] == "run_finished");
+    let scored = events.iter().rev().find(|e| e["event"] == "scored");
+    if let Some(m) = scored.and_then(|s| s["measures"].as_object()) {
+        out.measures = m.iter().filter_map(|(k, v)| v.as_f64().map(|v| (k.clone(), v))).collect();
+    }
+    let run_ok = finished.is_some_and(|f| f["outcome"] == "succeeded");
+    out.success = run_ok && scored.is_some_and(|s| s["success"] == true);
+    if !out.success {
+        out.failure = Some(if !run_ok {
+            finished.and_then(|f| f["reason"].as_str()).unwrap_or("the run did not finish").to_owned()
+        } else {
+            format!("goal: {}", scored.and_then(|s| s["failure"].as_str()).unwrap_or("not scored"))
+        });
+    }
+    out
+}
+
+fn summarize(args: &TaskBenchArgs, runs: &[RunOutcome]) -> Value {
+    let mut categories = serde_json::Map::new();
+    let mut by_cat: BTreeMap<&str, Vec<&RunOutcome>> = BTreeMap::new();
+    for r in runs {
+        by_cat.entry(r.category.as_str()).or_default().push(r);
+    }
+    for (c, rs) in &by_cat {
+        let n = rs.len().max(1) as f64;
+        let mut failures: BTreeMap<String, usize> = BTreeMap::new();
+        for r in rs.iter().filter(|r| !r.success) {
+            *failures.entry(failure_class(r.failure.as_deref().unwrap_or("other"))).or_default() += 1;
+        }
+        let mut means = serde_json::Map::new();
+        for key in ["coverage", "iou", "particle_distance", "layers_median", "area_change", "lifted", "moved"] {
+            let v: Vec<f64> = rs.iter().filter_map(|r| r.measures.get(key).copied()).collect();
+            if !v.is_empty() {
+                means.insert(key.into(), json!(round3(v.iter().sum::<f64>() / v.len() as f64)));
+            }
+        }
+        categories.insert(
+            (*c).to_owned(),
+            json!({
+                "runs": rs.len(),
+                "succeeded": rs.iter().filter(|r| r.success).count(),
+                "success_rate": round3(rs.iter().filter(|r| r.success).count() as f64 / n),
+                "mean_steps": round3(rs.iter().map(|r| r.steps as f64).sum::<f64>() / n),
+                "mean_seconds": round3(rs.iter().map(|r| r.seconds).sum::<f64>() / n),
+                "failures": failures,
+                "measures": means,
+                "seeds": rs.iter().map(|r| json!({"seed": r.seed, "success": r.success, "failure": r.failure})).collect::<Vec<_>>(),
+            }),
+        );
+    }
+    let total = runs.len().max(1) as f64;
+    json!({
+        "plugin": args.plugin,
+        "weights": args.weights,
+        "seeds": args.seeds,
+        "runs": runs.len(),
+        "success_rate": round3(runs.iter().filter(|r| r.success).count() as f64 / total),
+        "categories": categories,
+    })
+}
+
+fn round3(v: f64) -> f64 {
+    (v * 1000.0).round() / 1000.0
+}
+
+fn html(summary: &Value) -> String {
+    use std::fmt::Write;
+    let esc = |s: &str| html_escape::encode_text(s).into_owned();
+    let mut rows = String::new();
+    let cols = ["coverage", "iou", "particle_distance", "layers_median", "area_change", "lifted", "moved"];
+    if let Some(cats) = summary["categories"].as_object() {
+        for (c, v) in cats {
+            let failures = v["failures"]
+                .as_object()
+                .map(|f| f.iter().map(|(k, n)| format!("{k} ({n})")).collect::<Vec<_>>().join(", "))
+                .unwrap_or_default();
+            let _ = write!(
+                rows,
+                "<tr><td>{}</td><td>{}/{}</td><td>{:.0} %</td><td>{}</td>",
+                esc(c),
+                v["succeeded"],
+                v["runs"],
+                v["success_rate"].as_f64().unwrap_or(0.0) * 100.0,
+                v["mean_steps"]
+            );
+            for k in cols {
+                let _ = write!(
+                    rows,
+                    "<td>{}</td>",
+                    v["measures"][k].as_f64().map(|x| format!("{x:.3}")).unwrap_or("-".into())
+                );
+            }
+            let _ = write!(rows, "<td>{}</td></tr>", esc(&failures));
+        }
+    }
+    format!(
+        "<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>agdo task benchmark</title>\
+         <style>body{{font-family:sans-serif;margin:2em}}table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:.2em .6em}}</style>\
+         </head><body><h1>Task benchmark: plugin {}</h1><p>{} runs, success rate {:.0} %</p>\
+         <table><tr><th>category</th><th>succeeded</th><th>rate</th><th>mean steps</th>{}<th>failures</th></tr>{rows}</table></body></html>\n",
+        esc(summary["plugin"].as_str().unwrap_or("")),
+        summary["runs"],
+        summary["success_rate"].as_f64().unwrap_or(0.0) * 100.0,
+        cols.iter().map(|c| format!("<th>{c}</th>")).collect::<String>(),
+    )
+}
+
+pub fn run(args: TaskBenchArgs) -> Result<ExitCode> {
+    let categories: Vec<String> = if args.categories == "all" {
+        AGDDO15_CATEGORIES.iter().map(|c| (*c).to_owned()).collect()
+    } else {
+        args.categories.split(',').map(|c| c.trim().to_owned()).filter(|c| !c.is_empty()).collect()
+    };
+    for c in &categories {
+        if !AGDDO15_CATEGORIES.contains(&c.as_str()) {
+            bail!("unknown category `{c}`; known: {}", AGDDO15_CATEGORIES.join(", "));
+        }
+    }
+    if args.seeds == 0 || args.jobs == 0 {
+        bail!("--seeds and --jobs must be at least 1");
+    }
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let exe = std::env::current_exe().context("finding the agdo binary")?;
+    let jobs: Vec<(String, u64)> =
+        categories.iter().flat_map(|c| (1..=args.seeds).map(move |s| (c.clone(), s))).collect();
+    let bar = indicatif::ProgressBar::new(jobs.len() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} runs, {msg} [{elapsed}, about {eta} left]")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let queue = std::sync::Mutex::new(jobs.into_iter());
+    let results = std::sync::Mutex::new(Vec::new());
+    std::thread::scope(|scope| {
+        for _ in 0..args.jobs {
+            scope.spawn(|| {
+                loop {
+                    let Some((category, seed)) = queue.lock().ok().and_then(|mut q| q.next()) else { break };
+                    let dir = args.out.join("runs").join(format!("{category}-{seed}"));
+                    let _ = std::fs::remove_dir_all(&dir);
+                    let started = std::time::Instant::now();
+                    let mut cmd = std::process::Command::new(&exe);
+                    cmd.args(["organize", "--world", "--randomise", "--category", &category, "--plugin", &args.plugin])
+                        .args(["--seed", &seed.to_string()])
+                        .arg("--out")
+                        .arg(&dir)
+                        .stdin(std::process::Stdio::null());
+                    if let Some(w) = &args.weights {
+                        cmd.arg("--weights").arg(w);
+                    }
+                    let log = std::fs::File::create(args.out.join("runs").join(format!("{category}-{seed}.log")));
+                    let status = match log {
+                        Ok(f) => {
+                            let err =
+                                f.try_clone().map(std::process::Stdio::from).unwrap_or(std::process::Stdio::null());
+                            cmd.stdout(f).stderr(err).status()
+                        }
+                        Err(e) => Err(e),
+                    };
+                    let mut outcome = read_run(&dir, &category, seed, started.elapsed().as_secs_f64());
+                    if let Err(e) = status {
+                        outcome.failure = Some(format!("could not run agdo organize: {e}"));
+                    }
+                    bar.set_message(format!(
+                        "{category} seed {seed}: {}",
+                        if outcome.success { "goal reached" } else { "missed" }
+                    ));
+                    bar.inc(1);
+                    if let Ok(mut r) = results.lock() {
+                        r.push(outcome);
+                    }
+                }
+            });
+        }
+    });
+    bar.finish_and_clear();
+    let mut runs = results.into_inner().unwrap_or_default();
+    runs.sort_by(|a, b| (a.category.as_str(), a.seed).cmp(&(b.category.as_str(), b.seed)));
+    let summary = summarize(&args, &runs);
+    let json_path = args.out.join("summary.json");
+    std::fs::write(&json_path, serde_json::to_string_pretty(&summary)? + "\n")
+        .with_context(|| format!("writing {}", json_path.display()))?;
+    let html_path = args.out.join("summary.html");
+    std::fs::write(&html_path, html(&summary)).with_context(|| format!("writing {}", html_path.display()))?;
+    println!("{:<18} {:>5} {:>9} {:>7} {:>6}  failures", "category", "runs", "succeeded", "steps", "cov");
+    if let Some(cats) = summary["categories"].as_object() {
+        for (c, v) in cats {
+            println!(
+                "{:<18} {:>5} {:>9} {:>7} {:>6}  {}",
+                c,
+                v["runs"],
+                v["succeeded"],
+                v["mean_steps"],
+                v["measures"]["coverage"].as_f64().map(|x| format!("{x:.2}")).unwrap_or("-".into()),
+                v["failures"]
+                    .as_object()
+                    .map(|f| f.iter().map(|(k, n)| format!("{k} ({n})")).collect::<Vec<_>>().join(", "))
+                    .unwrap_or_default()
+            );
+        }
+    }
+    println!("success rate {:.0} % over {} runs", summary["success_rate"].as_f64().unwrap_or(0.0) * 100.0, runs.len());
+    println!("summary: {} and {}", json_path.display(), html_path.display());
+    Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn failures_are_classed_by_their_cause() {
+        assert_eq!(failure_class("step `pick`: infeasible: grasp missed: left arm closed at 0.0000 m"), "grasp missed");
+        assert_eq!(failure_class("plan a: step `x`: confidence 0.2 below 0.3"), "low grounding confidence");
+        assert_eq!(failure_class("goal: coverage 0.500 above the maximum 0.400"), "goal: coverage");
+    }
 }
