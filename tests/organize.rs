@@ -75,7 +75,13 @@ async fn dry_run_sends_nothing_while_a_real_run_does() {
     let settings = agdo_robots::config::loopback_settings("count", Some(port), None);
     let session = agdo_robots::config::open(settings.to_zenoh(agdo_robots::Role::Driver).unwrap()).await.unwrap();
     let keys = RigKeys::new("agdo", "count").unwrap();
-    let sim = SimRig::spawn(&session, keys, SimOptions { speedup: 8.0, ..Default::default() }).await.unwrap();
+    let sim = SimRig::spawn(
+        &session,
+        keys,
+        SimOptions { speedup: 8.0, default_object_width: Some(0.002), ..Default::default() },
+    )
+    .await
+    .unwrap();
     let counter = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
     let c2 = counter.clone();
     let _sub = session

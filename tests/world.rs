@@ -155,9 +155,12 @@ fn a_missed_grasp_is_caught_before_any_place_then_retried_then_the_alternative_r
             assert!(w.as_f64().unwrap() < check["min_width_m"].as_f64().unwrap());
         }
         // Nothing after the grasp ran: no lift with an empty gripper, and no fold.
-        let phases: Vec<&str> =
-            attempt["detail"]["commands"].as_array().unwrap().iter().map(|c| c["phase"].as_str().unwrap()).collect();
-        assert!(!phases.contains(&"lift") && !phases.contains(&"fold"), "{phases:?}");
+        let commands = attempt["detail"]["commands"].as_array().unwrap();
+        let sent: Vec<&str> =
+            commands.iter().filter(|c| c["outcome"] != "not_sent").map(|c| c["phase"].as_str().unwrap()).collect();
+        assert!(sent.contains(&"grasp") && !sent.contains(&"lift") && !sent.contains(&"fold"), "{sent:?}");
+        // The lift stays in the record, planned and never sent.
+        assert!(commands.iter().any(|c| c["phase"] == "lift" && c["outcome"] == "not_sent"));
         assert!(attempt["detail"]["recovery"].as_array().unwrap().iter().any(|c| c["phase"] == "release"));
     }
     assert!(executed(&events, "place_a").is_empty(), "plan A never placed");

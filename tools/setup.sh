@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Install what agdo needs to build, run and test, where it is missing; quick when present.
 #   - Debian packages: OpenCV 4 headers, clang and libclang (for the opencv crate), pkg-config,
-#     and Chromium with its WebDriver (the console's browser tests)
+#     Chromium with its WebDriver (the console's browser tests), and EGL with Mesa (the simulated
+#     cell renders its camera headless through MuJoCo)
 #   - a Python virtualenv with torch==2.13.0 (the libtorch that tch 0.26 links) and the
 #     packages of tools/requirements.txt (reference models, export scripts, robot driver tests)
 #   - a stable link to the wheel's libtorch, and a shared cargo target folder
@@ -18,7 +19,8 @@ if ! command -v cargo >/dev/null 2>&1; then
 fi
 
 need=()
-for pkg in libopencv-dev clang libclang-dev pkg-config chromium chromium-driver; do
+for pkg in libopencv-dev clang libclang-dev pkg-config chromium chromium-driver \
+    libegl1 libgl1-mesa-dri libegl-mesa0; do
   dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || need+=("$pkg")
 done
 python3 -c 'import venv, ensurepip' 2>/dev/null || need+=(python3-venv)
