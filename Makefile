@@ -19,7 +19,7 @@ run: build
 
 test: setup
 	$(CARGO) test --release --workspace
-	$(CARGO) test --release -p agdo-robots --features tls --test tls
+	$(CARGO) test --release -p agdo-robots --features tls --test tls --test roles
 
 lint: setup
 	$(CARGO) fmt --all -- --check

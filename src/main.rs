@@ -7,6 +7,7 @@ use std::process::ExitCode;
 mod cmd;
 mod organize;
 mod plugins;
+mod stop;
 
 #[derive(Parser)]
 #[command(name = "agdo", version, about = "Organize deformable objects with two robot arms from one RGB-D view")]
@@ -52,6 +53,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    stop::install_panic_hook();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn,zenoh=error".into()),
@@ -78,8 +80,14 @@ fn main() -> ExitCode {
     };
     match result {
         Ok(code) => code,
+        // Output into a pipe that closed (`agdo ... | head -1`): a quiet end, like SIGPIPE.
+        Err(e) if stop::is_closed_pipe(&e) => {
+            stop::run_hooks();
+            ExitCode::from(stop::CLOSED_PIPE_STATUS as u8)
+        }
         Err(e) => {
-            eprintln!("error: {e:#}");
+            use std::io::Write;
+            let _ = writeln!(std::io::stderr(), "error: {e:#}");
             ExitCode::FAILURE
         }
     }

@@ -12,7 +12,7 @@ use agdo_robots::{ClientError, ClientOptions, RigClient, RigKeys, SafetyEnvelope
 use std::future::Future;
 use std::time::{Duration, Instant};
 
-mod franky_sim;
+pub(crate) mod franky_sim;
 
 const T: Duration = Duration::from_secs(5);
 
@@ -21,7 +21,7 @@ const T: Duration = Duration::from_secs(5);
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 /// Run an async test body on a multi-thread runtime with a hard timeout.
-fn run<F: Future<Output = ()>>(limit: Duration, body: F) {
+pub(crate) fn run<F: Future<Output = ()>>(limit: Duration, body: F) {
     let _serial = SERIAL.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
     rt.block_on(async {
@@ -274,38 +274,6 @@ fn delayed_replies_still_succeed_and_missing_planner_halts_the_arm() {
             }
         }
         assert!(started.elapsed() < Duration::from_secs(2));
-        rig.shutdown().await;
-    });
-}
-
-#[test]
-fn only_the_planner_may_command_under_access_control() {
-    run(Duration::from_secs(20), async {
-        let planner_zid = "a1b2c3d4e5f60718";
-        let driver = |port| {
-            let mut settings = config::loopback_settings("test-cell", Some(port), None);
-            let planner_zids = vec![planner_zid.into()];
-            settings.access_control = Some(config::AccessControl { planner_cert_common_names: vec![], planner_zids });
-            settings
-        };
-        let (driver_session, port) = config::open_on_free_port(driver, Role::Driver).await.unwrap();
-        let rig = SimRig::spawn(&driver_session, keys(), fast_sim()).await.unwrap();
-
-        let mut planner = config::loopback_settings("test-cell", None, Some(port));
-        planner.zid = Some(planner_zid.into());
-        let planner_session = config::open(planner.to_zenoh(Role::Planner).unwrap()).await.unwrap();
-        let client = RigClient::connect(&planner_session, keys(), ClientOptions::default()).await.unwrap();
-        client.execute(Arm::Left, Action::GripperMove { width: 0.05, speed: 0.1 }, T).await.unwrap();
-
-        let intruder_settings = config::loopback_settings("test-cell", None, Some(port));
-        let intruder_session = config::open(intruder_settings.to_zenoh(Role::Planner).unwrap()).await.unwrap();
-        let quick = ClientOptions { reply_timeout: Duration::from_millis(300), retries: 0, ..ClientOptions::default() };
-        let intruder = RigClient::connect(&intruder_session, keys(), quick).await.unwrap();
-        assert!(intruder.arm(Arm::Left).state().is_some(), "state stays readable");
-        let err = intruder.execute(Arm::Left, Action::GripperMove { width: 0.02, speed: 0.1 }, T).await.unwrap_err();
-        assert!(matches!(err, ClientError::NoReply { .. }), "{err}");
-        let width = client.arm(Arm::Left).state().unwrap().gripper.width;
-        assert!((width - 0.05).abs() < 1e-9, "the intruder's command did not move the gripper: {width}");
         rig.shutdown().await;
     });
 }

@@ -5,6 +5,8 @@
 mod assign;
 mod common;
 mod data;
+mod faults;
+mod hardening;
 mod models;
 mod organize;
 mod planner;

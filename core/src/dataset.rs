@@ -107,6 +107,22 @@ fn sorted_entries(dir: &Path) -> Result<Vec<PathBuf>, DatasetError> {
     Ok(out)
 }
 
+/// Refuse any entry under `dir` that resolves outside `root` (a symlink out of the data set);
+/// symlinks that stay inside are followed as files but not walked into.
+fn confine_tree(root: &Path, dir: &Path) -> Result<(), DatasetError> {
+    for entry in std::fs::read_dir(dir).map_err(|e| read_err(dir, e))? {
+        let entry = entry.map_err(|e| read_err(dir, e))?;
+        let path = entry.path();
+        let origin = crate::confine::Origin { what: "data set entry", origin: root };
+        crate::confine::within(root, &path, origin).map_err(|e| read_err(&path, e))?;
+        let kind = entry.file_type().map_err(|e| read_err(&path, e))?;
+        if kind.is_dir() {
+            confine_tree(root, &path)?;
+        }
+    }
+    Ok(())
+}
+
 fn stem_and_ext(p: &Path) -> Option<(String, String)> {
     let stem = p.file_stem()?.to_str()?.to_owned();
     let ext = p.extension()?.to_str()?.to_ascii_lowercase();
@@ -136,6 +152,7 @@ impl Dataset {
                 return Err(DatasetError::MissingDir { root: show(root), what: format!("folder {what}") });
             }
         }
+        confine_tree(root, root)?;
         let one_shot = Self::scan_one_shot(&one_dir)?;
         let test = Self::scan_test(&img_dir, &gt_dir)?;
         tracing::debug!(one_shot = one_shot.len(), test = test.len(), "data set opened");
@@ -265,7 +282,7 @@ impl TestEntry {
     pub fn load(&self) -> Result<TestSample, DatasetError> {
         let rgb = load_rgb(&self.image)?;
         let bytes = std::fs::read(&self.gt).map_err(|e| read_err(&self.gt, e))?;
-        let gt = image::load_from_memory(&bytes).map_err(|e| read_err(&self.gt, e))?.to_luma8();
+        let gt = crate::readers::decode_grey(&bytes).map_err(|e| read_err(&self.gt, e))?;
         if gt.dimensions() != rgb.dimensions() {
             return Err(DatasetError::SizeMismatch {
                 path: show(&self.gt),
@@ -293,7 +310,7 @@ pub enum StackError {
 /// heatmaps scaled to [0, 1].
 pub fn decode_heatmap_stack(bytes: &[u8]) -> Result<Vec<Heatmap>, StackError> {
     let other = |e: &dyn std::fmt::Display| StackError::Other(format!("not a readable .npy array: {e}"));
-    let npy = npyz::NpyFile::new(bytes).map_err(|e| other(&e))?;
+    let npy = crate::readers::open_npy(bytes).map_err(|e| other(&e))?;
     let shape = npy.shape().to_vec();
     let [c, h, w] = shape[..] else { return Err(StackError::Channels(shape)) };
     if c as usize != CHANNELS {

@@ -202,6 +202,8 @@ pub fn deproject(intrinsics: &Intrinsics, u: f64, v: f64, z: f64) -> Point3<f64>
 
 /// Parse and validate calibration YAML; `file` names it in errors.
 pub fn parse_calibration(text: &str, file: &str) -> Result<Calibration, CalibrationError> {
+    crate::readers::check_text_len("the calibration file", text.len())
+        .map_err(|reason| CalibrationError::Io { file: file.to_owned(), reason })?;
     let de = serde_yaml::Deserializer::from_str(text);
     let spec: CalibrationFile = serde_path_to_error::deserialize(de).map_err(|e| CalibrationError::Parse {
         file: file.to_owned(),
@@ -213,11 +215,7 @@ pub fn parse_calibration(text: &str, file: &str) -> Result<Calibration, Calibrat
 
 /// Positive, finite focal lengths and a non-empty image.
 fn check_intrinsics(i: &Intrinsics) -> Result<(), String> {
-    let finite = [i.fx, i.fy, i.ppx, i.ppy].iter().all(|v| v.is_finite());
-    if !finite || i.fx <= 0.0 || i.fy <= 0.0 || i.width == 0 || i.height == 0 {
-        return Err(format!("need positive focal lengths and size, got {i:?}"));
-    }
-    Ok(())
+    crate::readers::check_intrinsics(i).map_err(|e| e.replace("bad intrinsics: ", ""))
 }
 
 /// An easy_handeye transform as an isometry, checking finiteness and the quaternion norm.

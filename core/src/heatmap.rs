@@ -38,7 +38,7 @@ pub struct HeatmapSummary {
 impl Heatmap {
     /// Build from row-major data, checking size and finiteness.
     pub fn new(width: usize, height: usize, data: Vec<f32>) -> Result<Self, HeatmapError> {
-        let expected = width * height;
+        let expected = width.checked_mul(height).unwrap_or(usize::MAX);
         if data.len() != expected {
             return Err(HeatmapError::Size { width, height, expected, got: data.len() });
         }
@@ -187,21 +187,30 @@ impl Heatmap {
     pub fn read_npy(path: &std::path::Path) -> Result<Self, HeatmapError> {
         let err = |reason: String| HeatmapError::Read { path: path.display().to_string(), reason };
         let bytes = std::fs::read(path).map_err(|e| err(e.to_string()))?;
-        let npy = npyz::NpyFile::new(&bytes[..]).map_err(|e| err(e.to_string()))?;
+        Self::from_npy_bytes(&bytes).map_err(err)
+    }
+
+    /// Decode a 2-D float32 or float64 `.npy` array (shape `(height, width)`).
+    pub fn from_npy_bytes(bytes: &[u8]) -> Result<Self, String> {
+        let npy = crate::readers::open_npy(bytes)?;
         let shape = npy.shape().to_vec();
         let [h, w] = shape[..] else {
-            return Err(err(format!("expected a 2-D array, got shape {shape:?}")));
+            return Err(format!("expected a 2-D array, got shape {shape:?}"));
         };
+        if npy.order() != npyz::Order::C && h > 1 && w > 1 {
+            return Err("Fortran-ordered arrays are not supported; save with C order".into());
+        }
         let data: Vec<f32> = match npy.dtype() {
             npyz::DType::Plain(t) if t.type_char() == npyz::TypeChar::Float && t.size_field() == 4 => {
-                npy.into_vec::<f32>().map_err(|e| err(e.to_string()))?
+                npy.into_vec::<f32>().map_err(|e| e.to_string())?
             }
             npyz::DType::Plain(t) if t.type_char() == npyz::TypeChar::Float && t.size_field() == 8 => {
-                npy.into_vec::<f64>().map_err(|e| err(e.to_string()))?.into_iter().map(|v| v as f32).collect()
+                npy.into_vec::<f64>().map_err(|e| e.to_string())?.into_iter().map(|v| v as f32).collect()
             }
-            other => return Err(err(format!("expected float32 or float64, got {}", other.descr()))),
+            other => return Err(format!("expected float32 or float64, got {}", other.descr())),
         };
-        Self::new(w as usize, h as usize, data).map_err(|e| err(e.to_string()))
+        let (w, h) = (usize::try_from(w).map_err(|e| e.to_string())?, usize::try_from(h).map_err(|e| e.to_string())?);
+        Self::new(w, h, data).map_err(|e| e.to_string())
     }
 
     /// Write as a 2-D float32 `.npy` file (shape `(height, width)`).

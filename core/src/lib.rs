@@ -6,6 +6,7 @@
 //! (`record`), and a scripted plugin that replays heatmaps for tests and demos (`scripted`).
 //! It never links libtorch, OpenCV or zenoh, so it builds and tests in seconds.
 
+pub mod confine;
 pub mod dataset;
 pub mod eval;
 pub mod frame;
@@ -23,6 +24,7 @@ pub mod scripted;
 pub mod strategy;
 pub mod synth;
 pub mod vocab;
+pub mod weights;
 
 pub use frame::{DepthImage, Frame, FrameReadError, Intrinsics};
 pub use grounding::{Grounding, GroundingError, GroundingPlugin, PluginConfig, PluginRegistry, Precision};

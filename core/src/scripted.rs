@@ -11,7 +11,7 @@
 //!       blobs: [{ x: 40, y: 60, sigma: 8 }]
 //!     - blobs: [{ x: 40, y: 60, sigma: 8 }, { x: 184, y: 60, sigma: 8, peak: 0.9 }]
 //!   put_center:
-//!     - file: center.npy       # relative to the script's folder
+//!     - file: center.npy       # relative to the script's folder, and inside it
 //! ```
 
 use crate::grounding::{Grounding, GroundingError, GroundingPlugin, PluginConfig};
@@ -22,6 +22,13 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 const NAME: &str = "scripted";
+
+/// Largest heatmap side a script may ask for.
+pub const MAX_SIDE: usize = 2048;
+/// Most heatmap pixels all answers of a script may hold together.
+pub const MAX_PIXELS: usize = 16 << 20;
+/// Most blob evaluations (blobs times pixels) a script may ask for.
+pub const MAX_BLOB_PIXELS: usize = 64 << 20;
 
 /// The embedded demo script: plausible answers for all 15 AGDDO15 prompts on a 224x224 view.
 pub const DEMO_SCRIPT: &str = include_str!("../assets/demo-script.yaml");
@@ -90,10 +97,19 @@ impl ScriptedPlugin {
 
     /// Parse script text; `source` names it in errors, `dir` resolves heatmap files.
     pub fn from_text(text: &str, source: &Path, dir: &Path) -> Result<Self, GroundingError> {
+        crate::readers::check_text_len("the script", text.len()).map_err(|e| bad(source, &e))?;
         let script: ScriptFile = serde_yaml::from_str(text).map_err(|e| bad(source, &e.to_string()))?;
         let [w, h] = script.size;
-        if w == 0 || h == 0 {
-            return Err(bad(source, "size must be positive"));
+        if w == 0 || h == 0 || w > MAX_SIDE || h > MAX_SIDE {
+            return Err(bad(source, &format!("size must be 1 to {MAX_SIDE} a side, got {w}x{h}")));
+        }
+        let answers_total: usize = script.prompts.values().map(Vec::len).sum();
+        let blobs_total: usize = script.prompts.values().flatten().map(|a| a.blobs.len()).sum();
+        if answers_total.saturating_mul(w * h) > MAX_PIXELS || blobs_total.saturating_mul(w * h) > MAX_BLOB_PIXELS {
+            return Err(bad(
+                source,
+                &format!("{answers_total} answers with {blobs_total} blobs of {w}x{h} exceed the script limits"),
+            ));
         }
         let vocabulary = script.vocabulary.unwrap_or_else(crate::vocab::agddo15_affordances);
         let mut answers = HashMap::new();
@@ -106,7 +122,10 @@ impl ScriptedPlugin {
                 let at = |m: &str| bad(source, &format!("prompt `{prompt}` answer {i}: {m}"));
                 let heat = match &spec.file {
                     Some(f) => {
-                        let map = Heatmap::read_npy(&dir.join(f)).map_err(|e| at(&e.to_string()))?;
+                        let name = f.to_string_lossy();
+                        let origin = crate::confine::Origin { what: "heatmap file", origin: source };
+                        let path = crate::confine::resolve(dir, &name, origin).map_err(|e| at(&e.to_string()))?;
+                        let map = Heatmap::read_npy(&path).map_err(|e| at(&e.to_string()))?;
                         if map.width() != w || map.height() != h {
                             return Err(at(&format!(
                                 "heatmap is {}x{}, script size is {w}x{h}",
@@ -119,8 +138,9 @@ impl ScriptedPlugin {
                     None => {
                         let mut map = Heatmap::zeros(w, h);
                         for b in &spec.blobs {
-                            if b.sigma.is_nan() || b.sigma <= 0.0 || !(0.0..=1.0).contains(&b.peak) {
-                                return Err(at("blob sigma must be > 0 and peak in [0, 1]"));
+                            let finite = b.x.is_finite() && b.y.is_finite() && b.sigma.is_finite();
+                            if !finite || b.sigma <= 0.0 || !(0.0..=1.0).contains(&b.peak) {
+                                return Err(at("blob x, y must be finite, sigma > 0 and peak in [0, 1]"));
                             }
                             map.add_gaussian_max(b.x, b.y, b.sigma, b.peak);
                         }

@@ -19,6 +19,8 @@ pub const RGBD_SCHEMA: &str = "agdo.rgbd/1";
 pub const MAGIC: &[u8; 4] = b"RGBD";
 /// Largest image side accepted (pixels).
 pub const MAX_SIDE: u32 = 8192;
+/// Largest JSON header accepted (bytes); a real one is about 300.
+pub const MAX_HEADER_BYTES: usize = 64 << 10;
 
 /// Why a frame message could not be built, read or received.
 #[derive(Debug, thiserror::Error)]
@@ -102,6 +104,9 @@ pub fn decode_frame(bytes: &[u8], id: u64) -> Result<(RgbdHeader, Frame), Camera
     }
     let header_len = u32::from_le_bytes([bytes[4], bytes[5], bytes[6], bytes[7]]) as usize;
     let body = &bytes[8..];
+    if header_len > MAX_HEADER_BYTES {
+        return Err(bad(format!("header length {header_len} above the {MAX_HEADER_BYTES} accepted")));
+    }
     if header_len > body.len() {
         return Err(bad(format!("header length {header_len} exceeds the message ({} bytes)", bytes.len())));
     }

@@ -1,5 +1,7 @@
-//! The planner's client of a dual-arm rig over the FR3 command plane. It declares the
-//! planner liveliness token (the drivers' deadman), checks every command against the safety
+//! The planner's client of a dual-arm rig over the FR3 command plane. It declares its own
+//! planner liveliness token (the drivers' deadman and the rig lease, see `lease`), waits until
+//! both drivers name it the lease holder (or refuses, naming the planner that holds the rig),
+//! checks every command against the safety
 //! envelope before anything is sent, sends it on the arm's command queryable and reads the
 //! immediate accept or reject (resending the same command id when no reply comes, which the
 //! drivers execute once), then awaits the outcome from the status stream with a deadline. A
@@ -40,6 +42,8 @@ pub enum ClientError {
     DeadlineExceeded { arm: Arm, id: CommandId },
     #[error("rig {rig}: {what} not ready within {timeout_ms} ms")]
     NotReady { rig: String, what: String, timeout_ms: u64 },
+    #[error("rig {rig} is held by planner `{holder}` (this planner is `{me}`); one planner per rig")]
+    RigHeld { rig: String, holder: String, me: String },
     #[error("zenoh {what}: {reason}")]
     Zenoh { what: String, reason: String },
     #[error(transparent)]
@@ -77,6 +81,21 @@ pub struct ClientOptions {
     pub deadline_grace: Duration,
     /// The envelope checked before sending.
     pub envelope: SafetyEnvelope,
+    /// This planner's name in its token and commands (default: host, process id and session
+    /// id, see [`default_planner_name`]).
+    pub planner_name: Option<String>,
+    /// How long `connect` waits for a lease held by another planner to free before refusing.
+    pub lease_wait: Duration,
+}
+
+/// `<host>-<pid>-<first 8 hex digits of the session id>`, as a planner name.
+pub fn default_planner_name(session: &Session) -> String {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap_or_default();
+    let host: String =
+        host.trim().chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' }).take(32).collect();
+    let zid = session.zid().to_string();
+    let host = if host.is_empty() { "planner".to_owned() } else { host };
+    format!("{host}-{}-{}", std::process::id(), &zid[..zid.len().min(8)])
 }
 
 impl Default for ClientOptions {
@@ -88,6 +107,8 @@ impl Default for ClientOptions {
             connect_timeout: Duration::from_secs(10),
             deadline_grace: Duration::from_millis(500),
             envelope: SafetyEnvelope::default(),
+            planner_name: None,
+            lease_wait: Duration::from_millis(1500),
         }
     }
 }
@@ -114,6 +135,17 @@ struct ArmShared {
     terminal: Mutex<HashMap<CommandId, StatusEvent>>,
 }
 
+/// A command id prefix unique to one client: `p`, the start of the session id and random
+/// bits, so that a planner restarted with a fixed Zenoh id (or a second client on one
+/// session) never reuses an id the drivers have seen, which they would answer as a
+/// duplicate without acting on it.
+fn unique_prefix(zid: &str) -> String {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u128(std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0));
+    format!("p{}{:010x}", &zid[..zid.len().min(5)], h.finish() & 0xff_ffff_ffff)
+}
+
 /// The client of one arm.
 pub struct ArmClient {
     arm: Arm,
@@ -126,6 +158,7 @@ pub struct ArmClient {
     sent: Arc<AtomicU64>,
     next_id: Arc<AtomicU64>,
     id_prefix: String,
+    planner: String,
     _status_sub: zenoh::pubsub::Subscriber<()>,
     _state_sub: zenoh::pubsub::Subscriber<()>,
     _alive_sub: zenoh::pubsub::Subscriber<()>,
@@ -139,6 +172,7 @@ impl ArmClient {
         options: &ClientOptions,
         sent: Arc<AtomicU64>,
         next_id: Arc<AtomicU64>,
+        planner: String,
     ) -> Result<Self, ClientError> {
         let shared = Arc::new(ArmShared::default());
         let (events_tx, events) = watch::channel(0u64);
@@ -200,7 +234,8 @@ impl ArmClient {
             options: options.clone(),
             sent,
             next_id,
-            id_prefix: format!("p{}", &zid[..zid.len().min(8)]),
+            id_prefix: unique_prefix(&zid),
+            planner,
             _status_sub: status_sub,
             _state_sub: state_sub,
             _alive_sub: alive_sub,
@@ -228,14 +263,35 @@ impl ArmClient {
         if tokio::time::timeout_at(deadline, self.alive.wait_for(|a| *a)).await.is_err() {
             return Err(not_ready("driver liveliness token"));
         }
+        // The state stream, naming this planner as the lease holder; another holder still
+        // there after `lease_wait` means the rig is taken.
+        let mut held_since: Option<Instant> = None;
         loop {
-            if self.state().is_some() {
-                return Ok(());
+            match self.state().map(|s| s.lease_holder) {
+                Some(Some(holder)) if holder == self.planner => return Ok(()),
+                Some(Some(holder)) => {
+                    let since = *held_since.get_or_insert_with(Instant::now);
+                    if since.elapsed() >= self.options.lease_wait {
+                        return Err(ClientError::RigHeld { rig: self.rig.clone(), holder, me: self.planner.clone() });
+                    }
+                }
+                _ => held_since = None,
             }
             if tokio::time::timeout_at(deadline, tokio::time::sleep(Duration::from_millis(10))).await.is_err() {
-                return Err(not_ready("state stream"));
+                return Err(match self.state().map(|s| s.lease_holder) {
+                    Some(Some(holder)) => {
+                        ClientError::RigHeld { rig: self.rig.clone(), holder, me: self.planner.clone() }
+                    }
+                    Some(None) => not_ready("rig lease"),
+                    None => not_ready("state stream"),
+                });
             }
         }
+    }
+
+    /// This planner's name, as its commands carry it.
+    pub fn planner(&self) -> &str {
+        &self.planner
     }
 
     pub fn arm(&self) -> Arm {
@@ -272,6 +328,7 @@ impl ArmClient {
             issued_at_ms: now,
             deadline_ms: now + timeout.as_millis() as u64,
             action,
+            planner: Some(self.planner.clone()),
         }
     }
 
@@ -406,12 +463,18 @@ impl RigClient {
     /// timeout) until both drivers are matched, alive and streaming state.
     #[tracing::instrument(skip(session, options), fields(rig = keys.rig()))]
     pub async fn connect(session: &Session, keys: RigKeys, options: ClientOptions) -> Result<Self, ClientError> {
-        let token =
-            session.liveliness().declare_token(keys.planner_alive()).await.map_err(zerr("planner liveliness token"))?;
+        let name = options.planner_name.clone().unwrap_or_else(|| default_planner_name(session));
+        plane::check_planner_name(&name)?;
+        let token = session
+            .liveliness()
+            .declare_token(keys.planner_alive(&name))
+            .await
+            .map_err(zerr("planner liveliness token"))?;
         let sent = Arc::new(AtomicU64::new(0));
         let next_id = Arc::new(AtomicU64::new(1));
-        let mut left = ArmClient::declare(session, &keys, Arm::Left, &options, sent.clone(), next_id.clone()).await?;
-        let mut right = ArmClient::declare(session, &keys, Arm::Right, &options, sent.clone(), next_id).await?;
+        let (s, n) = (sent.clone(), next_id.clone());
+        let mut left = ArmClient::declare(session, &keys, Arm::Left, &options, s, n, name.clone()).await?;
+        let mut right = ArmClient::declare(session, &keys, Arm::Right, &options, sent.clone(), next_id, name).await?;
         let until = Instant::now() + options.connect_timeout;
         left.wait_ready(until).await?;
         right.wait_ready(until).await?;
@@ -420,6 +483,11 @@ impl RigClient {
 
     pub fn keys(&self) -> &RigKeys {
         &self.keys
+    }
+
+    /// This planner's name (its token `<prefix>/<rig>/planner/alive/<name>`).
+    pub fn planner(&self) -> &str {
+        self.left.planner()
     }
 
     pub fn arm(&self, arm: Arm) -> &ArmClient {

@@ -65,16 +65,74 @@ fn yes() -> bool {
     true
 }
 
-/// Who counts as the planner for the drivers' access control: matched by TLS certificate
-/// common name or by Zenoh id. Everyone else may read state and status but not command.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+/// The sessions that hold one role on the plane, by TLS certificate common name (mutual
+/// TLS) or by Zenoh id.
+#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Subjects {
+    #[serde(default)]
+    pub cert_common_names: Vec<String>,
+    #[serde(default)]
+    pub zids: Vec<String>,
+}
+
+impl Subjects {
+    /// Whether anyone holds the role.
+    pub fn is_empty(&self) -> bool {
+        self.cert_common_names.is_empty() && self.zids.is_empty()
+    }
+}
+
+/// Least privilege on the plane: each role may only do its own acts, and every other
+/// session (a viewer such as the console, or anyone else of the cell's CA) may only
+/// subscribe. Enforced by the access control of the drivers' and the planner's sessions
+/// alike, on what reaches them from each peer (see `access_control_json`).
+#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AccessControl {
+    /// Declares the planner tokens and queries `arm/*/cmd`.
+    pub planner: Subjects,
+    /// Publish their arms' `state` and `status`, declare `alive`, serve and answer `cmd`.
     #[serde(default)]
-    pub planner_cert_common_names: Vec<String>,
+    pub drivers: Subjects,
+    /// Publishes the frames on `camera_keys`.
     #[serde(default)]
-    pub planner_zids: Vec<String>,
+    pub camera: Subjects,
+    /// Serves and answers the grounding queries on `grounding_keys`.
+    #[serde(default)]
+    pub grounding: Subjects,
+    /// The camera node's frame keys (default `<prefix>/<rig>/camera/**`).
+    #[serde(default)]
+    pub camera_keys: Vec<String>,
+    /// The grounding service's keys (default `<prefix>/<rig>/grounding/**`; a service key
+    /// `KEY` of `agdo serve` needs `KEY/**`).
+    #[serde(default)]
+    pub grounding_keys: Vec<String>,
 }
+
+impl AccessControl {
+    /// The camera keys, or the default under the rig.
+    pub fn camera_keys(&self, keys: &RigKeys) -> Vec<String> {
+        if self.camera_keys.is_empty() {
+            vec![format!("{}/{}/camera/**", keys.prefix(), keys.rig())]
+        } else {
+            self.camera_keys.clone()
+        }
+    }
+
+    /// The grounding keys, or the default under the rig.
+    pub fn grounding_keys(&self, keys: &RigKeys) -> Vec<String> {
+        if self.grounding_keys.is_empty() {
+            vec![format!("{}/{}/grounding/**", keys.prefix(), keys.rig())]
+        } else {
+            self.grounding_keys.clone()
+        }
+    }
+}
+
+/// The zenoh link lease of the plane by default (ms): a silent peer (a cut cable, a frozen
+/// host) is dropped after it, which undeclares its tokens and so stops the arms.
+pub const DEFAULT_LEASE_MS: u64 = 1000;
 
 /// The settings file.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -101,6 +159,9 @@ pub struct Settings {
     pub tls: Option<TlsSettings>,
     #[serde(default)]
     pub access_control: Option<AccessControl>,
+    /// Zenoh link lease in milliseconds (default 1000): how long a silent peer is kept.
+    #[serde(default = "default_lease")]
+    pub lease_ms: u64,
     /// The envelope the drivers enforce (and the client checks before sending).
     #[serde(default)]
     pub safety: SafetyEnvelope,
@@ -108,6 +169,10 @@ pub struct Settings {
 
 fn default_prefix() -> String {
     "agdo".into()
+}
+
+fn default_lease() -> u64 {
+    DEFAULT_LEASE_MS
 }
 
 impl Settings {
@@ -120,6 +185,8 @@ impl Settings {
 
     /// Parse JSON5 settings; `origin` names the source in errors.
     pub fn parse(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        agdo_core::readers::check_text_len("the settings file", text.len())
+            .map_err(|reason| ConfigError::Parse { origin: origin.into(), reason })?;
         let settings: Settings =
             json5::from_str(text).map_err(|e| ConfigError::Parse { origin: origin.into(), reason: e.to_string() })?;
         settings.keys().map_err(|source| ConfigError::Keys { origin: origin.into(), source })?;
@@ -136,11 +203,18 @@ impl Settings {
         if settings.mode == SessionMode::Client && settings.connect.is_empty() {
             return Err(invalid("connect", "must name the router in client mode"));
         }
-        if let Some(acl) = &settings.access_control
-            && acl.planner_cert_common_names.is_empty()
-            && acl.planner_zids.is_empty()
-        {
-            return Err(invalid("access_control", "must name the planner by certificate common name or zid"));
+        if let Some(acl) = &settings.access_control {
+            if acl.planner.is_empty() {
+                return Err(invalid("access_control.planner", "must name the planner by certificate common name or zid"));
+            }
+            for key in acl.camera_keys.iter().chain(&acl.grounding_keys) {
+                if zenoh::key_expr::KeyExpr::try_from(key.as_str()).is_err() {
+                    return Err(invalid("access_control", &format!("`{key}` is not a key expression")));
+                }
+            }
+        }
+        if !(100..=60_000).contains(&settings.lease_ms) {
+            return Err(invalid("lease_ms", "must be 100 to 60000 milliseconds"));
         }
         Ok(settings)
     }
@@ -150,8 +224,9 @@ impl Settings {
         RigKeys::new(&self.prefix, &self.rig)
     }
 
-    /// The Zenoh configuration for one side; access control applies on the driver side.
+    /// The Zenoh configuration for one side; both sides enforce the access control.
     pub fn to_zenoh(&self, role: Role) -> Result<zenoh::Config, ConfigError> {
+        tracing::debug!(?role, "zenoh configuration of the plane");
         let mut config = zenoh::Config::default();
         let mode = match self.mode {
             SessionMode::Peer => "peer",
@@ -163,6 +238,7 @@ impl Settings {
         insert(&mut config, "scouting/gossip/enabled", &json(self.gossip.into()))?;
         insert(&mut config, "listen/endpoints", &json(self.listen.clone().into()))?;
         insert(&mut config, "connect/endpoints", &json(self.connect.clone().into()))?;
+        insert(&mut config, "transport/link/tx/lease", &json(self.lease_ms.into()))?;
         if let Some(zid) = &self.zid {
             insert(&mut config, "id", &json(zid.clone().into()))?;
         }
@@ -176,7 +252,7 @@ impl Settings {
             insert(&mut config, "transport/link/tls/enable_mtls", &json(tls.mutual.into()))?;
             insert(&mut config, "transport/link/tls/verify_name_on_connect", &json(tls.verify_name_on_connect.into()))?;
         }
-        if let (Role::Driver, Some(acl)) = (role, &self.access_control) {
+        if let Some(acl) = &self.access_control {
             let keys =
                 self.keys().map_err(|e| ConfigError::Zenoh { key: "access_control".into(), reason: e.to_string() })?;
             insert(&mut config, "access_control", &access_control_json(acl, &keys).to_string())?;
@@ -185,42 +261,66 @@ impl Settings {
     }
 }
 
-/// The drivers' access-control policy: everyone may publish, subscribe, reply and use
-/// liveliness; only the planner may query, and only the rig's command keys.
-fn access_control_json(acl: &AccessControl, keys: &RigKeys) -> serde_json::Value {
-    let mut planner = serde_json::Map::new();
-    planner.insert("id".into(), "planner".into());
-    if !acl.planner_cert_common_names.is_empty() {
-        planner.insert("cert_common_names".into(), acl.planner_cert_common_names.clone().into());
-    }
-    if !acl.planner_zids.is_empty() {
-        planner.insert("zids".into(), acl.planner_zids.clone().into());
+/// The access-control policy of the plane, the same on every side. What a session sends
+/// is its own business (egress is open); what reaches it from a peer is checked against the
+/// peer's role: everyone may subscribe (and ask liveliness); only the planner may declare
+/// planner tokens and query the command and grounding keys; only the drivers may publish `state` and
+/// `status`, declare `alive` tokens and serve and answer `cmd`; only the camera node may
+/// publish on its keys; only the grounding service may serve and answer on its keys.
+pub fn access_control_json(acl: &AccessControl, keys: &RigKeys) -> serde_json::Value {
+    let rig = |leaf: &str| format!("{}/{}/{leaf}", keys.prefix(), keys.rig());
+    let mut watched = vec![keys.all()];
+    watched.extend(acl.camera_keys(keys));
+    watched.extend(acl.grounding_keys(keys));
+    let rule = |id: &str, messages: &[&str], flows: &[&str], key_exprs: Vec<String>| {
+        serde_json::json!({ "id": id, "messages": messages, "flows": flows, "permission": "allow",
+                            "key_exprs": key_exprs })
+    };
+    let all = [
+        "put", "delete", "declare_subscriber", "query", "declare_queryable", "reply", "liveliness_token",
+        "declare_liveliness_subscriber", "liveliness_query",
+    ];
+    let rules = vec![
+        rule("own-traffic", &all, &["egress"], vec!["**".into()]),
+        rule("subscribe", &["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"], &["ingress"], watched),
+        rule("planner", &["query"], &["ingress"], [vec![keys.all_cmd()], acl.grounding_keys(keys)].concat()),
+        rule("planner-token", &["liveliness_token"], &["ingress"], vec![rig("planner/alive/*")]),
+        rule("driver-streams", &["put"], &["ingress"], vec![rig("arm/*/state"), rig("arm/*/status")]),
+        rule("driver-token", &["liveliness_token"], &["ingress"], vec![rig("arm/*/alive")]),
+        rule("driver-commands", &["declare_queryable", "reply"], &["ingress"], vec![keys.all_cmd()]),
+        rule("camera", &["put"], &["ingress"], acl.camera_keys(keys)),
+        rule("grounding", &["declare_queryable", "reply"], &["ingress"], acl.grounding_keys(keys)),
+    ];
+    let subject = |id: &str, s: &Subjects| {
+        let mut m = serde_json::Map::new();
+        m.insert("id".into(), id.into());
+        if !s.cert_common_names.is_empty() {
+            m.insert("cert_common_names".into(), s.cert_common_names.clone().into());
+        }
+        if !s.zids.is_empty() {
+            m.insert("zids".into(), s.zids.clone().into());
+        }
+        serde_json::Value::Object(m)
+    };
+    let mut subjects = vec![serde_json::json!({ "id": "everyone" })];
+    let mut policies = vec![serde_json::json!({ "rules": ["own-traffic", "subscribe"], "subjects": ["everyone"] })];
+    let roles: [(&str, &Subjects, &[&str]); 4] = [
+        ("planner", &acl.planner, &["planner", "planner-token"]),
+        ("drivers", &acl.drivers, &["driver-streams", "driver-token", "driver-commands"]),
+        ("camera", &acl.camera, &["camera"]),
+        ("grounding", &acl.grounding, &["grounding"]),
+    ];
+    // A subject without names would match every session: a role nobody holds is left out.
+    for (id, who, rules) in roles.into_iter().filter(|(_, who, _)| !who.is_empty()) {
+        subjects.push(subject(id, who));
+        policies.push(serde_json::json!({ "rules": rules, "subjects": [id] }));
     }
     serde_json::json!({
         "enabled": true,
         "default_permission": "deny",
-        "rules": [
-            {
-                "id": "plane",
-                "messages": ["put", "delete", "declare_subscriber", "declare_queryable", "reply",
-                             "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
-                "flows": ["ingress", "egress"],
-                "permission": "allow",
-                "key_exprs": ["**"],
-            },
-            {
-                "id": "command",
-                "messages": ["query"],
-                "flows": ["ingress"],
-                "permission": "allow",
-                "key_exprs": [keys.all_cmd()],
-            },
-        ],
-        "subjects": [{ "id": "everyone" }, serde_json::Value::Object(planner)],
-        "policies": [
-            { "rules": ["plane"], "subjects": ["everyone"] },
-            { "rules": ["command"], "subjects": ["planner"] },
-        ],
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
     })
 }
 
@@ -271,6 +371,8 @@ pub fn loopback_settings(rig: &str, listen: Option<u16>, connect: Option<u16>) -
         zid: None,
         tls: None,
         access_control: None,
+        // In one process nothing can fall silent: zenoh's own 10 s lease.
+        lease_ms: 10_000,
         safety: SafetyEnvelope::default(),
     }
 }
@@ -324,7 +426,8 @@ mod tests {
         let acl = driver.get_json("access_control/enabled").unwrap();
         assert_eq!(acl, "true");
         let planner = settings.to_zenoh(Role::Planner).unwrap();
-        assert_eq!(planner.get_json("access_control/enabled").unwrap(), "false");
+        assert_eq!(planner.get_json("access_control/enabled").unwrap(), "true", "the planner enforces too");
+        assert_eq!(planner.get_json("transport/link/tx/lease").unwrap(), "1000");
         assert!(planner.get_json("transport/link/tls/root_ca_certificate").unwrap().contains("ca.pem"));
     }
 

@@ -43,6 +43,8 @@ pub enum PlaneError {
     BadName { what: &'static str, value: String, reason: &'static str },
     #[error("pose is invalid: {0}")]
     BadPose(&'static str),
+    #[error("{what}: {len} bytes, more than the {MAX_MESSAGE_BYTES} a plane message may hold")]
+    TooLarge { what: &'static str, len: usize },
 }
 
 /// Current time in Unix milliseconds.
@@ -61,6 +63,16 @@ fn check_segment(what: &'static str, value: &str, allow_slash: bool) -> Result<(
     }
     Ok(())
 }
+
+/// A planner's name as it appears in its token key and its commands: 1 to 64 letters,
+/// digits, `_` and `-`.
+pub fn check_planner_name(name: &str) -> Result<(), PlaneError> {
+    check_segment("planner name", name, false)
+}
+
+/// Largest plane message read (bytes); a state sample is under 1 KB, a 64-waypoint motion
+/// about 8 KB.
+pub const MAX_MESSAGE_BYTES: usize = 64 << 10;
 
 /// A command id: 1 to 64 characters of letters, digits, `_`, `-` and `.`; a repeated id is
 /// not executed twice.
@@ -140,8 +152,24 @@ impl RigKeys {
     pub fn alive(&self, arm: Arm) -> String {
         format!("{}/{}/arm/{arm}/alive", self.prefix, self.rig)
     }
-    pub fn planner_alive(&self) -> String {
-        format!("{}/{}/planner/alive", self.prefix, self.rig)
+    /// The liveliness token of planner `name`: `<prefix>/<rig>/planner/alive/<name>`; the
+    /// drivers grant the rig lease to the first planner token they see and count each
+    /// planner's own token for the deadman.
+    pub fn planner_alive(&self, name: &str) -> String {
+        format!("{}/{}/planner/alive/{name}", self.prefix, self.rig)
+    }
+    /// Every planner token of the rig (`<prefix>/<rig>/planner/alive/*`).
+    pub fn planner_alive_all(&self) -> String {
+        format!("{}/{}/planner/alive/*", self.prefix, self.rig)
+    }
+    /// The planner name of a planner token key of this rig, if the key is one.
+    pub fn planner_of(&self, key: &str) -> Option<String> {
+        let name = key.strip_prefix(&format!("{}/{}/planner/alive/", self.prefix, self.rig))?;
+        check_planner_name(name).ok().map(|_| name.to_owned())
+    }
+    /// Everything of the rig (`<prefix>/<rig>/**`).
+    pub fn all(&self) -> String {
+        format!("{}/{}/**", self.prefix, self.rig)
     }
     /// The command keys of both arms (`<prefix>/<rig>/arm/*/cmd`).
     pub fn all_cmd(&self) -> String {
@@ -356,6 +384,18 @@ pub struct Command {
     /// When it must have finished (Unix ms); the driver aborts it past this.
     pub deadline_ms: u64,
     pub action: Action,
+    /// The planner that sent it (its token name): the drivers refuse every command but a
+    /// stop from a planner that does not hold the rig lease.
+    #[serde(default, skip_serializing_if = "Option::is_none", deserialize_with = "planner_name")]
+    pub planner: Option<String>,
+}
+
+fn planner_name<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<String>, D::Error> {
+    let name = Option::<String>::deserialize(d)?;
+    if let Some(n) = &name {
+        check_planner_name(n).map_err(serde::de::Error::custom)?;
+    }
+    Ok(name)
 }
 
 /// The driver's immediate answer to a command.
@@ -449,6 +489,9 @@ pub struct ArmState {
     /// The command being executed, if any.
     #[serde(default)]
     pub active_command: Option<CommandId>,
+    /// The planner holding the rig lease, if any.
+    #[serde(default, deserialize_with = "planner_name")]
+    pub lease_holder: Option<String>,
 }
 
 /// A message type of the plane with its schema id.
@@ -492,8 +535,11 @@ pub fn decode<M: PlaneMessage>(payload: &ZBytes, encoding: Option<&Encoding>) ->
     decode_json(&payload.to_bytes())
 }
 
-/// Read a message from JSON bytes (no encoding check).
+/// Read a message from JSON bytes (no encoding check), at most [`MAX_MESSAGE_BYTES`].
 pub fn decode_json<M: PlaneMessage>(bytes: &[u8]) -> Result<M, PlaneError> {
+    if bytes.len() > MAX_MESSAGE_BYTES {
+        return Err(PlaneError::TooLarge { what: M::WHAT, len: bytes.len() });
+    }
     serde_json::from_slice(bytes).map_err(|source| PlaneError::Json { what: M::WHAT, source })
 }
 
@@ -514,6 +560,7 @@ mod tests {
                 dynamics: Dynamics::uniform(0.3),
                 guards: vec![ForceGuard { axis: ForceAxis::Z, above_n: 5.0 }],
             },
+            planner: Some("ws-1".into()),
         };
         let bytes = encode(&cmd).unwrap();
         let back: Command = decode(&bytes, Some(&encoding_of::<Command>())).unwrap();
@@ -534,7 +581,10 @@ mod tests {
         assert!(RigKeys::new("lab//x", "cell").is_err());
         let keys = RigKeys::new("lab/agdo", "cell-1").unwrap();
         assert_eq!(keys.cmd(Arm::Right), "lab/agdo/cell-1/arm/right/cmd");
-        assert_eq!(keys.planner_alive(), "lab/agdo/cell-1/planner/alive");
+        assert_eq!(keys.planner_alive("ws-1"), "lab/agdo/cell-1/planner/alive/ws-1");
+        assert_eq!(keys.planner_of("lab/agdo/cell-1/planner/alive/ws-1").as_deref(), Some("ws-1"));
+        assert_eq!(keys.planner_of("lab/agdo/cell-1/planner/alive/a/b"), None);
+        assert_eq!(keys.planner_of("lab/agdo/cell-2/planner/alive/ws-1"), None);
     }
 
     #[test]

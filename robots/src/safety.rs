@@ -234,6 +234,7 @@ mod tests {
             issued_at_ms: now,
             deadline_ms: now + 5000,
             action,
+            planner: None,
         }
     }
 

@@ -1,11 +1,13 @@
-//! The command plane over mutual TLS on 127.0.0.1 with the drivers' access control matching
-//! the planner by certificate common name: the planner's commands execute, a peer holding a
-//! certificate of the same CA under another name is not answered, and a peer without a
-//! certificate of that CA does not get in at all. Built only with `--features tls`.
+//! The command plane over mutual TLS on 127.0.0.1 with the access control matching the
+//! planner by certificate common name: the planner's commands execute, a peer holding a
+//! certificate of the same CA under another name cannot take the rig (its token does not
+//! reach the drivers, so the lease stays with the planner), and a peer without a certificate
+//! of that CA does not get in at all. The full role table is `roles.rs`. Built only with
+//! `--features tls`.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use agdo_core::Arm;
-use agdo_robots::config::{self, AccessControl, Role, Settings, TlsSettings};
+use agdo_robots::config::{self, AccessControl, Role, Settings, Subjects, TlsSettings};
 use agdo_robots::plane::Action;
 use agdo_robots::sim::{SimOptions, SimRig};
 use agdo_robots::{ClientError, ClientOptions, RigClient, RigKeys};
@@ -71,8 +73,8 @@ async fn body() {
     let driver_tls = identity(dir.path(), &ca, "driver");
     let driver = |port| {
         let mut s = settings(Some(port), None, driver_tls.clone());
-        s.access_control =
-            Some(AccessControl { planner_cert_common_names: vec!["planner".into()], planner_zids: vec![] });
+        let planner = Subjects { cert_common_names: vec!["planner".into()], ..Default::default() };
+        s.access_control = Some(AccessControl { planner, ..Default::default() });
         s
     };
     let (driver_session, port) = config::open_on_free_port(driver, Role::Driver).await.unwrap();
@@ -86,13 +88,16 @@ async fn body() {
     let client = RigClient::connect(&planner_session, keys.clone(), ClientOptions::default()).await.unwrap();
     client.execute(Arm::Left, Action::GripperMove { width: 0.05, speed: 0.1 }, T).await.unwrap();
 
-    // Same CA, another name: it sees the state stream but its commands get no answer.
+    // Same CA, another name: its planner token never reaches the drivers, so the rig stays
+    // with the planner and the intruder is refused, naming it.
     let quick = ClientOptions { reply_timeout: Duration::from_millis(300), retries: 0, ..ClientOptions::default() };
     let intruder = settings(None, Some(port), identity(dir.path(), &ca, "intruder"));
     let intruder_session = config::open(intruder.to_zenoh(Role::Planner).unwrap()).await.unwrap();
-    let intruder = RigClient::connect(&intruder_session, keys.clone(), quick.clone()).await.unwrap();
-    let err = intruder.execute(Arm::Left, Action::GripperMove { width: 0.02, speed: 0.1 }, T).await.unwrap_err();
-    assert!(matches!(err, ClientError::NoReply { .. }), "{err}");
+    match RigClient::connect(&intruder_session, keys.clone(), quick.clone()).await {
+        Err(ClientError::RigHeld { holder, .. }) => assert_eq!(holder, client.planner()),
+        Err(other) => panic!("expected the rig to be held by the planner, got {other}"),
+        Ok(_) => panic!("a session with another certificate name took the rig"),
+    }
 
     // A certificate of another CA: the driver refuses the handshake, nothing reaches the rig.
     let mut stranger_tls = identity(dir.path(), &authority("some other CA"), "planner");

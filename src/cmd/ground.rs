@@ -39,6 +39,10 @@ pub struct GroundArgs {
     /// Compute device: cpu, cuda or cuda:N.
     #[arg(long)]
     pub device: Option<String>,
+    /// Plugin-specific setting `key=value` (e.g. `key=lab/ground` and `connect=tcp/host:7450`
+    /// for the `remote` plugin); repeatable.
+    #[arg(long = "plugin-option", value_name = "KEY=VALUE", value_parser = super::organize::parse_option)]
+    pub plugin_options: Vec<(String, String)>,
 }
 
 pub fn run(args: GroundArgs) -> Result<ExitCode> {
@@ -47,12 +51,16 @@ pub fn run(args: GroundArgs) -> Result<ExitCode> {
         .iter()
         .map(|p| Affordance::new(p).with_context(|| format!("prompt `{p}`")))
         .collect::<Result<Vec<_>>>()?;
-    let rgb = image::open(&args.image).with_context(|| format!("reading image {}", args.image.display()))?.to_rgb8();
+    let bytes = std::fs::read(&args.image).with_context(|| format!("reading image {}", args.image.display()))?;
+    let rgb = agdo_core::readers::decode_rgb(&bytes)
+        .map_err(anyhow::Error::msg)
+        .with_context(|| format!("reading image {}", args.image.display()))?;
     let cfg = PluginConfig {
         weights: args.weights.clone(),
         precision: args.precision,
         device: args.device.clone(),
         no_oekfm: args.no_oekfm,
+        options: args.plugin_options.iter().cloned().collect(),
         ..Default::default()
     };
     let spinner = indicatif::ProgressBar::new_spinner();

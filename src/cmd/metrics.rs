@@ -20,9 +20,9 @@ pub struct MetricsArgs {
 pub fn run(args: MetricsArgs) -> Result<ExitCode> {
     let pred = Heatmap::read_npy(&args.pred).context("reading the prediction")?;
     let bytes = std::fs::read(&args.gt).with_context(|| format!("reading ground truth {}", args.gt.display()))?;
-    let gt = image::load_from_memory(&bytes)
-        .with_context(|| format!("decoding ground truth {}", args.gt.display()))?
-        .to_luma8();
+    let gt = agdo_core::readers::decode_grey(&bytes)
+        .map_err(anyhow::Error::msg)
+        .with_context(|| format!("decoding ground truth {}", args.gt.display()))?;
     let m = agdo_core::metrics::evaluate(&pred, &gt)
         .with_context(|| format!("metrics of {} against {}", args.pred.display(), args.gt.display()))?;
     println!("{}", serde_json::json!({ "kld": m.kld, "sim": m.sim, "nss": m.nss }));

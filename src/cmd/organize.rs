@@ -191,6 +191,19 @@ pub fn cell_limits(calibration: &Calibration) -> (SafetyEnvelope, GraspParams) {
     (envelope, params)
 }
 
+/// Fault injection for the hardening tests: with `AGDO_FAULT_PANIC_AFTER_MS=N`, a thread
+/// panics N ms into the run, so the tests can check that a panic stops the arms first.
+fn inject_panic_fault() {
+    let Some(ms) = std::env::var("AGDO_FAULT_PANIC_AFTER_MS").ok().and_then(|v| v.parse::<u64>().ok()) else {
+        return;
+    };
+    tracing::warn!(ms, "a panic is injected (AGDO_FAULT_PANIC_AFTER_MS)");
+    std::thread::spawn(move || {
+        std::thread::sleep(std::time::Duration::from_millis(ms));
+        panic!("injected fault (AGDO_FAULT_PANIC_AFTER_MS={ms})");
+    });
+}
+
 /// What a finished organize run left.
 pub struct RunResult {
     pub summary: RunSummary,
@@ -210,6 +223,7 @@ pub fn organize(args: &OrganizeArgs, category: &str, recorded: Option<&Path>) ->
         let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
         PathBuf::from(format!("runs/{category}-{t}"))
     });
+    crate::stop::set_run_dir(&run_dir);
     let mut frames: Box<dyn FrameSource> = match (&args.frame, &args.camera) {
         _ if recorded.is_some() => Box::new(
             RecordedFrames::open(recorded.unwrap_or(Path::new(".")), Some(run_dir.clone()))
@@ -281,7 +295,19 @@ pub fn organize(args: &OrganizeArgs, category: &str, recorded: Option<&Path>) ->
     }
     let mut planner = Planner::new(plugin.as_ref());
     planner.heatmap_dir = Some(run_dir.join("heatmaps"));
-    let summary = planner.run(&strategy, frames.as_mut(), &mut executor, &mut record)?;
+    inject_panic_fault();
+    let summary = match planner.run(&strategy, frames.as_mut(), &mut executor, &mut record) {
+        Ok(summary) => summary,
+        Err(e) => {
+            // The record or a heatmap could not be written (a full disk, say): the run cannot
+            // go on unrecorded, so both arms stop before the error is reported.
+            if let Some(link) = &link {
+                tracing::error!(error = %e, "run aborted; stopping both arms");
+                link.stop_all();
+            }
+            return Err(anyhow::Error::new(e).context(format!("run {} aborted; both arms stopped", run_dir.display())));
+        }
+    };
     let commands_planned = executor.commands_planned;
     drop(executor);
     let commands_sent = link.as_ref().map(RobotLink::commands_sent).unwrap_or(0);

@@ -48,7 +48,12 @@ pub fn run(args: PlanArgs) -> Result<ExitCode> {
     };
     let plugin = crate::plugins::registry().create(&args.plugin, &cfg)?;
     let rgb = match &args.image {
-        Some(p) => image::open(p).with_context(|| format!("reading image {}", p.display()))?.to_rgb8(),
+        Some(p) => {
+            let bytes = std::fs::read(p).with_context(|| format!("reading image {}", p.display()))?;
+            agdo_core::readers::decode_rgb(&bytes)
+                .map_err(anyhow::Error::msg)
+                .with_context(|| format!("reading image {}", p.display()))?
+        }
         None => image::RgbImage::from_pixel(224, 224, image::Rgb([200, 200, 200])),
     };
     let mut frames: Box<dyn FrameSource> = Box::new(StaticFrames::new(Frame::rgb_only(0, rgb)));

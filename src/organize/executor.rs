@@ -295,6 +295,7 @@ impl StepExecutor for OrganizeExecutor<'_> {
                     issued_at_ms: 0,
                     deadline_ms: u64::MAX,
                     action: p.action,
+                    planner: None,
                 };
                 if let Err(refusal) = self.envelope.check(&cmd) {
                     return Ok(StepOutcome::Infeasible {

@@ -1,17 +1,22 @@
 //! The planner's link to the arms: a tokio runtime, a Zenoh session and the rig client, and
-//! for `--robot sim` an in-process simulated rig on a second loopback peer session.
+//! for `--robot sim` an in-process simulated rig on a second loopback peer session. While the
+//! link is open it holds a process-wide stop hook (`crate::stop`), so that a panic anywhere
+//! stops both arms before the process ends.
 
 use agdo_core::Arm;
 use agdo_core::geometry::Calibration;
 use agdo_robots::{Action, ClientOptions, Outcome, RigClient, RigKeys, SafetyEnvelope, SimOptions, SimRig};
 use anyhow::{Context, Result};
 use nalgebra::Point3;
+use std::sync::Arc;
 use std::time::Duration;
 
 /// A connected rig.
 pub struct RobotLink {
+    // First, so that it is dropped before the runtime and the client.
+    stop_hook: Option<crate::stop::Registration>,
     rt: tokio::runtime::Runtime,
-    client: Option<RigClient>,
+    client: Option<Arc<RigClient>>,
     sim: Option<SimRig>,
     sessions: Vec<zenoh::Session>,
     pub description: String,
@@ -34,13 +39,7 @@ impl RobotLink {
             let client = RigClient::connect(&pair.connector, keys, client_options).await?;
             anyhow::Ok((client, sim, vec![pair.listener, pair.connector]))
         })?;
-        Ok(Self {
-            rt,
-            client: Some(client),
-            sim: Some(sim),
-            sessions,
-            description: format!("simulated rig `{rig}` (in process, x{speedup} speed)"),
-        })
+        Ok(Self::new(rt, client, Some(sim), sessions, format!("simulated rig `{rig}` (in process, x{speedup} speed)")))
     }
 
     /// Real drivers reached through the Zenoh settings file.
@@ -54,22 +53,35 @@ impl RobotLink {
             let client = RigClient::connect(&session, keys, ClientOptions { envelope, ..Default::default() }).await?;
             anyhow::Ok((client, session))
         })?;
-        Ok(Self {
-            rt,
-            client: Some(client),
-            sim: None,
-            sessions: vec![session],
-            description: format!("rig `{rig}` over Zenoh"),
-        })
+        Ok(Self::new(rt, client, None, vec![session], format!("rig `{rig}` over Zenoh")))
+    }
+
+    fn new(
+        rt: tokio::runtime::Runtime,
+        client: RigClient,
+        sim: Option<SimRig>,
+        sessions: Vec<zenoh::Session>,
+        description: String,
+    ) -> Self {
+        let client = Arc::new(client);
+        let (weak, handle) = (Arc::downgrade(&client), rt.handle().clone());
+        let hook = crate::stop::register(move || {
+            if let Some(client) = weak.upgrade()
+                && let Err(e) = handle.block_on(client.stop_all())
+            {
+                tracing::error!(error = %e, "stopping the arms on the way out failed");
+            }
+        });
+        Self { rt, client: Some(client), stop_hook: Some(hook), sim, sessions, description }
     }
 
     fn client(&self) -> Result<&RigClient> {
-        self.client.as_ref().context("robot link is closed")
+        self.client.as_deref().context("robot link is closed")
     }
 
     /// Commands put on the wire so far.
     pub fn commands_sent(&self) -> u64 {
-        self.client.as_ref().map(RigClient::commands_sent).unwrap_or(0)
+        self.client.as_deref().map(RigClient::commands_sent).unwrap_or(0)
     }
 
     /// The arm's TCP in the world frame, from its state stream.
@@ -105,6 +117,7 @@ impl RobotLink {
 
     /// Close the client, the simulated rig and the sessions.
     pub fn close(mut self) {
+        self.stop_hook = None;
         let client = self.client.take();
         let sim = self.sim.take();
         let sessions = std::mem::take(&mut self.sessions);

@@ -21,7 +21,13 @@ fn field<'a>(v: &'a Value, k: &str) -> &'a str {
 }
 
 fn image_tag(run_dir: &Path, rel: &str) -> String {
-    match std::fs::read(run_dir.join(rel)) {
+    // A name from the record is only read inside the run directory.
+    let origin = agdo_core::confine::Origin { what: "overlay", origin: Path::new("the run record") };
+    let Ok(path) = agdo_core::confine::resolve(run_dir, rel, origin) else {
+        tracing::warn!(overlay = rel, "overlay outside the run directory left out of the report");
+        return String::new();
+    };
+    match std::fs::read(path) {
         Ok(bytes) => format!(
             "<img alt=\"{}\" src=\"data:image/png;base64,{}\">",
             encode_text(rel),

@@ -22,7 +22,7 @@ fn driver_dir() -> std::path::PathBuf {
 }
 
 /// The franky-sim rig process; closing its standard input stops it.
-struct SimProcess(Child);
+pub(crate) struct SimProcess(Child);
 
 impl Drop for SimProcess {
     fn drop(&mut self) {
@@ -38,7 +38,7 @@ impl Drop for SimProcess {
     }
 }
 
-fn spawn_rig(rig: &str, port: u16) -> SimProcess {
+pub(crate) fn spawn_rig(rig: &str, port: u16) -> SimProcess {
     let mut child = Command::new(python())
         .args(["-m", "agdo_fr3_driver.franky_sim_rig", "--rig", rig, "--listen", &format!("tcp/127.0.0.1:{port}")])
         .env("PYTHONPATH", driver_dir())

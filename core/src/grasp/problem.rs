@@ -21,6 +21,9 @@ use crate::strategy::{Arms, Side};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+/// Most candidates one problem may hold (the planner keeps at most a few dozen peaks).
+pub const MAX_CANDIDATES: usize = 256;
+
 /// One step's grasp assignment problem.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct AssignProblem {
@@ -188,6 +191,12 @@ impl AssignProblem {
                 return bad(format!("arms.{arm}.reach"), format!("must be positive, got {}", spec.reach));
             }
         }
+        if self.candidates.len() > MAX_CANDIDATES {
+            return bad(
+                "candidates".into(),
+                format!("{} candidates, more than the {MAX_CANDIDATES} one step may have", self.candidates.len()),
+            );
+        }
         for (i, c) in self.candidates.iter().enumerate() {
             if !finite(&c.point) || !c.score.is_finite() {
                 return bad(format!("candidates[{i}]"), "point and score must be finite".into());
@@ -237,6 +246,7 @@ pub fn arms_label(arms: Arms) -> &'static str {
 
 /// Parse and validate problem JSON.
 pub fn parse_problem(text: &str) -> Result<AssignProblem, ProblemError> {
+    crate::readers::check_text_len("the problem", text.len()).map_err(ProblemError::Parse)?;
     let de = &mut serde_json::Deserializer::from_str(text);
     let problem: AssignProblem = serde_path_to_error::deserialize(de).map_err(|e| {
         let path = e.path().to_string();

@@ -234,6 +234,7 @@ pub fn load_file(path: &Path) -> Result<Strategy, StrategyError> {
 /// Parse and validate strategy text; `source` names it in errors.
 pub fn parse(text: &str, source: &Path) -> Result<Strategy, StrategyError> {
     let err = |step: Option<String>, kind| StrategyError { file: source.to_owned(), step, kind: Box::new(kind) };
+    crate::readers::check_text_len("the strategy file", text.len()).map_err(|r| err(None, StrategyErrorKind::Io(r)))?;
     let value: serde_yaml::Value =
         serde_yaml::from_str(text).map_err(|e| err(None, StrategyErrorKind::Schema(e.to_string())))?;
     let file: StrategyFile = serde_path_to_error::deserialize(value.clone()).map_err(|e| {

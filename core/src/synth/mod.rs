@@ -326,6 +326,7 @@ pub fn write_dataset(
 
 /// Parse and check `annotations.json`: a known category, known affordances, finite points.
 pub fn parse_annotations(text: &str) -> Result<Annotations, String> {
+    crate::readers::check_text_len("annotations", text.len())?;
     let de = &mut serde_json::Deserializer::from_str(text);
     let a: Annotations = serde_path_to_error::deserialize(de).map_err(|e| format!("bad annotations: {e}"))?;
     if !AGDDO15_CATEGORIES.contains(&a.category.as_str()) {

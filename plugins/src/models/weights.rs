@@ -7,7 +7,8 @@
 
 use super::ModelError;
 use super::config::ModelKind;
-use safetensors::{Dtype, SafeTensors, View};
+use agdo_core::weights::{WeightIndex, index_safetensors};
+use safetensors::{Dtype, View};
 use sha2::{Digest, Sha256};
 use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};
@@ -17,54 +18,36 @@ use tch::{Kind, Tensor, nn};
 /// Format tag written into the metadata.
 pub const FORMAT: &str = "agdo-grounding-1";
 
-#[derive(Debug, Clone)]
-struct StoredTensor {
-    dtype: Dtype,
-    shape: Vec<i64>,
-    start: usize,
-    end: usize,
-}
-
 /// A safetensors weight file read into memory.
 pub struct WeightFile {
     pub path: PathBuf,
     bytes: Vec<u8>,
-    data_start: usize,
-    tensors: BTreeMap<String, StoredTensor>,
-    metadata: HashMap<String, String>,
+    index: WeightIndex,
 }
 
 impl std::fmt::Debug for WeightFile {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("WeightFile").field("path", &self.path).field("tensors", &self.tensors.len()).finish()
+        f.debug_struct("WeightFile").field("path", &self.path).field("tensors", &self.index.tensors.len()).finish()
     }
 }
 
 impl WeightFile {
-    /// Read and index a safetensors file.
+    /// Read and index a safetensors file (header checks in `agdo_core::weights`).
     pub fn open(path: &Path) -> Result<Self, ModelError> {
         let read_err = |reason: String| ModelError::Read { path: path.to_owned(), reason };
         let bytes = std::fs::read(path).map_err(|e| read_err(e.to_string()))?;
-        let (header_len, meta) =
-            SafeTensors::read_metadata(&bytes).map_err(|e| read_err(format!("not a safetensors file: {e}")))?;
-        let mut tensors = BTreeMap::new();
-        for (name, info) in meta.tensors() {
-            let shape = info.shape.iter().map(|&d| d as i64).collect();
-            let (start, end) = info.data_offsets;
-            tensors.insert(name, StoredTensor { dtype: info.dtype, shape, start, end });
-        }
-        let metadata = meta.metadata().clone().unwrap_or_default();
-        Ok(Self { path: path.to_owned(), data_start: 8 + header_len, bytes, tensors, metadata })
+        let index = index_safetensors(&bytes).map_err(read_err)?;
+        Ok(Self { path: path.to_owned(), bytes, index })
     }
 
     /// Stored tensor names and shapes.
     pub fn shapes(&self) -> BTreeMap<String, Vec<i64>> {
-        self.tensors.iter().map(|(k, v)| (k.clone(), v.shape.clone())).collect()
+        self.index.tensors.iter().map(|(k, v)| (k.clone(), v.shape.clone())).collect()
     }
 
     /// The string metadata of the header.
     pub fn metadata(&self) -> &HashMap<String, String> {
-        &self.metadata
+        &self.index.metadata
     }
 
     /// SHA-256 of the whole file, hex.
@@ -75,6 +58,7 @@ impl WeightFile {
     /// One stored tensor on the CPU in its stored kind.
     pub fn tensor(&self, name: &str) -> Result<Tensor, ModelError> {
         let t = self
+            .index
             .tensors
             .get(name)
             .ok_or_else(|| ModelError::WeightsMismatch { missing: vec![name.to_owned()], misshaped: vec![] })?;
@@ -92,21 +76,22 @@ impl WeightFile {
                 });
             }
         };
-        let data = self.bytes.get(self.data_start + t.start..self.data_start + t.end).ok_or_else(|| {
-            ModelError::Read { path: self.path.clone(), reason: format!("tensor {name} lies outside the file") }
-        })?;
+        let data = self
+            .index
+            .tensor_bytes(&self.bytes, name)
+            .map_err(|reason| ModelError::Read { path: self.path.clone(), reason })?;
         Ok(Tensor::f_from_data_size(data, &t.shape, kind)?)
     }
 
     /// The model kind: metadata `model`, else OS-AGDO when DefoSEM tensors are stored.
     pub fn kind(&self) -> Result<ModelKind, ModelError> {
         let detected =
-            if self.tensors.keys().any(|k| k.starts_with("sem.") || k.starts_with("prompt_learner.meta_net.")) {
+            if self.index.tensors.keys().any(|k| k.starts_with("sem.") || k.starts_with("prompt_learner.meta_net.")) {
                 ModelKind::OsAgdo
             } else {
                 ModelKind::Ooal
             };
-        match self.metadata.get("model") {
+        match self.index.metadata.get("model") {
             None => Ok(detected),
             Some(name) => match ModelKind::from_name(name) {
                 Some(kind) if kind == detected => Ok(kind),
@@ -128,12 +113,10 @@ impl WeightFile {
 
     /// Affordance names in channel order: metadata `affordances` (JSON list) or AGDDO15.
     pub fn affordances(&self) -> Result<Vec<String>, ModelError> {
-        match self.metadata.get("affordances") {
-            None => Ok(agdo_core::vocab::AGDDO15_AFFORDANCES.iter().map(|s| (*s).to_owned()).collect()),
-            Some(text) => serde_json::from_str::<Vec<String>>(text).map_err(|e| ModelError::Read {
-                path: self.path.clone(),
-                reason: format!("metadata `affordances` is not a JSON list of names: {e}"),
-            }),
+        match self.index.affordances() {
+            Ok(None) => Ok(agdo_core::vocab::AGDDO15_AFFORDANCES.iter().map(|s| (*s).to_owned()).collect()),
+            Ok(Some(names)) => Ok(names),
+            Err(reason) => Err(ModelError::Read { path: self.path.clone(), reason }),
         }
     }
 }
@@ -144,7 +127,7 @@ pub fn copy_into(vs: &nn::VarStore, file: &WeightFile) -> Result<(), ModelError>
     let mut missing = Vec::new();
     let mut misshaped = Vec::new();
     for (name, var) in &vars {
-        match file.tensors.get(name) {
+        match file.index.tensors.get(name) {
             None => missing.push(name.clone()),
             Some(t) if t.shape != var.size() => {
                 misshaped.push(format!("{name}: stored {:?}, expected {:?}", t.shape, var.size()));
@@ -160,7 +143,7 @@ pub fn copy_into(vs: &nn::VarStore, file: &WeightFile) -> Result<(), ModelError>
         let stored = file.tensor(name)?.f_to_kind(var.kind())?.f_to(var.device())?;
         var.shallow_clone().f_copy_(&stored)?;
     }
-    let unused: Vec<&String> = file.tensors.keys().filter(|k| !vars.contains_key(*k)).collect();
+    let unused: Vec<&String> = file.index.tensors.keys().filter(|k| !vars.contains_key(*k)).collect();
     if !unused.is_empty() {
         tracing::debug!(count = unused.len(), names = ?unused, "stored tensors the model does not use");
     }

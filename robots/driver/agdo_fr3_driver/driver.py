@@ -4,7 +4,9 @@ state) and answered at once (accept or reject; a repeated command id is answered
 and never executed twice); arm motions run asynchronously in franky with force guards as
 reactions, gripper actions through franky's gripper futures. A loop at the state rate
 publishes state, reports each command's end on the status key, and stops the arm when the
-planner's liveliness token disappears, a deadline passes or the robot state goes stale."""
+commanding planner's own liveliness token disappears, a deadline passes or the robot state
+goes stale. One planner holds the rig at a time (the rig lease, `plane.LeaseBook`): every
+command but a stop from another planner is refused, naming the holder."""
 
 from __future__ import annotations
 
@@ -38,7 +40,9 @@ class ArmDriver:
         self.gripper_seen = (0.0, False)
         self.seq = 0
         self.last_state_ok = time.monotonic()
-        self.planner_alive = lambda: True
+        # Set by RigDriver from its lease book: is planner `name` present, who holds the rig.
+        self.planner_alive = lambda name: True
+        self.lease_holder = lambda: None
         self.status_pub = session.declare_publisher(
             keys.arm(arm, "status"),
             encoding=plane.encoding(plane.STATUS_SCHEMA),
@@ -69,7 +73,10 @@ class ArmDriver:
             payload = query.payload
             if payload is None or str(query.encoding) != plane.encoding(plane.CMD_SCHEMA):
                 raise plane.CommandError(f"expected encoding {plane.encoding(plane.CMD_SCHEMA)}, got {query.encoding}")
-            cmd = plane.parse_command(json.loads(payload.to_bytes()))
+            raw = payload.to_bytes()
+            if len(raw) > plane.MAX_MESSAGE_BYTES:
+                raise plane.CommandError(f"command of {len(raw)} bytes, more than {plane.MAX_MESSAGE_BYTES}")
+            cmd = plane.parse_command(json.loads(raw))
         except (ValueError, plane.CommandError) as e:
             query.reply_err(str(e))
             query.drop()
@@ -92,6 +99,11 @@ class ArmDriver:
         cid, kind = cmd["command_id"], cmd["action"]["type"]
         last = self.seen.get(cid)
         if last is not None:
+            # A stop is never ignored: a repeated one still halts what runs now.
+            if kind == "stop" and self.motion_cmd is not None:
+                self._stop_quietly()
+                self.publish(self.motion_cmd["command_id"], "canceled", f"stopped by {cid}")
+                self.motion_cmd = None
             if last["status"] in plane.TERMINAL:
                 self.status_pub.put(json.dumps(last))
             return plane.reply(cid, self.arm, last["status"] != "rejected", last.get("reason"), True, last["status"])
@@ -109,6 +121,9 @@ class ArmDriver:
                 self.publish(self.gripper_cmd["command_id"], "canceled", f"stopped by {cid}")
                 self.gripper_cmd = self.gripper_future = None
             return self.finish_now(cmd)
+        refusal = plane.lease_refusal(self.keys.rig, self.lease_holder(), cmd.get("planner"))
+        if refusal is not None:
+            return self.reject(cmd, refusal)
         if kind == "recover_errors":
             if self.motion_cmd is not None:
                 return self.reject(cmd, "cannot recover errors while moving")
@@ -124,7 +139,7 @@ class ArmDriver:
                 return self.reject(cmd, f"arm is in reflex ({', '.join(self.errors())}); send recover_errors first")
             if self.motion_cmd is not None:
                 return self.reject(cmd, f"arm is busy with {self.motion_cmd['command_id']}; send stop first")
-            if not self.planner_alive():
+            if not self.planner_alive(cmd.get("planner")):
                 return self.reject(cmd, "no planner liveliness token; motions are refused")
         elif self.gripper_cmd is not None:
             return self.reject(cmd, f"gripper is busy with {self.gripper_cmd['command_id']}; send gripper_stop first")
@@ -181,7 +196,7 @@ class ArmDriver:
                     self.motion_cmd = None
             if self.motion_cmd is not None:
                 cmd = self.motion_cmd
-                if not self.planner_alive():
+                if not self.planner_alive(cmd.get("planner")):
                     self._stop_quietly()
                     ended.append((cmd, "aborted", "planner liveliness token vanished; arm stopped", None))
                 elif now > cmd["deadline_ms"]:
@@ -246,6 +261,7 @@ class ArmDriver:
             "gripper": {"width": width, "is_grasped": grasped},
             "errors": self.errors(),
             "active_command": active["command_id"] if active else None,
+            "lease_holder": self.lease_holder(),
         }
 
     def close(self):
@@ -257,32 +273,44 @@ class ArmDriver:
 
 
 class RigDriver:
-    """Both arms of a rig on one Zenoh session, with the planner deadman and the state loop."""
+    """Both arms of a rig on one Zenoh session, with the rig lease, the planner deadman and the
+    state loop."""
 
     def __init__(self, session, keys, arms: dict, franky, envelope: Envelope, state_rate_hz=50.0):
         self.session, self.keys = session, keys
-        self._planner = False
+        self._lease = plane.LeaseBook()
         self._planner_lock = threading.Lock()
         self.drivers = [
             ArmDriver(arm, robot, gripper, franky, session, keys, envelope) for arm, (robot, gripper) in arms.items()
         ]
         for d in self.drivers:
             d.planner_alive = self.planner_alive
+            d.lease_holder = self.lease_holder
         self.planner_sub = session.liveliness().declare_subscriber(
-            keys.planner_alive(), self._on_planner, history=True
+            keys.planner_alive_all(), self._on_planner, history=True
         )
         self.period = 1.0 / state_rate_hz
         self.running = False
         self.thread = None
 
     def _on_planner(self, sample):
+        name = self.keys.planner_of(str(sample.key_expr))
+        if name is None:
+            log.warning("planner token with a bad name ignored: %s", sample.key_expr)
+            return
+        put = sample.kind == zenoh.SampleKind.PUT
         with self._planner_lock:
-            self._planner = sample.kind == zenoh.SampleKind.PUT
-        log.info("planner token %s", "present" if self._planner else "gone")
+            self._lease.apply(name, put)
+            holder = self._lease.holder()
+        log.info("planner %s %s; lease holder %s", name, "present" if put else "gone", holder)
 
-    def planner_alive(self) -> bool:
+    def planner_alive(self, name) -> bool:
         with self._planner_lock:
-            return self._planner
+            return name is not None and self._lease.is_present(name)
+
+    def lease_holder(self):
+        with self._planner_lock:
+            return self._lease.holder()
 
     def run(self):
         self.running = True

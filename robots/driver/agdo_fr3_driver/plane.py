@@ -1,7 +1,8 @@
 """The FR3 command plane as the driver sees it (mirror of agdo-robots `plane`).
 
-Keys per rig and arm: ``<prefix>/<rig>/arm/<arm>/{cmd,status,state,alive}`` and
-``<prefix>/<rig>/planner/alive``. Payloads are JSON; the Zenoh encoding carries the schema id
+Keys per rig and arm: ``<prefix>/<rig>/arm/<arm>/{cmd,status,state,alive}`` and one token per
+planner, ``<prefix>/<rig>/planner/alive/<name>`` (the rig lease and the deadman, see
+``LeaseBook``). Payloads are JSON; the Zenoh encoding carries the schema id
 (``application/json;fr3.cmd/1``). Poses are in the arm base frame, metres, quaternions xyzw;
 times are Unix milliseconds.
 """
@@ -32,6 +33,8 @@ ACTIONS = {
 MOVES = {"move_cartesian", "move_cartesian_waypoints", "move_joints"}
 TERMINAL = {"succeeded", "aborted", "canceled", "rejected"}
 _ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+_NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+MAX_MESSAGE_BYTES = 64 << 10
 
 
 class CommandError(ValueError):
@@ -57,8 +60,54 @@ class RigKeys:
     def arm(self, arm: str, leaf: str) -> str:
         return f"{self.prefix}/{self.rig}/arm/{arm}/{leaf}"
 
-    def planner_alive(self) -> str:
-        return f"{self.prefix}/{self.rig}/planner/alive"
+    def planner_alive(self, name: str) -> str:
+        return f"{self.prefix}/{self.rig}/planner/alive/{name}"
+
+    def planner_alive_all(self) -> str:
+        return f"{self.prefix}/{self.rig}/planner/alive/*"
+
+    def planner_of(self, key: str):
+        """The planner name of a planner token key of this rig, or None."""
+        head = f"{self.prefix}/{self.rig}/planner/alive/"
+        name = key[len(head):] if key.startswith(head) else None
+        return name if name is not None and _NAME.fullmatch(name) else None
+
+
+class LeaseBook:
+    """The planners present, oldest first, with their token counts (mirror of agdo-robots
+    `lease::LeaseBook`): the oldest holds the rig lease; each planner's own token counts for
+    the deadman of its motions."""
+
+    def __init__(self):
+        self.present: list[list] = []
+
+    def apply(self, name: str, put: bool):
+        for entry in self.present:
+            if entry[0] == name:
+                entry[1] += 1 if put else -1
+                if entry[1] == 0:
+                    self.present.remove(entry)
+                return
+        if put:
+            self.present.append([name, 1])
+
+    def holder(self):
+        return self.present[0][0] if self.present else None
+
+    def is_present(self, name) -> bool:
+        return any(n == name for n, _ in self.present)
+
+    def refusal(self, rig: str, planner):
+        return lease_refusal(rig, self.holder(), planner)
+
+
+def lease_refusal(rig: str, holder, planner):
+    """Why a command from `planner` may not run while `holder` holds the rig (None: it may)."""
+    if holder is None or planner == holder:
+        return None
+    if planner is None:
+        return f"rig `{rig}` is held by planner `{holder}`; the command names no planner"
+    return f"rig `{rig}` is held by planner `{holder}`; planner `{planner}` may not command it"
 
 
 def _finite(values, what: str, n: int | None = None) -> list[float]:
@@ -88,9 +137,12 @@ def parse_command(msg) -> dict:
     if not isinstance(msg, dict):
         raise CommandError("command must be a JSON object")
     fields = {"command_id", "arm", "issued_at_ms", "deadline_ms", "action"}
-    if set(msg) != fields:
-        raise CommandError(f"command fields must be {sorted(fields)}, got {sorted(msg)}")
-    if not isinstance(msg["command_id"], str) or not _ID.match(msg["command_id"]):
+    if not fields <= set(msg) <= fields | {"planner"}:
+        raise CommandError(f"command fields must be {sorted(fields)} and optionally `planner`, got {sorted(msg)}")
+    planner = msg.get("planner")
+    if planner is not None and (not isinstance(planner, str) or not _NAME.fullmatch(planner)):
+        raise CommandError("planner must be 1 to 64 letters, digits, `_` or `-`")
+    if not isinstance(msg["command_id"], str) or not _ID.fullmatch(msg["command_id"]):
         raise CommandError("command_id must be 1 to 64 letters, digits, `_`, `-` or `.`")
     if msg["arm"] not in ARMS:
         raise CommandError("arm must be left or right")

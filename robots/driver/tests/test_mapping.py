@@ -144,10 +144,12 @@ class FakeSession:
         return types.SimpleNamespace(declare_token=lambda k: types.SimpleNamespace(undeclare=lambda: None))
 
 
-def command(action, cid="c1", arm="left", timeout_ms=5000):
+def command(action, cid="c1", arm="left", timeout_ms=5000, planner=None):
     now = plane.now_ms()
-    return plane.parse_command({"command_id": cid, "arm": arm, "issued_at_ms": now, "deadline_ms": now + timeout_ms,
-                                "action": action})
+    msg = {"command_id": cid, "arm": arm, "issued_at_ms": now, "deadline_ms": now + timeout_ms, "action": action}
+    if planner is not None:
+        msg["planner"] = planner
+    return plane.parse_command(msg)
 
 
 def down(p):
@@ -263,19 +265,52 @@ class DriverTests(unittest.TestCase):
         reply = self.driver.on_command(command({"type": "move_cartesian", "pose": down([0.45, 0.1, 0.0])}, cid="low"))
         self.assertFalse(reply["accepted"])
         self.assertIn("table", reply["reason"])
-        self.driver.planner_alive = lambda: False
+        self.driver.planner_alive = lambda name: False
         reply = self.driver.on_command(command({"type": "move_cartesian", "pose": down([0.45, 0.1, 0.2])}, cid="np"))
         self.assertIn("planner", reply["reason"])
-        self.driver.planner_alive = lambda: True
+        self.driver.planner_alive = lambda name: True
         self.driver.on_command(command({"type": "move_cartesian", "pose": down([0.45, 0.1, 0.2])}, cid="m"))
-        self.driver.planner_alive = lambda: False
+        self.driver.planner_alive = lambda name: False
         self.wait_for(lambda: "aborted" in self.statuses("m"))
         self.assertGreaterEqual(self.robot.stops, 1)
         self.robot.errors.cartesian_reflex = True
-        self.driver.planner_alive = lambda: True
+        self.driver.planner_alive = lambda name: True
         reply = self.driver.on_command(command({"type": "move_cartesian", "pose": down([0.45, 0.1, 0.2])}, cid="r"))
         self.assertIn("reflex", reply["reason"])
         self.assertTrue(self.driver.on_command(command({"type": "recover_errors"}, cid="rec"))["accepted"])
+
+    def test_only_the_lease_holder_commands_and_its_own_token_is_the_deadman(self):
+        book = plane.LeaseBook()
+        self.driver.lease_holder = book.holder
+        self.driver.planner_alive = book.is_present
+        book.apply("a", True)
+        book.apply("b", True)
+        reply = self.driver.on_command(command({"type": "gripper_move", "width": 0.05, "speed": 0.1}, cid="x", planner="b"))
+        self.assertFalse(reply["accepted"])
+        self.assertIn("held by planner `a`", reply["reason"])
+        self.assertTrue(self.driver.on_command(command({"type": "stop"}, cid="s", planner="b"))["accepted"])
+        self.driver.on_command(command({"type": "move_cartesian", "pose": down([0.45, 0.1, 0.2])}, cid="ma", planner="a"))
+        self.assertEqual(self.statuses("ma"), ["accepted", "executing"])
+        # Planner b comes and goes twice: a's motion goes on.
+        book.apply("b", False)
+        book.apply("b", True)
+        book.apply("b", False)
+        self.driver.tick()
+        self.assertNotIn("aborted", self.statuses("ma"))
+        # a declared twice and deleted once is still there; the second delete stops the arm.
+        book.apply("a", True)
+        book.apply("a", False)
+        self.driver.tick()
+        self.assertNotIn("aborted", self.statuses("ma"))
+        book.apply("a", False)
+        self.wait_for(lambda: "aborted" in self.statuses("ma"))
+        self.assertGreaterEqual(self.robot.stops, 1)
+        self.assertIsNone(book.holder())
+        key = plane.RigKeys("agdo", "t")
+        self.assertEqual(key.planner_of("agdo/t/planner/alive/ws-1"), "ws-1")
+        self.assertIsNone(key.planner_of("agdo/t/planner/alive/ws-1\n"))
+        with self.assertRaises(plane.CommandError):
+            command({"type": "stop"}, cid="bad\n")
 
     def test_deadline_stops_the_arm(self):
         self.driver.on_command(command({"type": "move_cartesian", "pose": down([0.45, 0.1, 0.2])}, cid="d", timeout_ms=50))

@@ -25,6 +25,10 @@ pub const REPLY_MAGIC: &[u8; 4] = b"GRDR";
 pub const MAX_SIDE: usize = 8192;
 /// Most prompts in one request.
 pub const MAX_PROMPTS: usize = 256;
+/// Largest JSON header of a request or reply (bytes).
+pub const MAX_HEADER_BYTES: usize = 1 << 20;
+/// Largest vocabulary of a describe answer.
+pub const MAX_VOCABULARY: usize = 4096;
 
 /// Why a message could not be built or read.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -226,6 +230,9 @@ fn unframe<'a>(what: &'static str, magic: &[u8; 4], bytes: &'a [u8]) -> Result<(
     }
     let header_len = u32::from_le_bytes([bytes[4], bytes[5], bytes[6], bytes[7]]) as usize;
     let body = &bytes[8..];
+    if header_len > MAX_HEADER_BYTES {
+        return Err(bad(format!("header length {header_len} above the {MAX_HEADER_BYTES} accepted")));
+    }
     if header_len > body.len() {
         return Err(bad(format!("header length {header_len} exceeds the message ({} bytes)", bytes.len())));
     }
@@ -351,6 +358,9 @@ pub fn decode_reply(bytes: &[u8]) -> Result<GroundReply, WireError> {
     let (head, mut body) = unframe(what, REPLY_MAGIC, bytes)?;
     let header: ReplyHeader = serde_json::from_slice(head).map_err(|e| bad(format!("bad header: {e}")))?;
     check_schema(what, &header.schema, REPLY_SCHEMA)?;
+    if header.groundings.len() > MAX_PROMPTS {
+        return Err(bad(format!("{} groundings, more than the {MAX_PROMPTS} a request may ask", header.groundings.len())));
+    }
     let mut groundings = Vec::with_capacity(header.groundings.len().min(MAX_PROMPTS));
     for (i, entry) in header.groundings.into_iter().enumerate() {
         let (w, h) = (entry.width, entry.height);
@@ -419,8 +429,8 @@ pub fn decode_describe(bytes: &[u8]) -> Result<Describe, WireError> {
     let what = "describe answer";
     let d: Describe = serde_json::from_slice(bytes).map_err(|e| malformed(what)(e.to_string()))?;
     check_schema(what, &d.schema, DESCRIBE_SCHEMA)?;
-    if d.vocabulary.is_empty() {
-        return Err(malformed(what)("empty vocabulary".into()));
+    if d.vocabulary.is_empty() || d.vocabulary.len() > MAX_VOCABULARY {
+        return Err(malformed(what)(format!("vocabulary of {} prompts, expected 1 to {MAX_VOCABULARY}", d.vocabulary.len())));
     }
     Ok(d)
 }

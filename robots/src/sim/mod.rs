@@ -1,14 +1,16 @@
 //! Simulated pair of FR3s serving the command plane, in process (`SimRig::spawn`) or as
 //! `agdo sim-arms`. Each arm answers commands on its queryable with an immediate accept or
 //! reject after the same checks a real driver makes (safety envelope and inverse kinematics,
-//! robot mode, a live planner token, one motion at a time, idempotent command ids), moves
+//! robot mode, the rig lease and a live token of the commanding planner, one motion at a time,
+//! idempotent command ids), moves
 //! over minimum-jerk profiles within the scaled FR3 joint limits (`arm`), models the gripper,
 //! publishes lifecycle events and the state stream, aborts motions whose deadline passed or
-//! whose planner token vanished, and takes injected faults for tests.
+//! whose planner's own token vanished (`lease`), and takes injected faults for tests.
 
 pub mod arm;
 
 use crate::kinematics::{Joints, START_POSE};
+use crate::lease::LeaseWatch;
 use crate::plane::{
     self, Action, ArmState, Command, CommandId, CommandReply, Lifecycle, PlaneError, RigKeys, RobotMode, StatusEvent,
     error_flag, now_ms,
@@ -22,7 +24,6 @@ use std::time::{Duration, Instant};
 use tokio::sync::mpsc;
 use zenoh::Session;
 use zenoh::qos::CongestionControl;
-use zenoh::sample::SampleKind;
 
 /// Why the simulated rig could not start.
 #[derive(Debug, thiserror::Error)]
@@ -74,6 +75,10 @@ pub enum Fault {
     DelayReplies(Duration),
     /// Execute the next command but lose its reply.
     DropNextReply,
+    /// Send every reply of the next command twice.
+    DuplicateNextReply,
+    /// Publish the lifecycle events of the next command in reverse order, once it ends.
+    ReorderNextStatus,
     /// Stop publishing state (the driver hangs but its token stays).
     FreezeState,
     /// Halt and vanish: token, queryable and streams are undeclared.
@@ -93,6 +98,8 @@ struct FaultPlan {
     reflex_at: Option<f64>,
     reply_delay: Option<Duration>,
     drop_next_reply: bool,
+    duplicate_next_reply: bool,
+    reorder_next_status: bool,
     frozen: bool,
 }
 
@@ -117,12 +124,16 @@ impl SimRig {
             return Err(SimError::Options(format!("state rate must be 1 to 1000 Hz, got {}", options.state_rate_hz)));
         }
         let executions: Executions = Arc::default();
+        let planners = keys.planner_alive_all();
+        let lease = Arc::new(LeaseWatch::declare(session, &keys).await.map_err(declare_err("the lease", &planners))?);
         let mut controls = Vec::new();
         let mut tasks = Vec::new();
         for arm in Arm::BOTH {
             let (tx, rx) = mpsc::unbounded_channel();
             let faults = Faults::default();
-            let task = ArmTask::declare(session, &keys, arm, &options, executions.clone(), faults.clone()).await?;
+            let task =
+                ArmTask::declare(session, &keys, arm, &options, executions.clone(), faults.clone(), lease.clone())
+                    .await?;
             tasks.push(tokio::spawn(task.run(rx)));
             controls.push((arm, tx, faults));
         }
@@ -150,6 +161,8 @@ impl SimRig {
                 Fault::ReflexMidMotion(at) => plan.reflex_at = Some(at.clamp(0.0, 1.0)),
                 Fault::DelayReplies(d) => plan.reply_delay = Some(d),
                 Fault::DropNextReply => plan.drop_next_reply = true,
+                Fault::DuplicateNextReply => plan.duplicate_next_reply = true,
+                Fault::ReorderNextStatus => plan.reorder_next_status = true,
                 Fault::FreezeState => plan.frozen = true,
                 Fault::Die => {}
             }
@@ -180,21 +193,23 @@ impl SimRig {
 struct ArmTask {
     arm: Arm,
     session: Session,
-    planner_key: String,
+    keys: RigKeys,
     options: SimOptions,
     sim: SimArm,
     queryable: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
     status_pub: zenoh::pubsub::Publisher<'static>,
     state_pub: zenoh::pubsub::Publisher<'static>,
-    planner_sub: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    lease: Arc<LeaseWatch>,
+    lease_changes: tokio::sync::watch::Receiver<u64>,
     token: zenoh::liveliness::LivelinessToken,
-    planner_alive: bool,
     seen: HashMap<CommandId, StatusEvent>,
     executions: Executions,
     motion_cmd: Option<Command>,
     gripper_cmd: Option<Command>,
     seq: u64,
     faults: Faults,
+    /// Held-back lifecycle events of a command under `Fault::ReorderNextStatus`.
+    reordered: Option<(CommandId, Vec<StatusEvent>)>,
 }
 
 fn declare_err<'a>(what: &'static str, key: &'a str) -> impl FnOnce(zenoh::Error) -> SimError + 'a {
@@ -209,9 +224,9 @@ impl ArmTask {
         options: &SimOptions,
         executions: Executions,
         faults: Faults,
+        lease: Arc<LeaseWatch>,
     ) -> Result<Self, SimError> {
-        let (cmd, status, state, alive, planner) =
-            (keys.cmd(arm), keys.status(arm), keys.state(arm), keys.alive(arm), keys.planner_alive());
+        let (cmd, status, state, alive) = (keys.cmd(arm), keys.status(arm), keys.state(arm), keys.alive(arm));
         let queryable =
             session.declare_queryable(cmd.clone()).await.map_err(declare_err("the command queryable", &cmd))?;
         let status_pub = session
@@ -226,12 +241,6 @@ impl ArmTask {
             .express(true)
             .await
             .map_err(declare_err("the state publisher", &state))?;
-        let planner_sub = session
-            .liveliness()
-            .declare_subscriber(planner.clone())
-            .history(true)
-            .await
-            .map_err(declare_err("the planner liveliness subscriber", &planner))?;
         let token =
             session.liveliness().declare_token(alive.clone()).await.map_err(declare_err("the driver token", &alive))?;
         let mut sim = SimArm::new(options.envelope.kinematics(), options.start_q);
@@ -239,21 +248,22 @@ impl ArmTask {
         Ok(Self {
             arm,
             session: session.clone(),
-            planner_key: planner,
+            keys: keys.clone(),
             options: options.clone(),
             sim,
             queryable,
             status_pub,
             state_pub,
-            planner_sub,
+            lease_changes: lease.changes(),
+            lease,
             token,
-            planner_alive: false,
             seen: HashMap::new(),
             executions,
             motion_cmd: None,
             gripper_cmd: None,
             seq: 0,
             faults,
+            reordered: None,
         })
     }
 
@@ -268,11 +278,9 @@ impl ArmTask {
                     Ok(query) => self.on_query(query).await,
                     Err(_) => break,
                 },
-                sample = self.planner_sub.recv_async() => match sample {
-                    Ok(sample) => {
-                        self.planner_alive = sample.kind() == SampleKind::Put;
-                        tracing::debug!(arm = %self.arm, alive = self.planner_alive, "planner liveliness");
-                    }
+                changed = self.lease_changes.changed() => match changed {
+                    // A planner token came or went: the deadman looks at once.
+                    Ok(()) => self.step(0.0).await,
                     Err(_) => break,
                 },
                 control = controls.recv() => match control {
@@ -326,6 +334,10 @@ impl ArmTask {
         };
         let key = query.key_expr().clone();
         let encoding = plane::encoding_of::<CommandReply>();
+        if self.plan(|p| std::mem::take(&mut p.duplicate_next_reply)).unwrap_or(false) {
+            tracing::warn!(arm = %self.arm, id = %reply.command_id, "sending the reply twice (injected fault)");
+            let _ = query.reply(key.clone(), payload.clone()).encoding(encoding.clone()).await;
+        }
         match self.plan(|p| p.reply_delay).flatten() {
             Some(delay) => {
                 tokio::spawn(async move {
@@ -353,6 +365,7 @@ impl ArmTask {
             gripper: self.sim.gripper_state(),
             errors: self.sim.errors.clone(),
             active_command: self.motion_cmd.as_ref().or(self.gripper_cmd.as_ref()).map(|c| c.command_id.clone()),
+            lease_holder: self.lease.book().holder().map(str::to_owned),
         }
     }
 
@@ -367,6 +380,22 @@ impl ArmTask {
             guard_triggered: guard,
         };
         tracing::debug!(arm = %self.arm, id = %id, ?status, "status");
+        if let Some((held, events)) = self.reordered.as_mut().filter(|(held, _)| held == id) {
+            // Injected fault: hold the events back and let them out newest first at the end.
+            events.push(event.clone());
+            self.seen.insert(id.clone(), event);
+            if status.is_terminal() {
+                tracing::warn!(arm = %self.arm, id = %held, "publishing the lifecycle in reverse (injected fault)");
+                let events = std::mem::take(events);
+                self.reordered = None;
+                for e in events.iter().rev() {
+                    if let Ok(payload) = plane::encode(e) {
+                        let _ = self.status_pub.put(payload).await;
+                    }
+                }
+            }
+            return;
+        }
         match plane::encode(&event) {
             Ok(payload) => {
                 if let Err(e) = self.status_pub.put(payload).await {
@@ -378,18 +407,19 @@ impl ArmTask {
         self.seen.insert(id.clone(), event);
     }
 
-    async fn planner_present(&mut self) -> bool {
-        if self.planner_alive {
+    async fn planner_present(&self, planner: &str) -> bool {
+        if self.lease.book().is_present(planner) {
             return true;
         }
         // The token may still be on its way; ask for it once.
-        let replies = self.session.liveliness().get(self.planner_key.clone()).timeout(self.options.planner_check).await;
+        let key = self.keys.planner_alive(planner);
+        let replies = self.session.liveliness().get(key).timeout(self.options.planner_check).await;
         if let Ok(replies) = replies
             && let Ok(reply) = tokio::time::timeout(self.options.planner_check, replies.recv_async()).await
         {
-            self.planner_alive = reply.is_ok_and(|r| r.result().is_ok());
+            return reply.is_ok_and(|r| r.result().is_ok());
         }
-        self.planner_alive
+        false
     }
 
     async fn reject(&mut self, cmd: &Command, reason: String) -> CommandReply {
@@ -419,6 +449,10 @@ impl ArmTask {
     async fn on_command(&mut self, cmd: Command) -> CommandReply {
         if let Some(last) = self.seen.get(&cmd.command_id).cloned() {
             tracing::info!(arm = %self.arm, id = %cmd.command_id, "repeated command id, not executed again");
+            // A stop is never ignored: a repeated one still halts what runs now.
+            if cmd.action.is_stop() {
+                self.halt_for(&cmd).await;
+            }
             if last.status.is_terminal()
                 && let Ok(payload) = plane::encode(&last)
             {
@@ -439,21 +473,15 @@ impl ArmTask {
         if let Some(reason) = self.plan(|p| p.refuse_next.take()).flatten() {
             return self.reject(&cmd, reason).await;
         }
+        // Stops are always taken; anything else only from the lease holder.
+        if !cmd.action.is_stop()
+            && let Some(reason) = self.lease.book().refusal(self.keys.rig(), cmd.planner.as_deref())
+        {
+            return self.reject(&cmd, reason).await;
+        }
         match &cmd.action {
-            Action::Stop => {
-                if let Some(active) = self.motion_cmd.take() {
-                    self.sim.halt();
-                    let reason = format!("stopped by {}", cmd.command_id);
-                    self.publish(&active.command_id, Lifecycle::Canceled, Some(reason), None).await;
-                }
-                return self.finish_now(&cmd).await;
-            }
-            Action::GripperStop => {
-                if let Some(active) = self.gripper_cmd.take() {
-                    self.sim.gripper = None;
-                    let reason = format!("stopped by {}", cmd.command_id);
-                    self.publish(&active.command_id, Lifecycle::Canceled, Some(reason), None).await;
-                }
+            Action::Stop | Action::GripperStop => {
+                self.halt_for(&cmd).await;
                 return self.finish_now(&cmd).await;
             }
             Action::RecoverErrors => {
@@ -474,7 +502,11 @@ impl ArmTask {
                 let reason = format!("arm is busy with {}; send stop first", active.command_id);
                 return self.reject(&cmd, reason).await;
             }
-            if !self.planner_present().await {
+            let present = match cmd.planner.as_deref() {
+                Some(p) => self.planner_present(p).await,
+                None => false,
+            };
+            if !present {
                 return self.reject(&cmd, "no planner liveliness token; motions are refused".into()).await;
             }
         } else if let Some(active) = &self.gripper_cmd {
@@ -489,6 +521,9 @@ impl ArmTask {
             *m.entry((self.arm, cmd.command_id.clone())).or_default() += 1;
         }
         let reply = self.accepted(&cmd);
+        if self.plan(|p| std::mem::take(&mut p.reorder_next_status)).unwrap_or(false) {
+            self.reordered = Some((cmd.command_id.clone(), Vec::new()));
+        }
         self.publish(&cmd.command_id, Lifecycle::Accepted, None, None).await;
         match &cmd.action {
             Action::MoveCartesian { dynamics, guards, .. }
@@ -521,6 +556,21 @@ impl ArmTask {
         reply
     }
 
+    /// Cancel the motion (`stop`) or the gripper action (`gripper_stop`) that runs now.
+    async fn halt_for(&mut self, cmd: &Command) {
+        let active = if cmd.action == Action::Stop {
+            self.sim.halt();
+            self.motion_cmd.take()
+        } else {
+            self.sim.gripper = None;
+            self.gripper_cmd.take()
+        };
+        if let Some(active) = active {
+            let reason = format!("stopped by {}", cmd.command_id);
+            self.publish(&active.command_id, Lifecycle::Canceled, Some(reason), None).await;
+        }
+    }
+
     async fn finish_now(&mut self, cmd: &Command) -> CommandReply {
         if let Ok(mut m) = self.executions.lock() {
             *m.entry((self.arm, cmd.command_id.clone())).or_default() += 1;
@@ -546,7 +596,7 @@ impl ArmTask {
             } else if now > cmd.deadline_ms {
                 self.sim.halt();
                 Some((Lifecycle::Aborted, Some("deadline passed".to_string()), None))
-            } else if !self.planner_alive {
+            } else if !cmd.planner.as_deref().is_some_and(|p| self.lease.book().is_present(p)) {
                 self.sim.halt();
                 Some((Lifecycle::Aborted, Some("planner liveliness token vanished; arm halted".to_string()), None))
             } else {

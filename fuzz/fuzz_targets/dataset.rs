@@ -1,0 +1,4 @@
+#![no_main]
+//! Fuzz target `dataset`: `agdo_core::readers::targets::dataset`.
+
+libfuzzer_sys::fuzz_target!(|data: &[u8]| agdo_core::readers::targets::dataset(data));

@@ -1,0 +1,4 @@
+#![no_main]
+//! Fuzz target `intrinsics`: `agdo_core::readers::targets::intrinsics`.
+
+libfuzzer_sys::fuzz_target!(|data: &[u8]| agdo_core::readers::targets::intrinsics(data));
