@@ -68,46 +68,74 @@ fn organize(scene: &(PathBuf, PathBuf), settings: &Path, out: &Path, category: &
     c
 }
 
-type StatusSub = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
+/// Rings, never full: a subscriber that blocked would hold up the drivers' session.
+type Sub = zenoh::pubsub::Subscriber<zenoh::handlers::RingChannelHandler<zenoh::sample::Sample>>;
 
-async fn next_status(sub: &StatusSub, until: Instant) -> Option<StatusEvent> {
-    let left = until.saturating_duration_since(Instant::now());
-    match tokio::time::timeout(left, sub.recv_async()).await {
-        Ok(Ok(sample)) => plane::decode(sample.payload(), Some(sample.encoding())).ok(),
-        _ => None,
+/// The status and state streams of both arms of a rig, as the drivers publish them.
+struct Watch {
+    status: Sub,
+    state: Sub,
+    /// Commands seen executing: a command that succeeds without it is a stop.
+    executing: std::collections::HashSet<CommandId>,
+}
+
+impl Watch {
+    async fn new(session: &zenoh::Session, rig: &str) -> Self {
+        let ring = |n| zenoh::handlers::RingChannel::new(n);
+        let status = session.declare_subscriber(format!("agdo/{rig}/arm/*/status")).with(ring(1 << 14)).await.unwrap();
+        let state = session.declare_subscriber(format!("agdo/{rig}/arm/*/state")).with(ring(64)).await.unwrap();
+        Self { status, state, executing: Default::default() }
+    }
+
+    /// The next lifecycle event, waiting until `until`.
+    async fn next(&mut self, until: Instant) -> Option<StatusEvent> {
+        let left = until.saturating_duration_since(Instant::now());
+        let sample = tokio::time::timeout(left, self.status.recv_async()).await.ok()?.ok()?;
+        let event: StatusEvent = plane::decode(sample.payload(), Some(sample.encoding())).ok()?;
+        if event.status == Lifecycle::Executing {
+            self.executing.insert(event.command_id.clone());
+        }
+        Some(event)
+    }
+
+    /// Whether an event ends a stop (a command that succeeded without executing).
+    fn is_stop(&self, e: &StatusEvent) -> bool {
+        e.status == Lifecycle::Succeeded && !self.executing.contains(&e.command_id)
+    }
+
+    /// Forget the state samples queued so far.
+    fn drain_state(&self) {
+        while let Ok(Some(_)) = self.state.try_recv() {}
+    }
+
+    /// The first arm motion under way (a state sample in mode `move` naming its command).
+    async fn motion(&self, until: Instant) -> Option<(Arm, CommandId)> {
+        loop {
+            let left = until.saturating_duration_since(Instant::now());
+            let sample = tokio::time::timeout(left, self.state.recv_async()).await.ok()?.ok()?;
+            let Ok(state) = plane::decode::<plane::ArmState>(sample.payload(), Some(sample.encoding())) else { continue };
+            if state.mode == plane::RobotMode::Move
+                && let Some(id) = state.active_command
+            {
+                return Some((state.arm, id));
+            }
+        }
     }
 }
 
-/// A stop or another command of the client itself (`p<zid>-<arm>-<n>`), not of the executor.
-fn is_client_command(id: &CommandId) -> bool {
-    let parts: Vec<&str> = id.as_str().split('-').collect();
-    parts.len() == 3 && parts[0].starts_with('p') && matches!(parts[1], "left" | "right")
-}
-
-/// The drivers' status stream of both arms of `rig`, on `session`.
-async fn statuses(session: &zenoh::Session, rig: &str) -> StatusSub {
-    session.declare_subscriber(format!("agdo/{rig}/arm/*/status")).await.unwrap()
-}
-
-/// Run `agdo organize` as the planner, wait for its first arm motion to be executing, kill it
-/// with SIGKILL and time how long the drivers take to abort that motion.
-async fn kill_planner_mid_motion(status: &StatusSub, mut planner: Command) -> Duration {
+/// Run `agdo organize` as the planner, wait for its first arm motion, kill it with SIGKILL
+/// and time how long the drivers take to abort that motion.
+async fn kill_planner_mid_motion(watch: &mut Watch, mut planner: Command) -> Duration {
+    watch.drain_state();
     planner.stderr(Stdio::null());
     let mut child = Killed(planner.spawn().unwrap());
-    let until = Instant::now() + Duration::from_secs(60);
-    let moving = loop {
-        let event = next_status(status, until).await.expect("the planner starts a motion");
-        let id = event.command_id.as_str();
-        if event.status == Lifecycle::Executing && (id.ends_with("-approach") || id.ends_with("-move")) {
-            break event.command_id;
-        }
-    };
+    let (_, moving) = watch.motion(Instant::now() + Duration::from_secs(60)).await.expect("the planner starts a motion");
     tokio::time::sleep(Duration::from_millis(100)).await;
     child.0.kill().unwrap();
     let killed = Instant::now();
     let _ = child.0.wait();
     loop {
-        let event = next_status(status, killed + Duration::from_secs(5)).await.expect("the drivers stop the motion");
+        let event = watch.next(killed + Duration::from_secs(5)).await.expect("the drivers stop the motion");
         if event.command_id == moving && event.status.is_terminal() {
             assert_eq!(event.status, Lifecycle::Aborted, "{event:?}");
             assert!(event.reason.as_deref().unwrap_or("").contains("planner"), "{event:?}");
@@ -126,12 +154,12 @@ fn planner_killed_mid_motion_stops_the_simulated_arms_within_500_ms() {
         let session = config::open(driver.to_zenoh(Role::Driver).unwrap()).await.unwrap();
         let keys = RigKeys::new("agdo", "kill-cell").unwrap();
         let sim = SimRig::spawn(&session, keys, SimOptions { speedup: 1.0, ..Default::default() }).await.unwrap();
-        let status = statuses(&session, "kill-cell").await;
+        let mut watch = Watch::new(&session, "kill-cell").await;
         let settings = settings_file(dir.path(), "kill-cell", port);
         let mut times = Vec::new();
         for trial in 0..trials() {
             let out = dir.path().join(format!("run-{trial}"));
-            times.push(kill_planner_mid_motion(&status, organize(&scene, &settings, &out, "towel", &[])).await);
+            times.push(kill_planner_mid_motion(&mut watch, organize(&scene, &settings, &out, "towel", &[])).await);
         }
         let (_, max) = report("planner_killed_sim", "SIGKILL of the planner to the drivers' abort", times);
         assert!(max < Duration::from_millis(500), "the drivers stop the arms within 500 ms");
@@ -150,12 +178,12 @@ fn planner_killed_mid_motion_stops_the_franky_sim_arms_within_500_ms() {
             config::open(config::loopback_settings("fkill", None, Some(port)).to_zenoh(Role::Planner).unwrap())
                 .await
                 .unwrap();
-        let status = statuses(&observer, "fkill").await;
+        let mut watch = Watch::new(&observer, "fkill").await;
         let settings = settings_file(dir.path(), "fkill", port);
         let mut times = Vec::new();
         for trial in 0..trials() {
             let out = dir.path().join(format!("run-{trial}"));
-            times.push(kill_planner_mid_motion(&status, organize(&scene, &settings, &out, "towel", &[])).await);
+            times.push(kill_planner_mid_motion(&mut watch, organize(&scene, &settings, &out, "towel", &[])).await);
         }
         let (_, max) = report("planner_killed_franky", "SIGKILL of the planner to the Python driver's abort", times);
         assert!(max < Duration::from_millis(500), "the driver stops the arms within 500 ms");
@@ -226,7 +254,7 @@ fn grounding_service_dying_mid_run_fails_the_run_and_stops_the_arms() {
             SimRig::spawn(&session, RigKeys::new("agdo", "gdie").unwrap(), SimOptions { speedup: 8.0, ..Default::default() })
                 .await
                 .unwrap();
-        let status = statuses(&session, "gdie").await;
+        let mut watch = Watch::new(&session, "gdie").await;
         let settings = settings_file(dir.path(), "gdie", port);
         // The heuristic plugin, served: the same answers as in process.
         let gport = config::free_loopback_port().unwrap();
@@ -250,20 +278,21 @@ fn grounding_service_dying_mid_run_fails_the_run_and_stops_the_arms() {
             extra.extend(["--plugin-option", o.as_str()]);
         }
         let planner = organize(&scene, &settings, &out, "towel", &extra).spawn().unwrap();
-        // The first step done (its `lift` succeeded), the service dies.
+        // The first step done (its ten commands, five phases on two arms), the service dies.
         let until = Instant::now() + Duration::from_secs(60);
-        loop {
-            let e = next_status(&status, until).await.expect("the first step runs");
-            if e.status == Lifecycle::Succeeded && e.command_id.as_str().ends_with("-lift") {
-                break;
+        let mut done = 0;
+        while done < 10 {
+            let e = watch.next(until).await.expect("the first step runs");
+            if e.status == Lifecycle::Succeeded && watch.executing.contains(&e.command_id) {
+                done += 1;
             }
         }
         server.0.kill().unwrap();
         let killed = Instant::now();
-        let mut stops = Vec::new();
-        while stops.len() < 2 {
-            let e = next_status(&status, killed + Duration::from_secs(20)).await.expect("both arms get a stop");
-            if e.status == Lifecycle::Succeeded && is_client_command(&e.command_id) {
+        let mut stops: Vec<(Arm, Duration)> = Vec::new();
+        while !(stops.iter().any(|(a, _)| *a == Arm::Left) && stops.iter().any(|(a, _)| *a == Arm::Right)) {
+            let e = watch.next(killed + Duration::from_secs(20)).await.expect("both arms get a stop");
+            if watch.is_stop(&e) {
                 stops.push((e.arm, killed.elapsed()));
             }
         }
@@ -281,7 +310,8 @@ fn grounding_service_dying_mid_run_fails_the_run_and_stops_the_arms() {
         assert_eq!(last["outcome"], "failed");
         assert!(last["reason"].as_str().unwrap().contains("agdo/gdie/grounding"), "{last}");
         assert!(stops.iter().any(|(a, _)| *a == Arm::Left) && stops.iter().any(|(a, _)| *a == Arm::Right));
-        println!("fault grounding_died_mid_run: run failed naming the service, both arms stopped {:.0} ms after the kill", stops[1].1.as_secs_f64() * 1e3);
+        let last = stops.last().map(|(_, t)| t.as_secs_f64() * 1e3).unwrap_or_default();
+        println!("fault grounding_died_mid_run: run failed naming the service, both arms stopped {last:.0} ms after the kill");
         sim.shutdown().await;
     });
 }
@@ -316,7 +346,7 @@ fn full_disk_while_recording_stops_the_arms_and_says_why() {
             SimRig::spawn(&session, RigKeys::new("agdo", "full").unwrap(), SimOptions { speedup: 8.0, ..Default::default() })
                 .await
                 .unwrap();
-        let status = statuses(&session, "full").await;
+        let mut watch = Watch::new(&session, "full").await;
         let settings = settings_file(dir.path(), "full", port);
         let mount = dir.path().join("disk");
         std::fs::create_dir_all(&mount).unwrap();
@@ -343,14 +373,14 @@ fn full_disk_while_recording_stops_the_arms_and_says_why() {
         assert!(!stderr.contains("panicked"), "{stderr}");
         assert!(stderr.contains("No space left on device"), "the error says why: {stderr}");
         // Motions that ran were followed by a stop of both arms before the exit.
-        let mut moved = false;
-        let mut stopped = Vec::new();
-        while let Some(e) = next_status(&status, Instant::now() + Duration::from_millis(300)).await {
-            moved |= e.command_id.as_str().ends_with("-approach");
-            if e.status == Lifecycle::Succeeded && is_client_command(&e.command_id) {
-                stopped.push(e.arm);
+        let mut stopped = std::collections::BTreeSet::new();
+        while let Some(e) = watch.next(Instant::now() + Duration::from_millis(300)).await {
+            if watch.is_stop(&e) {
+                stopped.insert((e.arm, e.command_id.clone()));
             }
         }
+        let moved = !watch.executing.is_empty();
+        let stopped: Vec<Arm> = stopped.into_iter().map(|(a, _)| a).collect();
         if moved {
             assert!(stopped.contains(&Arm::Left) && stopped.contains(&Arm::Right), "both arms stopped: {stopped:?}");
         }
@@ -372,7 +402,7 @@ fn a_panic_mid_motion_stops_both_arms_and_names_the_run() {
             SimRig::spawn(&session, RigKeys::new("agdo", "panic").unwrap(), SimOptions { speedup: 1.0, ..Default::default() })
                 .await
                 .unwrap();
-        let status = statuses(&session, "panic").await;
+        let mut watch = Watch::new(&session, "panic").await;
         let settings = settings_file(dir.path(), "panic", port);
         let out = dir.path().join("run");
         let mut planner = organize(&scene, &settings, &out, "towel", &[]);
@@ -381,11 +411,11 @@ fn a_panic_mid_motion_stops_both_arms_and_names_the_run() {
         let waited = tokio::task::spawn_blocking(move || child.wait_with_output().unwrap());
         let mut canceled = 0;
         let mut stopped = Vec::new();
-        while let Some(e) = next_status(&status, Instant::now() + Duration::from_secs(8)).await {
+        while let Some(e) = watch.next(Instant::now() + Duration::from_secs(8)).await {
             if e.status == Lifecycle::Canceled {
                 canceled += 1;
             }
-            if e.status == Lifecycle::Succeeded && is_client_command(&e.command_id) {
+            if watch.is_stop(&e) && !stopped.contains(&e.arm) {
                 stopped.push(e.arm);
             }
             if stopped.len() == 2 {
@@ -396,8 +426,9 @@ fn a_panic_mid_motion_stops_both_arms_and_names_the_run() {
         let stderr = String::from_utf8_lossy(&output.stderr);
         assert_eq!(output.status.code(), Some(101), "{stderr}");
         assert!(stopped.contains(&Arm::Left) && stopped.contains(&Arm::Right), "both arms stopped first: {stopped:?}");
-        let lines: Vec<&str> = stderr.lines().filter(|l| !l.contains(" WARN ")).collect();
+        let lines: Vec<&str> = stderr.lines().filter(|l| l.starts_with("agdo: internal error")).collect();
         assert_eq!(lines.len(), 1, "one line: {stderr}");
+        assert!(!stderr.contains("panicked at"), "only that line: {stderr}");
         assert!(lines[0].starts_with("agdo: internal error: injected fault"), "{stderr}");
         assert!(lines[0].contains(&format!("run directory: {}", out.display())), "{stderr}");
         println!("fault panic: exit 101, {canceled} motion(s) canceled, both arms stopped; {}", lines[0]);

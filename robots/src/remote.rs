@@ -38,7 +38,7 @@ pub const DEFAULT_TIMEOUT: Duration = Duration::from_secs(10);
 /// Default time to find the server when the plugin is built.
 pub const DEFAULT_CONNECT_TIMEOUT: Duration = Duration::from_secs(5);
 /// The options the remote plugin reads from `PluginConfig::options`.
-pub const OPTIONS: [&str; 5] = ["key", "timeout_ms", "connect_timeout_ms", "zenoh_config", "connect"];
+pub const OPTIONS: [&str; 6] = ["key", "timeout_ms", "connect_timeout_ms", "zenoh_config", "connect", "settings"];
 
 /// Why the service or the remote plugin could not do its work.
 #[derive(Debug, thiserror::Error)]
@@ -428,7 +428,9 @@ impl RemotePlugin {
     }
 
     /// Build from a plugin configuration: options `key` (required), `timeout_ms`,
-    /// `connect_timeout_ms`, `zenoh_config` (a Zenoh JSON5 file) and `connect` (endpoints,
+    /// `connect_timeout_ms`, and where to reach the server: `settings` (the command plane's
+    /// settings file, so the session enforces its access control: only the grounding role
+    /// may answer), or `zenoh_config` (a Zenoh JSON5 file) and `connect` (endpoints,
     /// comma-separated; multicast scouting off). Opens its own session.
     pub fn from_config(cfg: &PluginConfig) -> Result<Self, GroundingError> {
         let needs = |what: String| GroundingError::MissingConfig { plugin: NAME.into(), what };
@@ -456,7 +458,15 @@ impl RemotePlugin {
             .map(|list| list.split(',').map(str::trim).filter(|s| !s.is_empty()).map(str::to_owned).collect())
             .unwrap_or_default();
         let file = cfg.options.get("zenoh_config").map(Path::new);
-        let config = session_config(file, &[], &connect).map_err(backend)?;
+        let config = match cfg.options.get("settings") {
+            Some(_) if file.is_some() || !connect.is_empty() => {
+                return Err(needs("either option `settings` or `zenoh_config` / `connect`, not both".into()));
+            }
+            Some(path) => crate::config::Settings::load(Path::new(path))
+                .and_then(|s| s.to_zenoh(crate::config::Role::Planner))
+                .map_err(backend)?,
+            None => session_config(file, &[], &connect).map_err(backend)?,
+        };
         let session = open_session(config).map_err(backend)?;
         Self::connect(&session, &options).map_err(backend)
     }

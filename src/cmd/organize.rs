@@ -301,11 +301,15 @@ pub fn organize(args: &OrganizeArgs, category: &str, recorded: Option<&Path>) ->
         Err(e) => {
             // The record or a heatmap could not be written (a full disk, say): the run cannot
             // go on unrecorded, so both arms stop before the error is reported.
-            if let Some(link) = &link {
-                tracing::error!(error = %e, "run aborted; stopping both arms");
-                link.stop_all();
-            }
-            return Err(anyhow::Error::new(e).context(format!("run {} aborted; both arms stopped", run_dir.display())));
+            let stopped = match &link {
+                Some(link) => {
+                    tracing::error!(error = %e, "run aborted; stopping both arms");
+                    link.stop_all();
+                    "; both arms stopped"
+                }
+                None => "",
+            };
+            bail!("run {} aborted{stopped}: {e}", run_dir.display());
         }
     };
     let commands_planned = executor.commands_planned;

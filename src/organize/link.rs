@@ -9,6 +9,7 @@ use agdo_robots::{Action, ClientOptions, Outcome, RigClient, RigKeys, SafetyEnve
 use anyhow::{Context, Result};
 use nalgebra::Point3;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 /// A connected rig.
@@ -17,6 +18,8 @@ pub struct RobotLink {
     stop_hook: Option<crate::stop::Registration>,
     rt: tokio::runtime::Runtime,
     client: Option<Arc<RigClient>>,
+    /// Set by the stop hook: nothing more is sent once the process is going down.
+    halted: Arc<AtomicBool>,
     sim: Option<SimRig>,
     sessions: Vec<zenoh::Session>,
     pub description: String,
@@ -64,15 +67,20 @@ impl RobotLink {
         description: String,
     ) -> Self {
         let client = Arc::new(client);
-        let (weak, handle) = (Arc::downgrade(&client), rt.handle().clone());
+        let halted = Arc::new(AtomicBool::new(false));
+        let (weak, handle, latch) = (Arc::downgrade(&client), rt.handle().clone(), halted.clone());
         let hook = crate::stop::register(move || {
-            if let Some(client) = weak.upgrade()
-                && let Err(e) = handle.block_on(client.stop_all())
-            {
-                tracing::error!(error = %e, "stopping the arms on the way out failed");
+            latch.store(true, Ordering::SeqCst);
+            let Some(client) = weak.upgrade() else { return };
+            // Twice: the second catches a command that was already on its way.
+            for pause in [Duration::ZERO, Duration::from_millis(200)] {
+                std::thread::sleep(pause);
+                if let Err(e) = handle.block_on(client.stop_all()) {
+                    tracing::error!(error = %e, "stopping the arms on the way out failed");
+                }
             }
         });
-        Self { rt, client: Some(client), stop_hook: Some(hook), sim, sessions, description }
+        Self { rt, client: Some(client), halted, stop_hook: Some(hook), sim, sessions, description }
     }
 
     fn client(&self) -> Result<&RigClient> {
@@ -98,6 +106,9 @@ impl RobotLink {
         timeout: Duration,
     ) -> Result<Vec<(Arm, Result<Outcome, agdo_robots::ClientError>)>> {
         let client = self.client()?;
+        if self.halted.load(Ordering::SeqCst) {
+            anyhow::bail!("the arms were stopped on the way out; nothing more is sent");
+        }
         Ok(self.rt.block_on(async {
             let futures = actions
                 .into_iter()
