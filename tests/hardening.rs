@@ -43,8 +43,8 @@ fn seeds(target: &str) -> Vec<Vec<u8>> {
     paths.iter().filter_map(|p| std::fs::read(p).ok()).collect()
 }
 
-#[test]
-fn every_crash_the_fuzzers_found_stays_fixed() {
+/// Feed every regression input to its reader; the number fed.
+fn feed_regressions() -> usize {
     let mut fed = 0;
     for (name, target) in all_targets() {
         for file in files(&repo("fuzz/regressions").join(name)) {
@@ -54,7 +54,34 @@ fn every_crash_the_fuzzers_found_stays_fixed() {
             fed += 1;
         }
     }
-    assert!(fed > 0, "fuzz/regressions holds the crashes found so far");
+    fed
+}
+
+/// The regression inputs under a 1 GiB limit on the data segment, in a child process: an
+/// input that makes a reader allocate without bound again aborts it.
+#[test]
+fn every_crash_the_fuzzers_found_stays_fixed() {
+    let exe = std::env::current_exe().unwrap();
+    let out = std::process::Command::new("sh")
+        .args(["-c", "ulimit -d 1048576 && exec \"$0\" --exact hardening::regressions_within_a_memory_limit --ignored --nocapture"])
+        .arg(&exe)
+        .env("AGDO_REGRESSION_CHILD", "1")
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "a regression input fails again:\n{stdout}{stderr}");
+    assert!(stdout.contains("regressions fed:"), "{stdout}");
+}
+
+#[test]
+#[ignore = "run by every_crash_the_fuzzers_found_stays_fixed under a memory limit"]
+fn regressions_within_a_memory_limit() {
+    if std::env::var_os("AGDO_REGRESSION_CHILD").is_none() {
+        return;
+    }
+    let fed = feed_regressions();
+    assert!(fed > 0, "fuzz/regressions holds the inputs found so far");
+    println!("regressions fed: {fed}");
 }
 
 #[test]
@@ -119,7 +146,7 @@ fn mutate(mut data: Vec<u8>, mutations: &[Mutation]) -> Vec<u8> {
 }
 
 fn cases() -> u32 {
-    std::env::var("AGDO_PROPTEST_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(48)
+    std::env::var("AGDO_PROPTEST_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(256)
 }
 
 proptest! {

@@ -16,9 +16,10 @@
 #   SOAK_REQUEST_PERIOD_S=2            seconds between grounding requests in the serve soak
 #   SOAK_SAMPLE_S=30                   seconds between samples of the server
 #   AGDO=target/release/agdo           the binary
-# Each part writes a CSV and prints its first and last rows; a last row above the first
-# by more than SOAK_TOLERANCE_PCT (default 20) percent of RSS, or any growth of descriptors
-# or links, is reported as a leak (exit 1).
+# Each part writes a CSV and prints its first and last rows; a last row above the baseline
+# (the first run; for the server, the first sample after requests began) by more than
+# SOAK_TOLERANCE_PCT (default 20) percent of RSS, or any growth of descriptors or links, is
+# reported as a leak (exit 1).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 AGDO=${AGDO:-target/release/agdo}
@@ -37,14 +38,18 @@ probe() {
   echo "${rss:-0} $fds $links"
 }
 
-# Compare the first and last data rows of a CSV (columns: index, rss_kb, fds, links, ...).
+# Compare a baseline data row of a CSV (columns: index, rss_kb, fds, links, ...) with the
+# last: the first row, or with `warm` the second (after the first requests were served).
 verdict() {
-  local csv=$1 what=$2
-  local first last
-  first=$(sed -n 2p "$csv"); last=$(tail -1 "$csv")
-  echo "soak $what: first: $first"
-  echo "soak $what: last:  $last"
-  awk -F, -v tol="$TOL" -v what="$what" 'NR == 2 {r0 = $2; f0 = $3; l0 = $4} END {
+  local csv=$1 what=$2 base=2
+  [ "${3:-}" = warm ] && base=3
+  local first baseline last
+  first=$(sed -n 2p "$csv"); baseline=$(sed -n "${base}p" "$csv"); last=$(tail -1 "$csv")
+  echo "soak $what: columns: $(head -1 "$csv")"
+  echo "soak $what: first:    $first"
+  [ "$base" = 3 ] && echo "soak $what: warmed up: $baseline"
+  echo "soak $what: last:     $last"
+  awk -F, -v tol="$TOL" -v what="$what" -v base="$base" 'NR == base {r0 = $2; f0 = $3; l0 = $4} END {
       leak = 0
       if ($2 > r0 * (1 + tol / 100)) { print "soak " what ": RSS grew from " r0 " to " $2 " kB"; leak = 1 }
       if ($3 > f0) { print "soak " what ": file descriptors grew from " f0 " to " $3; leak = 1 }
@@ -116,7 +121,7 @@ serve_soak() {
   kill "$server" 2>/dev/null || true
   trap - EXIT
   echo "soak serve: $requests requests, $failed failed"
-  verdict "$csv" serve
+  verdict "$csv" serve warm
 }
 
 case "${1:-all}" in

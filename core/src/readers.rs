@@ -96,6 +96,17 @@ pub fn open_npy(bytes: &[u8]) -> Result<npyz::NpyFile<&[u8]>, String> {
     if bytes.len() > MAX_NPY_BYTES {
         return Err(format!("{} bytes, more than the {MAX_NPY_BYTES} accepted", bytes.len()));
     }
+    // The header length field is read before anything else; the reader allocates that much.
+    let (length_at, width) = match bytes.get(6) {
+        Some(1) => (8, 2),
+        Some(2 | 3) => (8, 4),
+        _ => return Err("not an .npy array (magic or version)".into()),
+    };
+    let field = bytes.get(length_at..length_at + width).ok_or("truncated .npy header")?;
+    let header_len = field.iter().rev().fold(0usize, |n, &b| (n << 8) | usize::from(b));
+    if length_at + width + header_len > bytes.len() {
+        return Err(format!("the header announces {header_len} bytes, the file has {}", bytes.len()));
+    }
     let npy = npyz::NpyFile::new(bytes).map_err(|e| e.to_string())?;
     let elements = npy.shape().iter().try_fold(1u64, |n, &d| n.checked_mul(d));
     let item = match npy.dtype() {

@@ -1,0 +1,4 @@
+size: [8, 8]
+prompts:
+  pick:
+    - file: ../../../../etc/passwd
