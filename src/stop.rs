@@ -69,9 +69,9 @@ pub fn run_hooks() -> usize {
 
 /// Whether an error comes from writing to a closed pipe.
 pub fn is_closed_pipe(error: &anyhow::Error) -> bool {
-    error.chain().any(|cause| {
-        cause.downcast_ref::<std::io::Error>().is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe)
-    })
+    error
+        .chain()
+        .any(|cause| cause.downcast_ref::<std::io::Error>().is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe))
 }
 
 fn message(info: &std::panic::PanicHookInfo<'_>) -> String {

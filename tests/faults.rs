@@ -46,7 +46,8 @@ fn scene(dir: &Path, category: &str) -> (PathBuf, PathBuf) {
 
 fn settings_file(dir: &Path, rig: &str, port: u16) -> PathBuf {
     let path = dir.join(format!("{rig}.json5"));
-    std::fs::write(&path, format!("{{ rig: \"{rig}\", mode: \"peer\", connect: [\"tcp/127.0.0.1:{port}\"] }}")).unwrap();
+    std::fs::write(&path, format!("{{ rig: \"{rig}\", mode: \"peer\", connect: [\"tcp/127.0.0.1:{port}\"] }}"))
+        .unwrap();
     path
 }
 
@@ -113,7 +114,9 @@ impl Watch {
         loop {
             let left = until.saturating_duration_since(Instant::now());
             let sample = tokio::time::timeout(left, self.state.recv_async()).await.ok()?.ok()?;
-            let Ok(state) = plane::decode::<plane::ArmState>(sample.payload(), Some(sample.encoding())) else { continue };
+            let Ok(state) = plane::decode::<plane::ArmState>(sample.payload(), Some(sample.encoding())) else {
+                continue;
+            };
             if state.mode == plane::RobotMode::Move
                 && let Some(id) = state.active_command
             {
@@ -129,7 +132,8 @@ async fn kill_planner_mid_motion(watch: &mut Watch, mut planner: Command) -> Dur
     watch.drain_state();
     planner.stderr(Stdio::null());
     let mut child = Killed(planner.spawn().unwrap());
-    let (_, moving) = watch.motion(Instant::now() + Duration::from_secs(60)).await.expect("the planner starts a motion");
+    let (_, moving) =
+        watch.motion(Instant::now() + Duration::from_secs(60)).await.expect("the planner starts a motion");
     tokio::time::sleep(Duration::from_millis(100)).await;
     child.0.kill().unwrap();
     let killed = Instant::now();
@@ -248,12 +252,16 @@ fn grounding_service_dying_mid_run_fails_the_run_and_stops_the_arms() {
         let dir = tempfile::tempdir().unwrap();
         let scene = scene(dir.path(), "towel");
         let port = config::free_loopback_port().unwrap();
-        let session =
-            config::open(config::loopback_settings("gdie", Some(port), None).to_zenoh(Role::Driver).unwrap()).await.unwrap();
-        let sim =
-            SimRig::spawn(&session, RigKeys::new("agdo", "gdie").unwrap(), SimOptions { speedup: 8.0, ..Default::default() })
-                .await
-                .unwrap();
+        let session = config::open(config::loopback_settings("gdie", Some(port), None).to_zenoh(Role::Driver).unwrap())
+            .await
+            .unwrap();
+        let sim = SimRig::spawn(
+            &session,
+            RigKeys::new("agdo", "gdie").unwrap(),
+            SimOptions { speedup: 8.0, ..Default::default() },
+        )
+        .await
+        .unwrap();
         let mut watch = Watch::new(&session, "gdie").await;
         let settings = settings_file(dir.path(), "gdie", port);
         // The heuristic plugin, served: the same answers as in process.
@@ -311,7 +319,9 @@ fn grounding_service_dying_mid_run_fails_the_run_and_stops_the_arms() {
         assert!(last["reason"].as_str().unwrap().contains("agdo/gdie/grounding"), "{last}");
         assert!(stops.iter().any(|(a, _)| *a == Arm::Left) && stops.iter().any(|(a, _)| *a == Arm::Right));
         let last = stops.last().map(|(_, t)| t.as_secs_f64() * 1e3).unwrap_or_default();
-        println!("fault grounding_died_mid_run: run failed naming the service, both arms stopped {last:.0} ms after the kill");
+        println!(
+            "fault grounding_died_mid_run: run failed naming the service, both arms stopped {last:.0} ms after the kill"
+        );
         sim.shutdown().await;
     });
 }
@@ -324,8 +334,7 @@ fn in_small_tmpfs(mount: &Path, size_kb: u64, inner: &Command) -> Option<Command
         return None;
     }
     let quote = |s: &std::ffi::OsStr| format!("'{}'", s.to_string_lossy().replace('\'', "'\\''"));
-    let line: Vec<String> =
-        std::iter::once(inner.get_program()).chain(inner.get_args()).map(quote).collect();
+    let line: Vec<String> = std::iter::once(inner.get_program()).chain(inner.get_args()).map(quote).collect();
     let mut c = Command::new("unshare");
     c.args(["-rm", "sh", "-c"])
         .arg(format!("mount -t tmpfs -o size={size_kb}k tmpfs {} && exec {}", quote(mount.as_os_str()), line.join(" ")))
@@ -340,12 +349,16 @@ fn full_disk_while_recording_stops_the_arms_and_says_why() {
         let dir = tempfile::tempdir().unwrap();
         let scene = scene(dir.path(), "towel");
         let port = config::free_loopback_port().unwrap();
-        let session =
-            config::open(config::loopback_settings("full", Some(port), None).to_zenoh(Role::Driver).unwrap()).await.unwrap();
-        let sim =
-            SimRig::spawn(&session, RigKeys::new("agdo", "full").unwrap(), SimOptions { speedup: 8.0, ..Default::default() })
-                .await
-                .unwrap();
+        let session = config::open(config::loopback_settings("full", Some(port), None).to_zenoh(Role::Driver).unwrap())
+            .await
+            .unwrap();
+        let sim = SimRig::spawn(
+            &session,
+            RigKeys::new("agdo", "full").unwrap(),
+            SimOptions { speedup: 8.0, ..Default::default() },
+        )
+        .await
+        .unwrap();
         let mut watch = Watch::new(&session, "full").await;
         let settings = settings_file(dir.path(), "full", port);
         let mount = dir.path().join("disk");
@@ -397,11 +410,16 @@ fn a_panic_mid_motion_stops_both_arms_and_names_the_run() {
         let scene = scene(dir.path(), "towel");
         let port = config::free_loopback_port().unwrap();
         let session =
-            config::open(config::loopback_settings("panic", Some(port), None).to_zenoh(Role::Driver).unwrap()).await.unwrap();
-        let sim =
-            SimRig::spawn(&session, RigKeys::new("agdo", "panic").unwrap(), SimOptions { speedup: 1.0, ..Default::default() })
+            config::open(config::loopback_settings("panic", Some(port), None).to_zenoh(Role::Driver).unwrap())
                 .await
                 .unwrap();
+        let sim = SimRig::spawn(
+            &session,
+            RigKeys::new("agdo", "panic").unwrap(),
+            SimOptions { speedup: 1.0, ..Default::default() },
+        )
+        .await
+        .unwrap();
         let mut watch = Watch::new(&session, "panic").await;
         let settings = settings_file(dir.path(), "panic", port);
         let out = dir.path().join("run");
@@ -470,10 +488,31 @@ fn every_subcommand_ends_quietly_into_a_closed_pipe() {
         vec!["strategies", "check", &r("strategies")],
         vec!["strategies", "graph", "towel", "--format", "mermaid"],
         vec!["strategies", "schema"],
-        vec!["organize", "--category", "towel", "--frame", &frame, "--calibration", &calibration, "--dry-run", "--out", &d("org")],
+        vec![
+            "organize",
+            "--category",
+            "towel",
+            "--frame",
+            &frame,
+            "--calibration",
+            &calibration,
+            "--dry-run",
+            "--out",
+            &d("org"),
+        ],
         vec!["demo", "--categories", "towel", "--dry-run", "--out", &d("demo")],
         vec!["replay", &r("tests/golden/runs/shorts"), "--out", &d("replay")],
-        vec!["plan", "--category", "shorts", "--plugin", "scripted", "--script", &r("tests/scripts/shorts_fallback.yaml"), "--out", &d("plan")],
+        vec![
+            "plan",
+            "--category",
+            "shorts",
+            "--plugin",
+            "scripted",
+            "--script",
+            &r("tests/scripts/shorts_fallback.yaml"),
+            "--out",
+            &d("plan"),
+        ],
         vec!["synth", "--out", &d("synth2"), "--per-category", "1", "--category", "towel"],
         vec!["metrics", "--pred", &d("pred.npy"), "--gt", &d("gt.png")],
         vec!["ground", "--plugin", "heuristic", "--image", &rgb, "--prompt", "pick"],
@@ -481,7 +520,20 @@ fn every_subcommand_ends_quietly_into_a_closed_pipe() {
         vec!["assign", "--problem", &r("examples/assign-both.json")],
         vec!["sim-arms", "--rig", "pipe", "--listen", "tcp/127.0.0.1:0", "--run-for", "0.5"],
         vec!["serve", "--plugin", "scripted", "--key", "agdo/pipe/ground", "--listen", "tcp/127.0.0.1:0"],
-        vec!["train", "--plugin", "ooal", "--init", "random:tiny", "--data", &d("data"), "--out", &d("train"), "--iters", "1", "--no-initial-eval"],
+        vec![
+            "train",
+            "--plugin",
+            "ooal",
+            "--init",
+            "random:tiny",
+            "--data",
+            &d("data"),
+            "--out",
+            &d("train"),
+            "--iters",
+            "1",
+            "--no-initial-eval",
+        ],
         vec!["eval", "--plugin", "heuristic", "--data", &d("data")],
         vec!["compare", "--a", "heuristic:", "--b", "heuristic:", "--data", &d("data"), "--out", &d("cmp")],
         vec!["bench", "--help"],

@@ -239,9 +239,17 @@ fn made_seeds() -> Vec<(&'static str, &'static str, Vec<u8>)> {
     let prompts = vec![Affordance::new("grasp_sleeve").unwrap(), Affordance::new("put_center").unwrap()];
     let groundings: Vec<Grounding> = prompts
         .iter()
-        .map(|p| Grounding { prompt: p.clone(), heatmap: Heatmap::from_fn(3, 2, |x, y| (x + y) as f32 / 4.0), confidence: 0.5 })
+        .map(|p| Grounding {
+            prompt: p.clone(),
+            heatmap: Heatmap::from_fn(3, 2, |x, y| (x + y) as f32 / 4.0),
+            confidence: 0.5,
+        })
         .collect();
-    let error = wire::ErrorKind::UnknownPrompt { plugin: "os-agdo".into(), prompt: "grasp_sleve".into(), suggestion: Some("grasp_sleeve".into()) };
+    let error = wire::ErrorKind::UnknownPrompt {
+        plugin: "os-agdo".into(),
+        prompt: "grasp_sleve".into(),
+        suggestion: Some("grasp_sleeve".into()),
+    };
     let mut stack = Vec::new();
     {
         use npyz::WriterBuilder;

@@ -38,7 +38,7 @@ pub struct HeatmapSummary {
 impl Heatmap {
     /// Build from row-major data, checking size and finiteness.
     pub fn new(width: usize, height: usize, data: Vec<f32>) -> Result<Self, HeatmapError> {
-        let expected = width.checked_mul(height).unwrap_or(usize::MAX);
+        let expected = width.saturating_mul(height);
         if data.len() != expected {
             return Err(HeatmapError::Size { width, height, expected, got: data.len() });
         }

@@ -22,6 +22,8 @@ pub const MAX_IMAGE_SIDE: u32 = 8192;
 pub const MAX_IMAGE_ALLOC: u64 = 256 << 20;
 /// Largest `.npy` file read (heatmaps, one-shot heatmap stacks).
 pub const MAX_NPY_BYTES: usize = 512 << 20;
+/// Largest `.npy` header read (NumPy writes about 128 bytes).
+pub const MAX_NPY_HEADER: usize = 4096;
 
 /// Refuse a text longer than [`MAX_TEXT_BYTES`], naming what it is.
 pub fn check_text_len(what: &str, len: usize) -> Result<(), String> {
@@ -106,6 +108,13 @@ pub fn open_npy(bytes: &[u8]) -> Result<npyz::NpyFile<&[u8]>, String> {
     let header_len = field.iter().rev().fold(0usize, |n, &b| (n << 8) | usize::from(b));
     if length_at + width + header_len > bytes.len() {
         return Err(format!("the header announces {header_len} bytes, the file has {}", bytes.len()));
+    }
+    // A plain array's header is one flat dict with one shape tuple. Anything nested is refused
+    // before the header parser, whose backtracking grows exponentially with nesting.
+    let header = &bytes[length_at + width..length_at + width + header_len];
+    let count = |c: u8| header.iter().filter(|&&b| b == c).count();
+    if header_len > MAX_NPY_HEADER || count(b'{') != 1 || count(b'}') != 1 || count(b'(') > 1 || count(b'[') > 0 {
+        return Err("the header is not the flat dict of a plain array".into());
     }
     let npy = npyz::NpyFile::new(bytes).map_err(|e| e.to_string())?;
     let elements = npy.shape().iter().try_fold(1u64, |n, &d| n.checked_mul(d));

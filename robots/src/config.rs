@@ -205,7 +205,10 @@ impl Settings {
         }
         if let Some(acl) = &settings.access_control {
             if acl.planner.is_empty() {
-                return Err(invalid("access_control.planner", "must name the planner by certificate common name or zid"));
+                return Err(invalid(
+                    "access_control.planner",
+                    "must name the planner by certificate common name or zid",
+                ));
             }
             for key in acl.camera_keys.iter().chain(&acl.grounding_keys) {
                 if zenoh::key_expr::KeyExpr::try_from(key.as_str()).is_err() {
@@ -277,12 +280,24 @@ pub fn access_control_json(acl: &AccessControl, keys: &RigKeys) -> serde_json::V
                             "key_exprs": key_exprs })
     };
     let all = [
-        "put", "delete", "declare_subscriber", "query", "declare_queryable", "reply", "liveliness_token",
-        "declare_liveliness_subscriber", "liveliness_query",
+        "put",
+        "delete",
+        "declare_subscriber",
+        "query",
+        "declare_queryable",
+        "reply",
+        "liveliness_token",
+        "declare_liveliness_subscriber",
+        "liveliness_query",
     ];
     let rules = vec![
         rule("own-traffic", &all, &["egress"], vec!["**".into()]),
-        rule("subscribe", &["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"], &["ingress"], watched),
+        rule(
+            "subscribe",
+            &["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
+            &["ingress"],
+            watched,
+        ),
         rule("planner", &["query"], &["ingress"], [vec![keys.all_cmd()], acl.grounding_keys(keys)].concat()),
         rule("planner-token", &["liveliness_token"], &["ingress"], vec![rig("planner/alive/*")]),
         rule("driver-streams", &["put"], &["ingress"], vec![rig("arm/*/state"), rig("arm/*/status")]),

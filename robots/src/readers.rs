@@ -60,14 +60,8 @@ pub mod targets {
                 dynamics: crate::plane::Dynamics::default(),
                 guards: Vec::new(),
             };
-            let cmd = Command {
-                command_id,
-                arm: state.arm,
-                issued_at_ms: 1,
-                deadline_ms: 2,
-                action: down,
-                planner: None,
-            };
+            let cmd =
+                Command { command_id, arm: state.arm, issued_at_ms: 1, deadline_ms: 2, action: down, planner: None };
             let _ = envelope.check_at(&cmd, Some(&state), 1);
         }
         if let (Ok(key), Ok(keys)) = (std::str::from_utf8(data), RigKeys::new("agdo", "cell")) {

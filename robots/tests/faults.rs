@@ -55,7 +55,7 @@ fn move_to(p: [f64; 3], factor: f64) -> Action {
 /// Targets that alternate so that every trial moves.
 fn target(trial: usize, arm: Arm) -> [f64; 3] {
     let y = if arm == Arm::Left { 0.2 } else { -0.2 };
-    if trial % 2 == 0 { [0.6, y, 0.12] } else { [0.4, y * 0.5, 0.3] }
+    if trial.is_multiple_of(2) { [0.6, y, 0.12] } else { [0.4, y * 0.5, 0.3] }
 }
 
 async fn rig(speedup: f64, options: ClientOptions) -> (LoopbackPair, SimRig, RigClient) {
@@ -92,7 +92,8 @@ fn driver_killed_mid_motion_fails_the_command_at_once() {
             let options = ClientOptions { state_stale_after: Duration::from_secs(3), ..ClientOptions::default() };
             let (_pair, rig, client) = rig(1.0, options).await;
             let left = client.arm(Arm::Left);
-            let ticket = left.send(left.command(move_to(target(trial, Arm::Left), 0.05), Duration::from_secs(10))).await;
+            let ticket =
+                left.send(left.command(move_to(target(trial, Arm::Left), 0.05), Duration::from_secs(10))).await;
             let ticket = ticket.unwrap();
             tokio::time::sleep(Duration::from_millis(200)).await;
             let killed = Instant::now();
@@ -102,7 +103,10 @@ fn driver_killed_mid_motion_fails_the_command_at_once() {
             assert!(matches!(err, ClientError::DriverLost { arm: Arm::Left, .. }), "{err}");
             assert_eq!(rig.executions(Arm::Left, &ticket.command.command_id), 1);
             // The other arm is untouched and still takes commands.
-            client.execute(Arm::Right, Action::GripperMove { width: 0.06, speed: 0.1 }, Duration::from_secs(5)).await.unwrap();
+            client
+                .execute(Arm::Right, Action::GripperMove { width: 0.06, speed: 0.1 }, Duration::from_secs(5))
+                .await
+                .unwrap();
             rig.shutdown().await;
         }
         let (_, max) = report("driver_killed", "kill to the planner's DriverLost", times);
@@ -191,9 +195,12 @@ fn duplicated_and_reordered_answers_change_nothing() {
             assert_eq!(outcome.event.status, Lifecycle::Succeeded);
             assert_eq!(rig.executions(Arm::Left, &id), 1);
             // The late `accepted` and `executing` of that command confuse nothing after it.
-            left.execute(Action::GripperMove { width: 0.05 + 0.01 * (trial % 2) as f64, speed: 0.1 }, Duration::from_secs(5))
-                .await
-                .unwrap();
+            left.execute(
+                Action::GripperMove { width: 0.05 + 0.01 * (trial % 2) as f64, speed: 0.1 },
+                Duration::from_secs(5),
+            )
+            .await
+            .unwrap();
         }
         report("reply_duplicated", "whole motion, succeeded once", dup);
         report("status_reordered", "whole motion, succeeded once", reordered);
@@ -340,15 +347,20 @@ fn partition_of_two_seconds_stops_the_arm_then_heals() {
         let left = client.arm(Arm::Left);
         let (mut halted, mut noticed, mut healed) = (Vec::new(), Vec::new(), Vec::new());
         for trial in 0..trials() {
-            let ticket =
-                left.send(left.command(move_to(target(trial, Arm::Left), 0.05), Duration::from_secs(20))).await.unwrap();
+            // A slow motion (seconds) to the farther of two corners, so that the cut lands in it.
+            let p = left.state().unwrap().tcp.position;
+            let corners = [[0.68, 0.35, 0.1], [0.3, -0.2, 0.45]];
+            let d = |c: [f64; 3]| (0..3).map(|i| (c[i] - p[i]).powi(2)).sum::<f64>();
+            let far = if d(corners[0]) > d(corners[1]) { corners[0] } else { corners[1] };
+            let ticket = left.send(left.command(move_to(far, 0.03), Duration::from_secs(30))).await.unwrap();
             tokio::time::sleep(Duration::from_millis(300)).await;
             let cut = Instant::now();
             relay.cut();
             let err = left.outcome(&ticket).await.unwrap_err();
             noticed.push(cut.elapsed());
             assert!(matches!(err, ClientError::StateStale { .. } | ClientError::DriverLost { .. }), "{err}");
-            let (event, at) = terminal(&status, &ticket.command.command_id, Duration::from_secs(3)).await.expect("halted");
+            let (event, at) =
+                terminal(&status, &ticket.command.command_id, Duration::from_secs(3)).await.expect("halted");
             assert_eq!(event.status, Lifecycle::Aborted, "{event:?}");
             assert!(event.reason.unwrap_or_default().contains("planner"));
             halted.push(at - cut);

@@ -17,7 +17,11 @@ fn keys() -> RigKeys {
 }
 
 fn named(name: &str) -> ClientOptions {
-    ClientOptions { planner_name: Some(name.into()), lease_wait: Duration::from_millis(500), ..ClientOptions::default() }
+    ClientOptions {
+        planner_name: Some(name.into()),
+        lease_wait: Duration::from_millis(500),
+        ..ClientOptions::default()
+    }
 }
 
 async fn planner_session(port: u16) -> zenoh::Session {
@@ -46,13 +50,18 @@ async fn body() {
         let (a, b) = (format!("planner-a{trial}"), format!("planner-b{trial}"));
         let holder_session = planner_session(port).await;
         let holder = RigClient::connect(&holder_session, keys(), named(&a)).await.unwrap();
-        holder.execute(Arm::Left, Action::GripperMove { width: 0.05, speed: 0.1 }, Duration::from_secs(5)).await.unwrap();
+        holder
+            .execute(Arm::Left, Action::GripperMove { width: 0.05, speed: 0.1 }, Duration::from_secs(5))
+            .await
+            .unwrap();
 
         // A second planner: refused at connect, naming the holder.
         let second_session = planner_session(port).await;
         let refused = RigClient::connect(&second_session, keys(), named(&b)).await;
         match refused {
-            Err(ClientError::RigHeld { holder: h, me, .. }) => assert_eq!((h.as_str(), me.as_str()), (a.as_str(), b.as_str())),
+            Err(ClientError::RigHeld { holder: h, me, .. }) => {
+                assert_eq!((h.as_str(), me.as_str()), (a.as_str(), b.as_str()))
+            }
             Err(other) => panic!("expected the rig to be held by {a}, got {other}"),
             Ok(_) => panic!("a second planner took a held rig"),
         }

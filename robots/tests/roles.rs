@@ -103,7 +103,8 @@ fn long_move(y: f64) -> Action {
 }
 
 fn script(size: usize) -> agdo_core::scripted::ScriptedPlugin {
-    let text = format!("size: [{size}, {size}]\nprompts:\n  grasp_sleeve:\n    - blobs: [{{ x: 2, y: 2, sigma: 2 }}]\n");
+    let text =
+        format!("size: [{size}, {size}]\nprompts:\n  grasp_sleeve:\n    - blobs: [{{ x: 2, y: 2, sigma: 2 }}]\n");
     agdo_core::scripted::ScriptedPlugin::from_text(&text, std::path::Path::new("inline"), std::path::Path::new("."))
         .unwrap()
 }

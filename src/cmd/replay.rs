@@ -89,7 +89,13 @@ fn check_frames(run_dir: &Path) -> Result<()> {
 
 /// The file given on the command line for what the record names under `field`; the
 /// record's own path is never followed. A hash that differs from the recorded one is noted.
-fn given_file(config: &Value, field: &str, given: Option<&PathBuf>, flag: &str, needed: bool) -> Result<Option<PathBuf>> {
+fn given_file(
+    config: &Value,
+    field: &str,
+    given: Option<&PathBuf>,
+    flag: &str,
+    needed: bool,
+) -> Result<Option<PathBuf>> {
     let recorded = &config[field];
     let Some(file) = recorded["file"].as_str() else { return Ok(given.cloned()) };
     let Some(given) = given else {

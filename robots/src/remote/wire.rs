@@ -359,7 +359,10 @@ pub fn decode_reply(bytes: &[u8]) -> Result<GroundReply, WireError> {
     let header: ReplyHeader = serde_json::from_slice(head).map_err(|e| bad(format!("bad header: {e}")))?;
     check_schema(what, &header.schema, REPLY_SCHEMA)?;
     if header.groundings.len() > MAX_PROMPTS {
-        return Err(bad(format!("{} groundings, more than the {MAX_PROMPTS} a request may ask", header.groundings.len())));
+        return Err(bad(format!(
+            "{} groundings, more than the {MAX_PROMPTS} a request may ask",
+            header.groundings.len()
+        )));
     }
     let mut groundings = Vec::with_capacity(header.groundings.len().min(MAX_PROMPTS));
     for (i, entry) in header.groundings.into_iter().enumerate() {
@@ -430,7 +433,10 @@ pub fn decode_describe(bytes: &[u8]) -> Result<Describe, WireError> {
     let d: Describe = serde_json::from_slice(bytes).map_err(|e| malformed(what)(e.to_string()))?;
     check_schema(what, &d.schema, DESCRIBE_SCHEMA)?;
     if d.vocabulary.is_empty() || d.vocabulary.len() > MAX_VOCABULARY {
-        return Err(malformed(what)(format!("vocabulary of {} prompts, expected 1 to {MAX_VOCABULARY}", d.vocabulary.len())));
+        return Err(malformed(what)(format!(
+            "vocabulary of {} prompts, expected 1 to {MAX_VOCABULARY}",
+            d.vocabulary.len()
+        )));
     }
     Ok(d)
 }
