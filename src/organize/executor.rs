@@ -330,6 +330,8 @@ impl StepExecutor for OrganizeExecutor<'_> {
                 let results = link
                     .execute_parallel(batch, Duration::from_secs(30))
                     .map_err(|e| ExecError::new(format!("step `{}`: {e:#}", ctx.step.id)))?;
+                // Every outcome of the batch is recorded before a failure ends the step.
+                let mut failed = None;
                 for (i, (arm, r)) in results.into_iter().enumerate() {
                     match r {
                         Ok(outcome) => {
@@ -339,12 +341,15 @@ impl StepExecutor for OrganizeExecutor<'_> {
                         Err(e) => {
                             let status = e.status().map(|s| format!("{s:?}").to_lowercase());
                             commands[start + i]["outcome"] = json!(status.unwrap_or_else(|| "failed".into()));
-                            return Err(ExecError::with_detail(
-                                format!("step `{}`, {arm} arm: {e}", ctx.step.id),
-                                json!({"overlay": overlay, "grasps": grasps_json, "commands": commands}),
-                            ));
+                            failed.get_or_insert((arm, e));
                         }
                     }
+                }
+                if let Some((arm, e)) = failed {
+                    return Err(ExecError::with_detail(
+                        format!("step `{}`, {arm} arm: {e}", ctx.step.id),
+                        json!({"overlay": overlay, "grasps": grasps_json, "commands": commands}),
+                    ));
                 }
                 start += n;
             }
