@@ -8,6 +8,7 @@ mod cmd;
 mod console;
 mod organize;
 mod plugins;
+mod stop;
 
 #[derive(Parser)]
 #[command(name = "agdo", version, about = "Organize deformable objects with two robot arms from one RGB-D view")]
@@ -53,11 +54,13 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    stop::install_panic_hook();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn,zenoh=error".into()),
         )
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let cli = Cli::parse();
     let result = match cli.command {
@@ -79,8 +82,14 @@ fn main() -> ExitCode {
     };
     match result {
         Ok(code) => code,
+        // Output into a pipe that closed (`agdo ... | head -1`): a quiet end, like SIGPIPE.
+        Err(e) if stop::is_closed_pipe(&e) => {
+            stop::run_hooks();
+            ExitCode::from(stop::CLOSED_PIPE_STATUS as u8)
+        }
         Err(e) => {
-            eprintln!("error: {e:#}");
+            use std::io::Write;
+            let _ = writeln!(std::io::stderr(), "error: {e:#}");
             ExitCode::FAILURE
         }
     }

@@ -7,6 +7,8 @@ mod bench;
 mod common;
 mod console;
 mod data;
+mod faults;
+mod hardening;
 mod models;
 mod organize;
 mod planner;

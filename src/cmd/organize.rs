@@ -230,6 +230,19 @@ pub fn cell_limits(calibration: &Calibration) -> (SafetyEnvelope, GraspParams) {
     (envelope, params)
 }
 
+/// Fault injection for the hardening tests: with `AGDO_FAULT_PANIC_AFTER_MS=N`, a thread
+/// panics N ms into the run, so the tests can check that a panic stops the arms first.
+fn inject_panic_fault() {
+    let Some(ms) = std::env::var("AGDO_FAULT_PANIC_AFTER_MS").ok().and_then(|v| v.parse::<u64>().ok()) else {
+        return;
+    };
+    tracing::warn!(ms, "a panic is injected (AGDO_FAULT_PANIC_AFTER_MS)");
+    std::thread::spawn(move || {
+        std::thread::sleep(std::time::Duration::from_millis(ms));
+        panic!("injected fault (AGDO_FAULT_PANIC_AFTER_MS={ms})");
+    });
+}
+
 /// What a finished organize run left.
 pub struct RunResult {
     pub summary: RunSummary,
@@ -278,6 +291,7 @@ pub fn organize(
     } else {
         None
     };
+    crate::stop::set_run_dir(&run_dir);
     let calibration_path = match (&scene, &args.calibration) {
         (Some((_, dir)), _) => dir.join(agdo_core::world::scene::CALIBRATION_FILE),
         (None, Some(p)) => p.clone(),
@@ -423,7 +437,23 @@ pub fn organize(
     planner.heatmap_dir = Some(run_dir.join("heatmaps"));
     planner.frame_timeout = Some(std::time::Duration::from_secs_f64(args.settle_timeout.max(1.0)));
     planner.after_frames = cell.is_some();
-    let summary = planner.run(&strategy, frames.as_mut(), &mut executor, &mut record)?;
+    inject_panic_fault();
+    let summary = match planner.run(&strategy, frames.as_mut(), &mut executor, &mut record) {
+        Ok(summary) => summary,
+        Err(e) => {
+            // The record or a heatmap could not be written (a full disk, say): the run cannot
+            // go on unrecorded, so both arms stop before the error is reported.
+            let stopped = match &link {
+                Some(link) => {
+                    tracing::error!(error = %e, "run aborted; stopping both arms");
+                    link.stop_all();
+                    "; both arms stopped"
+                }
+                None => "",
+            };
+            bail!("run {} aborted{stopped}: {e}", run_dir.display());
+        }
+    };
     let commands_planned = executor.commands_planned;
     drop(executor);
     let (mut score, mut world) = (None, None);

@@ -203,6 +203,7 @@ impl<'a> OrganizeExecutor<'a> {
                     issued_at_ms: 0,
                     deadline_ms: u64::MAX,
                     action: p.action,
+                    planner: None,
                 };
                 // Relative motions are checked by the drivers against the live state.
                 if !matches!(
@@ -272,6 +273,8 @@ impl<'a> OrganizeExecutor<'a> {
             let results = link
                 .execute_commands(batch, COMMAND_TIMEOUT)
                 .map_err(|e| ExecError::new(format!("step `{step}`: {e:#}")))?;
+            // Every outcome of the batch is recorded before a failure ends the step.
+            let mut failed = None;
             for (i, (arm, r)) in results.into_iter().enumerate() {
                 match r {
                     Ok(outcome) => {
@@ -284,13 +287,16 @@ impl<'a> OrganizeExecutor<'a> {
                     Err(e) => {
                         let status = e.status().map(|s| format!("{s:?}").to_lowercase());
                         records[index + i]["outcome"] = json!(status.unwrap_or_else(|| "failed".into()));
-                        self.motion_ended_ms = Some(agdo_robots::plane::now_ms());
-                        return Err(ExecError::with_detail(
-                            format!("step `{step}`, {arm} arm: {e}"),
-                            json!({"commands": records, "fatal": true}),
-                        ));
+                        failed.get_or_insert((arm, e));
                     }
                 }
+            }
+            if let Some((arm, e)) = failed {
+                self.motion_ended_ms = Some(agdo_robots::plane::now_ms());
+                return Err(ExecError::with_detail(
+                    format!("step `{step}`, {arm} arm: {e}"),
+                    json!({"commands": records, "fatal": true}),
+                ));
             }
             index += n;
         }

@@ -2,7 +2,8 @@
 //! for `--robot sim` an in-process simulated rig on a second loopback peer session. A
 //! [`LinkHandle`] lets other threads (the operator's console) watch the arms and stop them
 //! through the same path as the executor's stop; once stopped, the link sends no further
-//! motion.
+//! motion. While the link is open it holds a process-wide stop hook (`crate::stop`), so that
+//! a panic anywhere stops both arms before the process ends.
 
 use agdo_core::Arm;
 use agdo_core::geometry::Calibration;
@@ -14,6 +15,9 @@ use std::time::{Duration, SystemTime};
 
 /// A connected rig.
 pub struct RobotLink {
+    // First, so that it is dropped before the runtime and the client: runs the stop on a panic
+    // or a closed pipe while the link is open.
+    stop_hook: Option<crate::stop::Registration>,
     rt: tokio::runtime::Runtime,
     client: Option<Arc<RigClient>>,
     sim: Option<SimRig>,
@@ -116,15 +120,14 @@ impl RobotLink {
             let client = RigClient::connect(&pair.connector, keys, client_options).await?;
             anyhow::Ok((client, sim, vec![pair.listener, pair.connector], pair.port))
         })?;
-        Ok(Self {
+        Ok(Self::new(
             rt,
-            client: Some(Arc::new(client)),
-            sim: Some(sim),
+            client,
+            Some(sim),
             sessions,
-            listen_port: Some(port),
-            halted: Arc::default(),
-            description: format!("simulated rig `{rig}` (in process, x{speedup} speed)"),
-        })
+            Some(port),
+            format!("simulated rig `{rig}` (in process, x{speedup} speed)"),
+        ))
     }
 
     /// The loopback port the simulated rig's session listens on (a world connects there).
@@ -189,15 +192,34 @@ impl RobotLink {
             let client = RigClient::connect(&session, keys, options).await?;
             anyhow::Ok((client, session))
         })?;
-        Ok(Self {
-            rt,
-            client: Some(Arc::new(client)),
-            sim: None,
-            sessions: vec![session],
-            listen_port: None,
-            halted: Arc::default(),
-            description: format!("rig `{rig}` over Zenoh"),
-        })
+        Ok(Self::new(rt, client, None, vec![session], None, format!("rig `{rig}` over Zenoh")))
+    }
+
+    fn new(
+        rt: tokio::runtime::Runtime,
+        client: RigClient,
+        sim: Option<SimRig>,
+        sessions: Vec<zenoh::Session>,
+        listen_port: Option<u16>,
+        description: String,
+    ) -> Self {
+        let client = Arc::new(client);
+        let halted: Arc<Mutex<Option<String>>> = Arc::default();
+        let (weak, handle, latch) = (Arc::downgrade(&client), rt.handle().clone(), halted.clone());
+        let hook = crate::stop::register(move || {
+            if let Ok(mut h) = latch.lock() {
+                h.get_or_insert_with(|| "the process is ending abnormally".to_owned());
+            }
+            let Some(client) = weak.upgrade() else { return };
+            // Twice: the second catches a command that was already on its way.
+            for pause in [Duration::ZERO, Duration::from_millis(200)] {
+                std::thread::sleep(pause);
+                if let Err(e) = handle.block_on(client.stop_all()) {
+                    tracing::error!(error = %e, "stopping the arms on the way out failed");
+                }
+            }
+        });
+        Self { rt, client: Some(client), sim, sessions, listen_port, halted, stop_hook: Some(hook), description }
     }
 
     fn client(&self) -> Result<&RigClient> {
@@ -236,6 +258,7 @@ impl RobotLink {
 
     /// Close the client, the simulated rig and the sessions.
     pub fn close(mut self) {
+        self.stop_hook = None;
         let client = self.client.take();
         let sim = self.sim.take();
         let sessions = std::mem::take(&mut self.sessions);

@@ -15,7 +15,7 @@
 
 use super::ModelError;
 use super::config::ModelKind;
-use safetensors::tensor::Metadata;
+use agdo_core::weights::{StoredTensor, WeightIndex, index_header};
 use safetensors::{Dtype, View};
 use sha2::{Digest, Sha256};
 use std::borrow::Cow;
@@ -28,17 +28,6 @@ use tch::{Device, Kind, TchError, Tensor, nn};
 
 /// Format tag written into the metadata.
 pub const FORMAT: &str = "agdo-grounding-1";
-
-/// Largest header a weight file may have (the safetensors limit).
-const MAX_HEADER: u64 = 100_000_000;
-
-#[derive(Debug, Clone)]
-struct StoredTensor {
-    dtype: Dtype,
-    shape: Vec<i64>,
-    start: usize,
-    end: usize,
-}
 
 /// The libtorch kind of a stored dtype.
 fn kind_of(dtype: Dtype) -> Option<Kind> {
@@ -57,59 +46,39 @@ fn kind_of(dtype: Dtype) -> Option<Kind> {
 pub struct WeightFile {
     pub path: PathBuf,
     len: u64,
-    data_start: u64,
-    tensors: BTreeMap<String, StoredTensor>,
-    metadata: HashMap<String, String>,
+    index: WeightIndex,
 }
 
 impl std::fmt::Debug for WeightFile {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("WeightFile").field("path", &self.path).field("tensors", &self.tensors.len()).finish()
+        f.debug_struct("WeightFile").field("path", &self.path).field("tensors", &self.index.tensors.len()).finish()
     }
 }
 
 impl WeightFile {
-    /// Read and check the header of a safetensors file.
+    /// Read and check the header of a safetensors file (checks in `agdo_core::weights`); the
+    /// tensors stay in the file until a model takes them.
     pub fn open(path: &Path) -> Result<Self, ModelError> {
         let read_err = |reason: String| ModelError::Read { path: path.to_owned(), reason };
         let mut file = std::fs::File::open(path).map_err(|e| read_err(e.to_string()))?;
         let len = file.metadata().map_err(|e| read_err(e.to_string()))?.len();
-        let mut n = [0u8; 8];
-        file.read_exact(&mut n).map_err(|_| read_err("not a safetensors file: shorter than its header".into()))?;
-        let header_len = u64::from_le_bytes(n);
-        if header_len > MAX_HEADER || 8 + header_len > len {
-            return Err(read_err(format!("not a safetensors file: a {header_len}-byte header in {len} bytes")));
-        }
-        let mut header = vec![0u8; header_len as usize];
-        file.read_exact(&mut header).map_err(|e| read_err(e.to_string()))?;
-        let meta: Metadata =
-            serde_json::from_slice(&header).map_err(|e| read_err(format!("not a safetensors file: {e}")))?;
-        let data_start = 8 + header_len;
-        if data_start + meta.data_len() as u64 != len {
-            return Err(read_err(format!(
-                "the header describes {} bytes of tensors but the file holds {}",
-                meta.data_len(),
-                len - data_start
-            )));
-        }
-        let mut tensors = BTreeMap::new();
-        for (name, info) in meta.tensors() {
-            let shape = info.shape.iter().map(|&d| d as i64).collect();
-            let (start, end) = info.data_offsets;
-            tensors.insert(name, StoredTensor { dtype: info.dtype, shape, start, end });
-        }
-        let metadata = meta.metadata().clone().unwrap_or_default();
-        Ok(Self { path: path.to_owned(), len, data_start, tensors, metadata })
+        let mut head = vec![0u8; 8];
+        file.read_exact(&mut head).map_err(|_| read_err("not a safetensors file: shorter than its header".into()))?;
+        let header_len = agdo_core::weights::announced_header_len(&head, len).map_err(read_err)?;
+        head.resize(8 + header_len, 0);
+        file.read_exact(&mut head[8..]).map_err(|e| read_err(e.to_string()))?;
+        let index = index_header(&head, len).map_err(read_err)?;
+        Ok(Self { path: path.to_owned(), len, index })
     }
 
     /// Stored tensor names and shapes.
     pub fn shapes(&self) -> BTreeMap<String, Vec<i64>> {
-        self.tensors.iter().map(|(k, v)| (k.clone(), v.shape.clone())).collect()
+        self.index.tensors.iter().map(|(k, v)| (k.clone(), v.shape.clone())).collect()
     }
 
     /// The string metadata of the header.
     pub fn metadata(&self) -> &HashMap<String, String> {
-        &self.metadata
+        &self.index.metadata
     }
 
     /// Size of the file in bytes.
@@ -119,7 +88,7 @@ impl WeightFile {
 
     /// Whether the file holds no tensor data.
     pub fn is_empty(&self) -> bool {
-        self.len == self.data_start
+        self.len == self.index.data_start as u64
     }
 
     /// SHA-256 of the whole file, hex (reads the file).
@@ -129,6 +98,7 @@ impl WeightFile {
 
     fn stored(&self, name: &str) -> Result<(&StoredTensor, Kind), ModelError> {
         let t = self
+            .index
             .tensors
             .get(name)
             .ok_or_else(|| ModelError::WeightsMismatch { missing: vec![name.to_owned()], misshaped: vec![] })?;
@@ -148,7 +118,7 @@ impl WeightFile {
         buf: &mut Vec<u8>,
     ) -> Result<(), ModelError> {
         buf.resize(t.end - t.start, 0);
-        file.read_exact_at(buf, self.data_start + t.start as u64)
+        file.read_exact_at(buf, (self.index.data_start + t.start) as u64)
             .map_err(|e| ModelError::Read { path: self.path.clone(), reason: format!("reading tensor {name}: {e}") })
     }
 
@@ -165,12 +135,12 @@ impl WeightFile {
     /// The model kind: metadata `model`, else OS-AGDO when DefoSEM tensors are stored.
     pub fn kind(&self) -> Result<ModelKind, ModelError> {
         let detected =
-            if self.tensors.keys().any(|k| k.starts_with("sem.") || k.starts_with("prompt_learner.meta_net.")) {
+            if self.index.tensors.keys().any(|k| k.starts_with("sem.") || k.starts_with("prompt_learner.meta_net.")) {
                 ModelKind::OsAgdo
             } else {
                 ModelKind::Ooal
             };
-        match self.metadata.get("model") {
+        match self.index.metadata.get("model") {
             None => Ok(detected),
             Some(name) => match ModelKind::from_name(name) {
                 Some(kind) if kind == detected => Ok(kind),
@@ -192,12 +162,10 @@ impl WeightFile {
 
     /// Affordance names in channel order: metadata `affordances` (JSON list) or AGDDO15.
     pub fn affordances(&self) -> Result<Vec<String>, ModelError> {
-        match self.metadata.get("affordances") {
-            None => Ok(agdo_core::vocab::AGDDO15_AFFORDANCES.iter().map(|s| (*s).to_owned()).collect()),
-            Some(text) => serde_json::from_str::<Vec<String>>(text).map_err(|e| ModelError::Read {
-                path: self.path.clone(),
-                reason: format!("metadata `affordances` is not a JSON list of names: {e}"),
-            }),
+        match self.index.affordances() {
+            Ok(None) => Ok(agdo_core::vocab::AGDDO15_AFFORDANCES.iter().map(|s| (*s).to_owned()).collect()),
+            Ok(Some(names)) => Ok(names),
+            Err(reason) => Err(ModelError::Read { path: self.path.clone(), reason }),
         }
     }
 }
@@ -308,7 +276,7 @@ impl<'f> WeightSource<'f> {
     /// every problem is listed at once.
     pub fn take(&self, name: &str, dims: &[i64]) -> Result<Tensor, TchError> {
         let placeholder = || Tensor::f_empty(dims, (self.kind, self.device));
-        let Some(t) = self.file.tensors.get(name) else {
+        let Some(t) = self.file.index.tensors.get(name) else {
             self.note(|p| p.missing.push(name.to_owned()));
             return placeholder();
         };
@@ -328,7 +296,7 @@ impl<'f> WeightSource<'f> {
         }
         let tensor = match &self.access {
             Access::Mapped(whole) => {
-                let offset = self.file.data_start + t.start as u64;
+                let offset = (self.file.index.data_start + t.start) as u64;
                 let bytes = whole.f_narrow(0, offset as i64, (t.end - t.start) as i64)?;
                 // A view needs the offset aligned to the element size; else copy to a fresh buffer.
                 let bytes = if offset.is_multiple_of(stored.elt_size_in_bytes() as u64) {
