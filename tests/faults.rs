@@ -69,6 +69,12 @@ fn organize(scene: &(PathBuf, PathBuf), settings: &Path, out: &Path, category: &
     c
 }
 
+/// Simulated arms whose fingers close on cloth (a still scene has none to catch), so that the
+/// planner's grasp check passes as on a real rig.
+fn rig_options(speedup: f64) -> SimOptions {
+    SimOptions { speedup, default_object_width: Some(0.002), ..Default::default() }
+}
+
 /// Rings, never full: a subscriber that blocked would hold up the drivers' session.
 type Sub = zenoh::pubsub::Subscriber<zenoh::handlers::RingChannelHandler<zenoh::sample::Sample>>;
 
@@ -157,7 +163,7 @@ fn planner_killed_mid_motion_stops_the_simulated_arms_within_500_ms() {
         let driver = config::loopback_settings("kill-cell", Some(port), None);
         let session = config::open(driver.to_zenoh(Role::Driver).unwrap()).await.unwrap();
         let keys = RigKeys::new("agdo", "kill-cell").unwrap();
-        let sim = SimRig::spawn(&session, keys, SimOptions { speedup: 1.0, ..Default::default() }).await.unwrap();
+        let sim = SimRig::spawn(&session, keys, rig_options(1.0)).await.unwrap();
         let mut watch = Watch::new(&session, "kill-cell").await;
         let settings = settings_file(dir.path(), "kill-cell", port);
         let mut times = Vec::new();
@@ -255,13 +261,7 @@ fn grounding_service_dying_mid_run_fails_the_run_and_stops_the_arms() {
         let session = config::open(config::loopback_settings("gdie", Some(port), None).to_zenoh(Role::Driver).unwrap())
             .await
             .unwrap();
-        let sim = SimRig::spawn(
-            &session,
-            RigKeys::new("agdo", "gdie").unwrap(),
-            SimOptions { speedup: 8.0, ..Default::default() },
-        )
-        .await
-        .unwrap();
+        let sim = SimRig::spawn(&session, RigKeys::new("agdo", "gdie").unwrap(), rig_options(8.0)).await.unwrap();
         let mut watch = Watch::new(&session, "gdie").await;
         let settings = settings_file(dir.path(), "gdie", port);
         // The heuristic plugin, served: the same answers as in process.
@@ -352,13 +352,7 @@ fn full_disk_while_recording_stops_the_arms_and_says_why() {
         let session = config::open(config::loopback_settings("full", Some(port), None).to_zenoh(Role::Driver).unwrap())
             .await
             .unwrap();
-        let sim = SimRig::spawn(
-            &session,
-            RigKeys::new("agdo", "full").unwrap(),
-            SimOptions { speedup: 8.0, ..Default::default() },
-        )
-        .await
-        .unwrap();
+        let sim = SimRig::spawn(&session, RigKeys::new("agdo", "full").unwrap(), rig_options(8.0)).await.unwrap();
         let mut watch = Watch::new(&session, "full").await;
         let settings = settings_file(dir.path(), "full", port);
         let mount = dir.path().join("disk");
@@ -413,13 +407,7 @@ fn a_panic_mid_motion_stops_both_arms_and_names_the_run() {
             config::open(config::loopback_settings("panic", Some(port), None).to_zenoh(Role::Driver).unwrap())
                 .await
                 .unwrap();
-        let sim = SimRig::spawn(
-            &session,
-            RigKeys::new("agdo", "panic").unwrap(),
-            SimOptions { speedup: 1.0, ..Default::default() },
-        )
-        .await
-        .unwrap();
+        let sim = SimRig::spawn(&session, RigKeys::new("agdo", "panic").unwrap(), rig_options(1.0)).await.unwrap();
         let mut watch = Watch::new(&session, "panic").await;
         let settings = settings_file(dir.path(), "panic", port);
         let out = dir.path().join("run");
@@ -550,4 +538,128 @@ fn every_subcommand_ends_quietly_into_a_closed_pipe() {
         assert!(!stderr.contains("panicked") && !stderr.contains("Broken pipe"), "agdo {}:\n{stderr}", case.join(" "));
     }
     println!("closed pipe: {} subcommand invocations, each exit 0 or 141 without a message", cases.len());
+}
+
+/// What the test camera does once the first motion is under way.
+#[derive(Clone, Copy, PartialEq, Debug)]
+enum CameraFault {
+    /// Publishes nothing more.
+    Stops,
+    /// Repeats its last message, old stamp and all (a driver stuck on one buffer).
+    Stale,
+}
+
+/// `agdo organize --camera` on a live camera of the test's that fails (`fault`) once the first
+/// motion runs: the planner must refuse to ground on anything older than that motion, end the
+/// run naming the camera and stop both arms. Returns the time from the fault to both stops.
+async fn camera_fault_run(dir: &Path, trial: usize, fault: CameraFault) -> Duration {
+    let rig = format!("cam{trial}");
+    let scene = scene(&dir.join(&rig), "shorts");
+    let port = config::free_loopback_port().unwrap();
+    let session =
+        config::open(config::loopback_settings(&rig, Some(port), None).to_zenoh(Role::Driver).unwrap()).await.unwrap();
+    let sim = SimRig::spawn(&session, RigKeys::new("agdo", &rig).unwrap(), rig_options(8.0)).await.unwrap();
+    let mut watch = Watch::new(&session, &rig).await;
+    let settings = settings_file(dir, &rig, port);
+    let key = format!("agdo/{rig}/camera/rgbd");
+    let frame = agdo_core::Frame::load_dir(&scene.0, 0, true).unwrap();
+    // 0: live, 1: the fault.
+    let state = std::sync::Arc::new(std::sync::atomic::AtomicU8::new(0));
+    let publisher = session.declare_publisher(key.clone()).encoding(agdo_robots::camera::encoding()).await.unwrap();
+    let camera = {
+        let state = state.clone();
+        tokio::spawn(async move {
+            let mut last: Option<Vec<u8>> = None;
+            for seq in 1.. {
+                tokio::time::sleep(Duration::from_millis(100)).await;
+                let bytes = match (state.load(std::sync::atomic::Ordering::SeqCst), fault) {
+                    (0, _) => agdo_robots::camera::encode_frame(&frame, seq, plane::now_ms()).unwrap(),
+                    (_, CameraFault::Stale) => match &last {
+                        Some(b) => b.clone(),
+                        None => continue,
+                    },
+                    (_, CameraFault::Stops) => continue,
+                };
+                publisher.put(bytes.clone()).await.unwrap();
+                last = Some(bytes);
+            }
+        })
+    };
+    let out = dir.join(format!("{rig}-run"));
+    let mut planner = Command::new(env!("CARGO_BIN_EXE_agdo"));
+    planner
+        .args(["organize", "--category", "shorts", "--robot", "zenoh", "--camera", &key, "--settle-timeout", "1"])
+        .arg("--calibration")
+        .arg(&scene.1)
+        .arg("--zenoh")
+        .arg(&settings)
+        .arg("--out")
+        .arg(&out)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+    watch.drain_state();
+    let child = planner.spawn().unwrap();
+    watch.motion(Instant::now() + Duration::from_secs(60)).await.expect("the first step moves the arms");
+    state.store(1, std::sync::atomic::Ordering::SeqCst);
+    let faulted = Instant::now();
+    let mut stops: Vec<Arm> = Vec::new();
+    let mut after_stop = 0;
+    while !(stops.contains(&Arm::Left) && stops.contains(&Arm::Right)) {
+        let e = watch.next(faulted + Duration::from_secs(30)).await.expect("both arms get a stop");
+        if watch.is_stop(&e) {
+            stops.push(e.arm);
+        }
+    }
+    let stopped = faulted.elapsed();
+    // Nothing moves after the stops.
+    while let Some(e) = watch.next(Instant::now() + Duration::from_millis(500)).await {
+        if e.status == Lifecycle::Executing {
+            after_stop += 1;
+        }
+    }
+    let output = tokio::task::spawn_blocking(move || child.wait_with_output().unwrap()).await.unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr).into_owned();
+    camera.abort();
+    assert_eq!(after_stop, 0, "no motion after the stop");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    let events = agdo_core::record::read_jsonl(&out.join("record.jsonl")).unwrap();
+    let last = events.last().unwrap();
+    assert_eq!(last["event"], "run_finished", "{stderr}");
+    assert_eq!(last["outcome"], "failed", "{last}");
+    let reason = last["reason"].as_str().unwrap();
+    assert!(reason.contains(&format!("no frame on `{key}` taken after the last motion ended")), "{reason}");
+    if fault == CameraFault::Stale {
+        // The stuck camera's newest frame is named, with its old stamp.
+        assert!(reason.contains("newest: seq "), "{reason}");
+    }
+    // Only the step that was under way ran; no step grounded on an old frame.
+    let executed: Vec<&serde_json::Value> = events.iter().filter(|e| e["event"] == "step_executed").collect();
+    assert_eq!(executed.len(), 1, "{executed:?}");
+    for e in events.iter().filter(|e| e["event"] == "step_executed") {
+        for c in e["detail"]["commands"].as_array().into_iter().flatten() {
+            let id = CommandId::new(c["command_id"].as_str().unwrap()).unwrap();
+            let arm: Arm = c["arm"].as_str().unwrap().parse().unwrap();
+            assert!(sim.executions(arm, &id) <= 1, "{id} executed twice");
+        }
+    }
+    sim.shutdown().await;
+    let _ = session.close().await;
+    stopped
+}
+
+#[test]
+fn a_camera_that_stops_or_goes_stale_ends_the_run_with_both_arms_stopped() {
+    crate::robots::run(Duration::from_secs(600), async {
+        let dir = tempfile::tempdir().unwrap();
+        for fault in [CameraFault::Stops, CameraFault::Stale] {
+            let mut times = Vec::new();
+            for trial in 0..trials() {
+                let sub = dir.path().join(format!("{fault:?}"));
+                std::fs::create_dir_all(&sub).unwrap();
+                times.push(camera_fault_run(&sub, trial, fault).await);
+            }
+            let name = format!("camera_{}", format!("{fault:?}").to_lowercase());
+            report(&name, "the fault to both arms stopped, with --settle-timeout 1", times);
+        }
+    });
 }

@@ -9,10 +9,11 @@
 #   tools/soak.sh all                  both
 # Environment:
 #   SOAK_OUT=runs/soak                 where the frame, the runs and the CSV tables go
-#   SOAK_CATEGORY=towel                category of the synthetic scene
-#   SOAK_ORGANIZE_ARGS="..."           extra arguments for every `agdo organize` (e.g. the
-#                                      closed-loop world's flags); `--frame`, `--calibration`
-#                                      and `--robot sim` come first and may be overridden
+#   SOAK_CATEGORY=towel                category organized
+#   SOAK_WORLD=1                       1: each run in the closed-loop simulated cell
+#                                      (`--world --randomise --seed RUN`; the world process's
+#                                      peak RSS is recorded too); 0: on one still synthetic frame
+#   SOAK_ORGANIZE_ARGS="..."           extra arguments for every `agdo organize`
 #   SOAK_REQUEST_PERIOD_S=2            seconds between grounding requests in the serve soak
 #   SOAK_SAMPLE_S=30                   seconds between samples of the server
 #   AGDO=target/release/agdo           the binary
@@ -66,27 +67,42 @@ scene() {
 
 organize_soak() {
   local runs=${1:-200} csv="$OUT/organize.csv"
-  scene
-  echo "run,peak_rss_kb,max_fds,max_links,seconds,exit" > "$csv"
+  [ "${SOAK_WORLD:-1}" = 1 ] || scene
+  echo "run,peak_rss_kb,max_fds,max_links,world_peak_rss_kb,seconds,exit,outcome,goal_reached" > "$csv"
   for i in $(seq 1 "$runs"); do
-    local started=$SECONDS peak=0 fds=0 links=0 rc=0
+    local started=$SECONDS peak=0 fds=0 links=0 wpeak=0 rc=0 source
+    if [ "${SOAK_WORLD:-1}" = 1 ]; then
+      # The closed-loop world: a new randomised scene each run (seed = run number).
+      source="--world --randomise --seed $i"
+    else
+      source="--frame $OUT/scene/$CATEGORY/frame --calibration $OUT/scene/$CATEGORY/calibration.yaml"
+    fi
     # shellcheck disable=SC2086
-    "$AGDO" organize --category "$CATEGORY" --frame "$OUT/scene/$CATEGORY/frame" \
-      --calibration "$OUT/scene/$CATEGORY/calibration.yaml" --robot sim \
-      --out "$OUT/organize/run-$i" ${SOAK_ORGANIZE_ARGS:-} >/dev/null 2>"$OUT/organize.stderr" &
+    "$AGDO" organize --category "$CATEGORY" $source --robot sim \
+      --out "$OUT/organize/run-$i" ${SOAK_ORGANIZE_ARGS:-} >"$OUT/organize.stdout" 2>"$OUT/organize.stderr" &
     local pid=$!
     while kill -0 "$pid" 2>/dev/null; do
       read -r r f l < <(probe "$pid")
       [ "$r" -gt "$peak" ] && peak=$r
       [ "$f" -gt "$fds" ] && fds=$f
       [ "$l" -gt "$links" ] && links=$l
+      # The simulated cell's own process (MuJoCo), a child of organize.
+      local w
+      for w in $(pgrep -P "$pid" 2>/dev/null || true); do
+        read -r r _ _ < <(probe "$w")
+        [ "$r" -gt "$wpeak" ] && wpeak=$r
+      done
       sleep 0.2
     done
     wait "$pid" || rc=$?
-    echo "$i,$peak,$fds,$links,$((SECONDS - started)),$rc" >> "$csv"
+    local outcome goal
+    outcome=$(grep -o '^outcome: [a-z]*' "$OUT/organize.stdout" | head -1 | cut -d' ' -f2)
+    goal=$(grep -q '^score: goal reached' "$OUT/organize.stdout" && echo yes || echo no)
+    echo "$i,$peak,$fds,$links,$wpeak,$((SECONDS - started)),$rc,${outcome:-none},$goal" >> "$csv"
     [ "$rc" -eq 0 ] || { echo "soak organize: run $i failed (exit $rc):" >&2; tail -5 "$OUT/organize.stderr" >&2; }
     rm -rf "$OUT/organize/run-$i"
   done
+  echo "soak organize: of $runs runs $(awk -F, 'NR > 1 && $8 == "succeeded" {n++} NR > 1 && $9 == "yes" {g++} END {print n + 0 " succeeded, " g + 0 " reached the goal"}' "$csv")"
   verdict "$csv" organize
 }
 

@@ -345,7 +345,9 @@ impl ArmClient {
     /// Send a command and return the driver's acceptance; a reply lost on the way is retried
     /// with the same id.
     #[tracing::instrument(skip(self, command), fields(arm = %self.arm, id = %command.command_id, action = command.action.name()))]
-    pub async fn send(&self, command: Command) -> Result<Ticket, ClientError> {
+    pub async fn send(&self, mut command: Command) -> Result<Ticket, ClientError> {
+        // Whatever goes out through this client comes from this planner, the lease holder.
+        command.planner.get_or_insert_with(|| self.planner.clone());
         if command.arm != self.arm {
             return Err(ClientError::Rejected {
                 arm: self.arm,

@@ -99,7 +99,16 @@ impl<'a> OrganizeExecutor<'a> {
             })
         };
         let tcp = PerArm { left: start(Arm::Left), right: start(Arm::Right) };
-        let motion = MotionParams { floor_world_z: calibration.cell.table_z - 0.01, ..MotionParams::default() };
+        // The fingers press a little into the cloth, but never below the envelope's floor.
+        let base_z = calibration
+            .world_from_base
+            .left
+            .translation
+            .vector
+            .z
+            .max(calibration.world_from_base.right.translation.vector.z);
+        let floor_world_z = (calibration.cell.table_z - 0.01).max(envelope.table_floor_z + base_z);
+        let motion = MotionParams { floor_world_z, ..MotionParams::default() };
         Self {
             calibration,
             calibration_ref,

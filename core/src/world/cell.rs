@@ -5,9 +5,9 @@
 //! planner sees the simulated cell exactly as it would see a real one.
 //!
 //! Placement: a pair of FR3s reaches a top-down grasp at table height up to about 0.78 m from
-//! each base (`robots` kinematics). With the bases 0.6 m apart and the object centred 0.43 m in
-//! front of them, garments up to about 0.75 m across and 0.65 m front to back are organized at
-//! full size. Longer ones (pants, dresses) exceed that front-to-back reach at full size; their
+//! each base (`robots` kinematics). With the bases 0.4 m apart and the object centred 0.46 m in
+//! front of them (its near edge no nearer than 0.22 m), garments up to about 0.75 m across and
+//! 0.65 m front to back are organized at full size. Longer ones (pants, dresses) exceed that front-to-back reach at full size; their
 //! scenes are scaled (see [`super::scene::full_size_fits`]).
 
 use crate::geometry::{CellSpec, RailSpec};
