@@ -89,6 +89,19 @@ fn http(port: u16, method: &str, path: &str, headers: &[(&str, &str)], body: &st
     (status, body)
 }
 
+/// A GET on loopback whose body may be binary: (status, body).
+fn get_bytes(port: u16, path: &str) -> (u16, Vec<u8>) {
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    write!(s, "GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nConnection: close\r\n\r\n").unwrap();
+    let mut out = Vec::new();
+    s.read_to_end(&mut out).unwrap();
+    let end = out.windows(4).position(|w| w == b"\r\n\r\n").map(|i| i + 4).unwrap_or(out.len());
+    let head = String::from_utf8_lossy(&out[..end]).into_owned();
+    let status = head.split_whitespace().nth(1).and_then(|c| c.parse().ok()).unwrap_or(0);
+    (status, out[end..].to_vec())
+}
+
 fn snapshot(port: u16) -> Value {
     let (status, body) = http(port, "GET", "/api/run", &[], "");
     assert_eq!(status, 200, "{body}");
@@ -568,4 +581,52 @@ fn terminal_and_console_answer_the_same_confirm_gate() {
     assert_eq!(outcomes, expected);
     let last = events.last().unwrap();
     assert!(last["reason"].as_str().unwrap().contains("operator aborted the run"), "{last}");
+}
+
+/// A run in the simulated cell: the console follows it, each executed step names the frames
+/// the world rendered before and after it (both served, and different), and the score comes.
+#[test]
+fn console_shows_the_frames_before_and_after_each_step_and_the_score_of_a_world_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = agdo_robots::config::free_loopback_port().unwrap();
+    let run = dir.path().join("shorts");
+    let mut served = Served::spawn(&strings(&[
+        "organize",
+        "--category",
+        "shorts",
+        "--world",
+        "--out",
+        run.to_str().unwrap(),
+        "--ui",
+        &format!("127.0.0.1:{port}"),
+        "--ui-hold",
+        "30",
+    ]));
+    served.url();
+    let until = Instant::now() + Duration::from_secs(240);
+    let snap = loop {
+        let snap = snapshot(port);
+        if !snap["scored"].is_null() || Instant::now() > until {
+            break snap;
+        }
+        std::thread::sleep(Duration::from_millis(250));
+    };
+    assert_eq!(snap["state"], "succeeded", "{snap}");
+    assert_eq!(snap["scored"]["success"], true, "{}", snap["scored"]);
+    assert!(snap["scored"]["measures"]["coverage"].as_f64().unwrap() < 0.7);
+    let run_name = snap["run"].to_string();
+    let steps: Vec<&Value> = snap["steps"].as_array().unwrap().iter().filter(|s| s["state"] == "done").collect();
+    assert!(!steps.is_empty(), "{}", snap["steps"]);
+    for s in steps {
+        let (before, after) = (&s["frames"]["before"], &s["frames"]["after"]);
+        assert!(before.is_u64() && after.is_u64() && before != after, "{s}");
+        let mut images = Vec::new();
+        for id in [before, after] {
+            let (status, body) = get_bytes(port, &format!("/files/{run_name}/frames/{id}/rgb.png"));
+            assert_eq!(status, 200, "frame {id} of {}", s["id"]);
+            assert!(body.starts_with(b"\x89PNG"), "frame {id} is a PNG");
+            images.push(body);
+        }
+        assert_ne!(images[0], images[1], "the cloth moved between the frames of {}", s["id"]);
+    }
 }

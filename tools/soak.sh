@@ -34,9 +34,10 @@ mkdir -p "$OUT"
 probe() {
   local pid=$1 rss fds links
   rss=$(awk '/^VmRSS:/ {print $2}' "/proc/$pid/status" 2>/dev/null || echo 0)
-  fds=$(ls "/proc/$pid/fd" 2>/dev/null | wc -l)
+  # The process may end between two reads: whatever is gone reads as 0.
+  fds=$( (ls "/proc/$pid/fd" 2>/dev/null || true) | wc -l)
   links=$(ss -tnpH state established 2>/dev/null | grep -c "pid=$pid," || true)
-  echo "${rss:-0} $fds $links"
+  echo "${rss:-0} ${fds:-0} ${links:-0}"
 }
 
 # Compare a baseline data row of a CSV (columns: index, rss_kb, fds, links, ...) with the
@@ -82,14 +83,14 @@ organize_soak() {
       --out "$OUT/organize/run-$i" ${SOAK_ORGANIZE_ARGS:-} >"$OUT/organize.stdout" 2>"$OUT/organize.stderr" &
     local pid=$!
     while kill -0 "$pid" 2>/dev/null; do
-      read -r r f l < <(probe "$pid")
+      read -r r f l < <(probe "$pid") || continue
       [ "$r" -gt "$peak" ] && peak=$r
       [ "$f" -gt "$fds" ] && fds=$f
       [ "$l" -gt "$links" ] && links=$l
       # The simulated cell's own process (MuJoCo), a child of organize.
       local w
       for w in $(pgrep -P "$pid" 2>/dev/null || true); do
-        read -r r _ _ < <(probe "$w")
+        read -r r _ _ < <(probe "$w") || continue
         [ "$r" -gt "$wpeak" ] && wpeak=$r
       done
       sleep 0.2

@@ -116,6 +116,14 @@ pub fn open_npy(bytes: &[u8]) -> Result<npyz::NpyFile<&[u8]>, String> {
     if header_len > MAX_NPY_HEADER || count(b'{') != 1 || count(b'}') != 1 || count(b'(') > 1 || count(b'[') > 0 {
         return Err("the header is not the flat dict of a plain array".into());
     }
+    // The shape's product is checked here too: the reader multiplies it unchecked.
+    if let Some(dims) = header_shape(header) {
+        let dims = dims.ok_or("the header's shape is not a tuple of whole numbers")?;
+        let fits = dims.iter().try_fold(1u64, |n, &d| n.checked_mul(d)).is_some_and(|n| n <= bytes.len() as u64);
+        if !fits {
+            return Err(format!("shape {dims:?} needs more data than the {} bytes of the file", bytes.len()));
+        }
+    }
     let npy = npyz::NpyFile::new(bytes).map_err(|e| e.to_string())?;
     let elements = npy.shape().iter().try_fold(1u64, |n, &d| n.checked_mul(d));
     let item = match npy.dtype() {
@@ -126,6 +134,22 @@ pub fn open_npy(bytes: &[u8]) -> Result<npyz::NpyFile<&[u8]>, String> {
         Some(need) if need <= bytes.len() as u64 => Ok(npy),
         _ => Err(format!("shape {:?} needs more data than the {} bytes of the file", npy.shape(), bytes.len())),
     }
+}
+
+/// The `shape` tuple of an `.npy` header: `None` without one, `Some(None)` when a dimension
+/// is not a whole number that fits 64 bits.
+fn header_shape(header: &[u8]) -> Option<Option<Vec<u64>>> {
+    let text = std::str::from_utf8(header).ok()?;
+    let at = text.find("shape")?;
+    let open = at + text[at..].find('(')?;
+    let close = open + text[open..].find(')')?;
+    let dims = text[open + 1..close]
+        .split(',')
+        .map(str::trim)
+        .filter(|d| !d.is_empty())
+        .map(|d| d.parse::<u64>().ok())
+        .collect::<Option<Vec<u64>>>();
+    Some(dims)
 }
 
 /// One entry point per reader, taking raw bytes and ignoring the answer: what the fuzz

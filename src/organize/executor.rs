@@ -680,7 +680,7 @@ impl StepExecutor for OrganizeExecutor<'_> {
 }
 
 /// Where each arm lets go after a fold: above its target by the release height.
-fn fold_ends(m: &MotionParams, folds: &[(Arm, [f64; 3], [f64; 3], [f64; 3], f64)]) -> Vec<(Arm, f64, [f64; 3])> {
+fn fold_ends(m: &MotionParams, folds: &[crate::organize::motions::Fold]) -> Vec<(Arm, f64, [f64; 3])> {
     folds.iter().map(|&(a, _, _, t, y)| (a, y, [t[0], t[1], t[2] + m.release_height])).collect()
 }
 

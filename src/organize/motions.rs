@@ -107,6 +107,9 @@ impl Frames<'_> {
     }
 }
 
+/// One arm's fold: (arm, held point now, where it grasped, target, yaw), world frame.
+pub type Fold = (Arm, [f64; 3], [f64; 3], [f64; 3], f64);
+
 impl MotionParams {
     fn mv(&self, p: [f64; 3], yaw: f64, guards: Vec<ForceGuard>) -> Action {
         Action::MoveCartesian {
@@ -195,8 +198,8 @@ impl MotionParams {
         out
     }
 
-    /// Fold held cloth onto each arm's target: (arm, held point now, grasped at, target, yaw).
-    pub fn fold(&self, f: &Frames<'_>, folds: &[(Arm, [f64; 3], [f64; 3], [f64; 3], f64)]) -> Vec<Stage> {
+    /// Fold held cloth onto each arm's target.
+    pub fn fold(&self, f: &Frames<'_>, folds: &[Fold]) -> Vec<Stage> {
         let moves = folds
             .iter()
             .map(|&(a, now, grasped, target, yaw)| {

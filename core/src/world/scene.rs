@@ -272,6 +272,52 @@ pub fn default_scale(category: &str) -> f64 {
     if full_size_fits(category) { 1.0 } else { 0.7 }
 }
 
+/// How far from its nearer arm base (in the table plane) a top-down grasp may lie: the FR3's
+/// 0.855 m reach from its shoulder, 0.333 m above the base, leaves about 0.79 m at table
+/// height, less a margin for grasp refinement and the place targets near the edges.
+pub const REACH_PLANAR_M: f64 = 0.76;
+
+/// How far a randomised object of `category` may reach: its nominal object's farthest point
+/// (at `scale`, square and centred), or `REACH_PLANAR_M` where that is farther.
+pub fn reach_limit(category: &str, layout: &CellLayout, scale: f64) -> f64 {
+    let Some(nominal) = templates::nominal(category) else { return REACH_PLANAR_M };
+    let nominal = scaled(nominal, scale);
+    let b = nominal.bounds();
+    let cx = layout.object_centre[0].max(layout.near_edge + (b[3] - b[1]) / 2.0).min(layout.object_centre[0] + 0.1);
+    farthest_reach(&nominal, layout, [cx, layout.object_centre[1]], 0.0).max(REACH_PLANAR_M)
+}
+
+/// The largest distance from any outline point of `t` (laid at `centre`, `yaw`) to the nearer
+/// of the two arm bases, in the table plane.
+fn farthest_reach(t: &ObjectTemplate, layout: &CellLayout, centre: [f64; 2], yaw: f64) -> f64 {
+    let bases = [layout.left_base, layout.right_base];
+    let mut far: f64 = 0.0;
+    let mut visit = |p: [f64; 2]| {
+        let w = object_to_world(p, centre, yaw);
+        let d = bases.iter().map(|b| (w[0] - b[0]).hypot(w[1] - b[1])).fold(f64::INFINITY, f64::min);
+        far = far.max(d);
+    };
+    for part in &t.parts {
+        match &part.shape {
+            Shape::Polygon(v) => v.iter().copied().for_each(&mut visit),
+            Shape::Stroke { points, width } => {
+                let h = width / 2.0;
+                for p in points {
+                    for d in [[-h, -h], [-h, h], [h, -h], [h, h]] {
+                        visit([p[0] + d[0], p[1] + d[1]]);
+                    }
+                }
+            }
+            Shape::Ellipse { centre: c, rx, ry } => {
+                for p in [[c[0] - rx, c[1]], [c[0] + rx, c[1]], [c[0], c[1] - ry], [c[0], c[1] + ry]] {
+                    visit(p);
+                }
+            }
+        }
+    }
+    far
+}
+
 fn scaled(mut t: ObjectTemplate, k: f64) -> ObjectTemplate {
     let s = |p: &mut [f64; 2]| {
         p[0] *= k;
@@ -354,9 +400,29 @@ pub fn build(
     // Long objects lie farther out, so that their near end stays out of the arms' inner
     // dead zone (an FR3 cannot fold its elbow enough to reach top-down within about 0.27 m of
     // its base at table height).
-    let front_back = b[3] - b[1];
-    let cx = layout.object_centre[0].max(layout.near_edge + front_back / 2.0).min(layout.object_centre[0] + 0.1);
-    let centre = [cx + offset[0], layout.object_centre[1] + offset[1]];
+    let place = |t: &ObjectTemplate, offset: [f64; 2]| {
+        let b = t.bounds();
+        let front_back = b[3] - b[1];
+        let cx = layout.object_centre[0].max(layout.near_edge + front_back / 2.0).min(layout.object_centre[0] + 0.1);
+        [cx + offset[0], layout.object_centre[1] + offset[1]]
+    };
+    let mut centre = place(&template, offset);
+    let (mut template, mut yaw, mut shrink) = (template, yaw, 1.0);
+    // A randomised object (unless a scale was asked for) reaches no farther from the arms than
+    // the nominal one of its category, or than `REACH_PLANAR_M` where that is farther: one
+    // that would is laid square and centred, then shrunk until it fits, as an operator lays a
+    // garment within the arms' reach.
+    let limit = reach_limit(category, layout, scale);
+    if options.randomise && options.scale.is_none() && farthest_reach(&template, layout, centre, yaw) > limit {
+        yaw = 0.0;
+        centre = place(&template, [0.0, 0.0]);
+        while farthest_reach(&template, layout, centre, yaw) > limit && shrink > 0.5 {
+            shrink *= 0.97;
+            template = scaled(template, 0.97);
+            centre = place(&template, [0.0, 0.0]);
+        }
+        tracing::debug!(category, shrink, "object laid within the arms' reach");
+    }
     let mesh = triangulate(&cloth_template(&template, material.spacing), material.spacing)?;
     let to_world = |p: [f64; 2]| object_to_world(p, centre, yaw);
     let radius = material.thickness / 2.0;
@@ -429,7 +495,7 @@ pub fn build(
     let placement = ObjectPlacement {
         centre,
         yaw,
-        scale,
+        scale: scale * shrink,
         lines,
         bounds: template.bounds(),
         points: template.points.iter().map(|(a, p)| ((*a).to_owned(), to_world(*p))).collect(),
@@ -550,6 +616,31 @@ mod tests {
         let flat = build("towel", &layout, keys(), SceneOptions { seed: 1, randomise: false, scale: None }).unwrap();
         assert!(flat.scene.cloth.vertices.iter().all(|v| (v[2] - flat.scene.cloth.vertices[0][2]).abs() < 1e-12));
         assert_eq!(flat.scene.object.yaw, 0.0);
+    }
+
+    #[test]
+    fn every_randomised_object_lies_within_the_arms_reach() {
+        let layout = CellLayout::default();
+        for c in AGDDO15_CATEGORIES {
+            for seed in 1..=8 {
+                let built = build(c, &layout, keys(), SceneOptions { seed, randomise: true, scale: None }).unwrap();
+                let o = &built.scene.object;
+                let far = built
+                    .scene
+                    .cloth
+                    .vertices
+                    .iter()
+                    .map(|v| {
+                        [layout.left_base, layout.right_base]
+                            .iter()
+                            .map(|b| (v[0] - b[0]).hypot(v[1] - b[1]))
+                            .fold(f64::INFINITY, f64::min)
+                    })
+                    .fold(0.0, f64::max);
+                let limit = reach_limit(c, &layout, default_scale(c));
+                assert!(far <= limit + 0.02, "{c} seed {seed}: a vertex {far:.3} m from its arm, scale {}", o.scale);
+            }
+        }
     }
 
     #[test]

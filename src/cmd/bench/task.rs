@@ -46,6 +46,9 @@ struct RunOutcome {
     failure: Option<String>,
     measures: BTreeMap<String, f64>,
     seconds: f64,
+    /// The world's own figures: simulated seconds, wall seconds in physics, frames rendered,
+    /// wall seconds rendering.
+    world: Option<[f64; 4]>,
 }
 
 /// A short class of why a run did not reach its goal, for counting.
@@ -84,6 +87,7 @@ fn read_run(dir: &Path, category: &str, seed: u64, seconds: f64) -> RunOutcome {
         failure: None,
         measures: BTreeMap::new(),
         seconds,
+        world: None,
     };
     let events = match record::read_jsonl(&dir.join("record.jsonl")) {
         Ok(e) => e,
@@ -97,6 +101,10 @@ fn read_run(dir: &Path, category: &str, seed: u64, seconds: f64) -> RunOutcome {
     let scored = events.iter().rev().find(|e| e["event"] == "scored");
     if let Some(m) = scored.and_then(|s| s["measures"].as_object()) {
         out.measures = m.iter().filter_map(|(k, v)| v.as_f64().map(|v| (k.clone(), v))).collect();
+    }
+    if let Some(w) = events.iter().rev().find(|e| e["event"] == "world_stats") {
+        let f = |k: &str| w[k].as_f64().unwrap_or(0.0);
+        out.world = Some([f("sim_time_s"), f("physics_wall_s"), f("frames"), f("render_s")]);
     }
     let run_ok = finished.is_some_and(|f| f["outcome"] == "succeeded");
     out.success = run_ok && scored.is_some_and(|s| s["success"] == true);
@@ -144,12 +152,23 @@ fn summarize(args: &TaskBenchArgs, runs: &[RunOutcome]) -> Value {
         );
     }
     let total = runs.len().max(1) as f64;
+    // The world's speed over every run: simulated over wall time in physics, render per frame.
+    let sum = |i: usize| runs.iter().filter_map(|r| r.world.map(|w| w[i])).sum::<f64>();
+    let world = json!({
+        "sim_s": round3(sum(0)),
+        "physics_wall_s": round3(sum(1)),
+        "real_time_factor": round3(sum(0) / sum(1).max(1e-9)),
+        "frames": sum(2),
+        "render_ms_per_frame": round3(1e3 * sum(3) / sum(2).max(1.0)),
+        "mean_run_s": round3(runs.iter().map(|r| r.seconds).sum::<f64>() / total),
+    });
     json!({
         "plugin": args.plugin,
         "weights": args.weights,
         "seeds": args.seeds,
         "runs": runs.len(),
         "success_rate": round3(runs.iter().filter(|r| r.success).count() as f64 / total),
+        "world": world,
         "categories": categories,
     })
 }
@@ -214,7 +233,8 @@ pub fn run(args: TaskBenchArgs) -> Result<ExitCode> {
     if args.seeds == 0 || args.jobs == 0 {
         bail!("--seeds and --jobs must be at least 1");
     }
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let runs_dir = args.out.join("runs");
+    std::fs::create_dir_all(&runs_dir).with_context(|| format!("creating {}", runs_dir.display()))?;
     let exe = std::env::current_exe().context("finding the agdo binary")?;
     let jobs: Vec<(String, u64)> =
         categories.iter().flat_map(|c| (1..=args.seeds).map(move |s| (c.clone(), s))).collect();
@@ -228,21 +248,23 @@ pub fn run(args: TaskBenchArgs) -> Result<ExitCode> {
     std::thread::scope(|scope| {
         for _ in 0..args.jobs {
             scope.spawn(|| {
-                loop {
-                    let Some((category, seed)) = queue.lock().ok().and_then(|mut q| q.next()) else { break };
-                    let dir = args.out.join("runs").join(format!("{category}-{seed}"));
+                while let Some((category, seed)) = queue.lock().ok().and_then(|mut q| q.next()) {
+                    let dir = runs_dir.join(format!("{category}-{seed}"));
                     let _ = std::fs::remove_dir_all(&dir);
                     let started = std::time::Instant::now();
                     let mut cmd = std::process::Command::new(&exe);
                     cmd.args(["organize", "--world", "--randomise", "--category", &category, "--plugin", &args.plugin])
                         .args(["--seed", &seed.to_string()])
+                        // The in-process arms share the cores with the worlds of the other jobs:
+                        // a state stream that pauses under that load is no lost driver.
+                        .args(["--state-timeout-ms", "2000"])
                         .arg("--out")
                         .arg(&dir)
                         .stdin(std::process::Stdio::null());
                     if let Some(w) = &args.weights {
                         cmd.arg("--weights").arg(w);
                     }
-                    let log = std::fs::File::create(args.out.join("runs").join(format!("{category}-{seed}.log")));
+                    let log = std::fs::File::create(runs_dir.join(format!("{category}-{seed}.log")));
                     let status = match log {
                         Ok(f) => {
                             let err =
@@ -294,6 +316,16 @@ pub fn run(args: TaskBenchArgs) -> Result<ExitCode> {
         }
     }
     println!("success rate {:.0} % over {} runs", summary["success_rate"].as_f64().unwrap_or(0.0) * 100.0, runs.len());
+    let w = &summary["world"];
+    println!(
+        "world: {:.0} s simulated in {:.0} s of physics ({:.2}x real time), {} frames at {:.0} ms each; {:.0} s a run",
+        w["sim_s"].as_f64().unwrap_or(0.0),
+        w["physics_wall_s"].as_f64().unwrap_or(0.0),
+        w["real_time_factor"].as_f64().unwrap_or(0.0),
+        w["frames"],
+        w["render_ms_per_frame"].as_f64().unwrap_or(0.0),
+        w["mean_run_s"].as_f64().unwrap_or(0.0)
+    );
     println!("summary: {} and {}", json_path.display(), html_path.display());
     Ok(ExitCode::SUCCESS)
 }
