@@ -580,7 +580,10 @@ async fn camera_fault_run(dir: &Path, trial: usize, fault: CameraFault) -> Durat
                     },
                     (_, CameraFault::Stops) => continue,
                 };
-                publisher.put(bytes.clone()).await.unwrap();
+                // The session closes at the end of the trial; the camera goes with it.
+                if publisher.put(bytes.clone()).await.is_err() {
+                    break;
+                }
                 last = Some(bytes);
             }
         })
