@@ -595,6 +595,8 @@ fn console_shows_the_frames_before_and_after_each_step_and_the_score_of_a_world_
         "--category",
         "shorts",
         "--world",
+        "--state-timeout-ms",
+        "2000",
         "--out",
         run.to_str().unwrap(),
         "--ui",

@@ -12,7 +12,10 @@ use std::path::Path;
 
 fn organize_world(dir: &Path, category: &str, extra: &[&str]) -> (Vec<Value>, String) {
     let out_dir = dir.join("run");
-    let mut args = vec!["organize", "--world", "--category", category, "--out", out_dir.to_str().unwrap()];
+    // The tests run several worlds at once on few cores: a state stream of the in-process
+    // arms that pauses under that load is no lost driver (that watchdog is tested in faults).
+    let mut args = vec!["organize", "--world", "--category", category, "--state-timeout-ms", "2000"];
+    args.extend_from_slice(&["--out", out_dir.to_str().unwrap()]);
     args.extend_from_slice(extra);
     let out = agdo(&args);
     let (stdout, stderr) = text(&out);

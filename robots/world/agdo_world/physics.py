@@ -19,7 +19,8 @@ them. A gripper that closes where there is no cloth catches nothing and closes f
 The world pauses physics when nothing holds the cloth and it has settled (its fastest vertex
 slower than `settle_speed` for `settle_time`): nothing else can move it, since the grippers
 do not collide. Settled means the 98th percentile of the vertex speeds stayed below
-`settle_speed` for `settle_time`."""
+`settle_speed` for `settle_time` (below `HELD_SETTLE_FACTOR` times that while a hand holds
+cloth: held cloth sways)."""
 
 from __future__ import annotations
 
@@ -35,6 +36,9 @@ from . import scene as scene_mod
 ARMS = scene_mod.ARMS
 # An arm whose reported pose has not changed for this long (wall time) is still.
 STILL_AFTER_S = 0.3
+# Cloth held by a hand sways and may never come to rest the way cloth on the table does; it
+# counts as settled below this many times `settle_speed` (0.1 m/s: 3 mm in a 30 ms exposure).
+HELD_SETTLE_FACTOR = 10.0
 
 
 class PhysicsError(RuntimeError):
@@ -324,7 +328,8 @@ class ClothWorld:
                 mujoco.mj_step(m, d)
                 self.sim_time += self.dt
                 self.steps += 1
-                if self.settling_speed() < self.settle_speed:
+                limit = self.settle_speed * (HELD_SETTLE_FACTOR if self.holding() else 1.0)
+                if self.settling_speed() < limit:
                     self.quiet_steps += 1
                 else:
                     self.quiet_steps = 0
