@@ -14,8 +14,10 @@ fn organize_world(dir: &Path, category: &str, extra: &[&str]) -> (Vec<Value>, St
     let out_dir = dir.join("run");
     // The tests run several worlds at once on few cores: a state stream of the in-process
     // arms that pauses under that load is no lost driver (that watchdog is tested in faults).
-    let mut args = vec!["organize", "--world", "--category", category, "--state-timeout-ms", "2000"];
-    args.extend_from_slice(&["--out", out_dir.to_str().unwrap()]);
+    let mut args = vec!["organize", "--world", "--category", category, "--out", out_dir.to_str().unwrap()];
+    if !extra.contains(&"--state-timeout-ms") {
+        args.extend_from_slice(&["--state-timeout-ms", "2000"]);
+    }
     args.extend_from_slice(extra);
     let out = agdo(&args);
     let (stdout, stderr) = text(&out);
