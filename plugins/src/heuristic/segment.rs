@@ -13,9 +13,10 @@ use opencv::{features2d, imgproc};
 pub const MIN_COLOUR_DISTANCE: f64 = 15.0;
 /// Minimum height above the table plane that counts as cloth (metres).
 pub const MIN_HEIGHT_M: f64 = 0.0025;
-/// Highest a laid-out object rises above the table (metres): what stands higher is no part
-/// of it (a robot hand over the table, cloth lifted in the fingers).
-pub const MAX_HEIGHT_M: f64 = 0.05;
+/// Highest a laid-out object rises above the table (metres; a tissue on its box stands up to
+/// about 6 cm): what stands higher is no part of it (a robot hand over the table, cloth lifted
+/// in the fingers).
+pub const MAX_HEIGHT_M: f64 = 0.08;
 /// A component smaller than this fraction of the image is noise, not an object.
 pub const MIN_OBJECT_FRACTION: f64 = 0.005;
 /// Components smaller than this fraction of the largest one are dropped (a pair of socks
