@@ -148,6 +148,11 @@ pub enum CalibrationError {
 }
 
 impl Calibration {
+    /// Height in the world of the higher of the two arm bases (m).
+    pub fn highest_base_z(&self) -> f64 {
+        self.world_from_base.left.translation.vector.z.max(self.world_from_base.right.translation.vector.z)
+    }
+
     /// Read and validate a calibration YAML file.
     pub fn load(path: &Path) -> Result<Self, CalibrationError> {
         let file = path.display().to_string();

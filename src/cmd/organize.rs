@@ -215,13 +215,7 @@ pub fn cell_limits(calibration: &Calibration) -> (SafetyEnvelope, GraspParams) {
         min_separation: 0.12,
         ..GraspParams::default()
     };
-    let base_z = calibration
-        .world_from_base
-        .left
-        .translation
-        .vector
-        .z
-        .max(calibration.world_from_base.right.translation.vector.z);
+    let base_z = calibration.highest_base_z();
     let envelope = SafetyEnvelope {
         table_floor_z: params.table_z - base_z - 0.011,
         workspace_min: [0.05, -0.75, params.table_z - base_z - 0.011],

@@ -100,13 +100,7 @@ impl<'a> OrganizeExecutor<'a> {
         };
         let tcp = PerArm { left: start(Arm::Left), right: start(Arm::Right) };
         // The fingers press a little into the cloth, but never below the envelope's floor.
-        let base_z = calibration
-            .world_from_base
-            .left
-            .translation
-            .vector
-            .z
-            .max(calibration.world_from_base.right.translation.vector.z);
+        let base_z = calibration.highest_base_z();
         let floor_world_z = (calibration.cell.table_z - 0.01).max(envelope.table_floor_z + base_z);
         let motion = MotionParams { floor_world_z, ..MotionParams::default() };
         Self {
