@@ -33,3 +33,14 @@ pub fn text(out: &Output) -> (String, String) {
 pub fn python() -> PathBuf {
     std::env::var_os("AGDO_PYTHON").map(PathBuf::from).unwrap_or_else(|| "/var/cache/agdo/venv/bin/python".into())
 }
+
+/// (step, outcome) of every `step_executed` event of a record, in order.
+pub fn step_outcomes(events: &[serde_json::Value]) -> Vec<(String, String)> {
+    events
+        .iter()
+        .filter(|e| e["event"] == "step_executed")
+        .map(|e| {
+            (e["step"].as_str().unwrap_or_default().to_owned(), e["outcome"].as_str().unwrap_or_default().to_owned())
+        })
+        .collect()
+}

@@ -568,11 +568,7 @@ fn terminal_and_console_answer_the_same_confirm_gate() {
     let stdout = output.lock().unwrap().clone();
     assert!(stdout.contains("answered on the console: approve"), "{stdout}");
     let events = record::read_jsonl(&run.join("record.jsonl")).unwrap();
-    let outcomes: Vec<(String, String)> = events
-        .iter()
-        .filter(|e| e["event"] == "step_executed")
-        .map(|e| (e["step"].as_str().unwrap().to_owned(), e["outcome"].as_str().unwrap().to_owned()))
-        .collect();
+    let outcomes = crate::common::step_outcomes(&events);
     let expected: Vec<(String, String)> =
         [("pull_sheet", "reground"), ("pull_sheet", "done"), ("place_sheet", "failed")]
             .iter()

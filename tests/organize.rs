@@ -311,11 +311,7 @@ fn confirm_pauses_each_step_for_the_operator() {
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("[a]pprove, [r]e-ground, [s]kip, a[b]ort?"), "{stdout}");
     let events = record::read_jsonl(&run.join("record.jsonl")).unwrap();
-    let outcomes: Vec<(String, String)> = events
-        .iter()
-        .filter(|e| e["event"] == "step_executed")
-        .map(|e| (e["step"].as_str().unwrap().to_owned(), e["outcome"].as_str().unwrap().to_owned()))
-        .collect();
+    let outcomes = crate::common::step_outcomes(&events);
     let expected: Vec<(String, String)> =
         [("pull_sheet", "reground"), ("pull_sheet", "done"), ("place_sheet", "failed")]
             .iter()

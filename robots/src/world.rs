@@ -200,9 +200,22 @@ pub async fn query_state(
     keys: &WorldKeys,
     timeout: Duration,
 ) -> Result<WorldState, WorldError> {
-    let key = keys.state();
-    let err = |reason: String| WorldError::Query { key: key.clone(), reason };
-    let replies = session.get(&key).timeout(timeout).await.map_err(|e| err(e.to_string()))?;
+    query_json(session, &keys.state(), None, timeout).await
+}
+
+/// One query of a world queryable, its JSON answer decoded (an error reply names the reason).
+async fn query_json<T: serde::de::DeserializeOwned>(
+    session: &zenoh::Session,
+    key: &str,
+    payload: Option<String>,
+    timeout: Duration,
+) -> Result<T, WorldError> {
+    let err = |reason: String| WorldError::Query { key: key.to_owned(), reason };
+    let mut get = session.get(key).timeout(timeout);
+    if let Some(p) = payload {
+        get = get.payload(p);
+    }
+    let replies = get.await.map_err(|e| err(e.to_string()))?;
     let reply = tokio::time::timeout(timeout, replies.recv_async())
         .await
         .map_err(|_| err(format!("no answer within {} ms", timeout.as_millis())))?
@@ -229,15 +242,6 @@ pub async fn query_grasp(
     opening: f64,
     timeout: Duration,
 ) -> Result<Caught, WorldError> {
-    let err = |reason: String| WorldError::Query { key: key.to_owned(), reason };
     let payload = serde_json::json!({ "opening": opening }).to_string();
-    let replies = session.get(key).payload(payload).timeout(timeout).await.map_err(|e| err(e.to_string()))?;
-    let reply = tokio::time::timeout(timeout, replies.recv_async())
-        .await
-        .map_err(|_| err(format!("no answer within {} ms", timeout.as_millis())))?
-        .map_err(|_| err("no world answered".into()))?;
-    match reply.result() {
-        Ok(sample) => serde_json::from_slice(&sample.payload().to_bytes()).map_err(|e| err(format!("bad answer: {e}"))),
-        Err(e) => Err(err(String::from_utf8_lossy(&e.payload().to_bytes()).into_owned())),
-    }
+    query_json(session, key, Some(payload), timeout).await
 }

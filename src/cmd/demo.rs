@@ -7,8 +7,7 @@
 //! demo (a synthetic picture that does not change), and `--dry-run` plans on it and sends
 //! nothing.
 
-use super::organize::{OrganizeArgs, RobotKind, organize, print_summary};
-use super::strategies::SourceArgs;
+use super::organize::{OrganizeArgs, organize, print_summary};
 use agdo_core::planner::RunOutcome;
 use agdo_core::synth::{SynthConfig, generate_view, write_frame_dir};
 use anyhow::{Context, Result};
@@ -80,33 +79,20 @@ pub fn synth_scene(category: &str, seed: u64, scale: f64, dir: &Path) -> Result<
 }
 
 /// The organize arguments of one demo run.
-pub fn demo_run_args(category: &str, plugin: &str, weights: Option<PathBuf>, out: PathBuf, seed: u64) -> OrganizeArgs {
-    OrganizeArgs {
+pub fn demo_run_args(
+    category: &str,
+    plugin: &str,
+    weights: Option<PathBuf>,
+    out: PathBuf,
+    seed: u64,
+) -> Result<OrganizeArgs> {
+    Ok(OrganizeArgs {
         category: Some(category.to_owned()),
         plugin: plugin.to_owned(),
         weights,
-        script: None,
-        precision: agdo_core::Precision::Fp32,
-        plugin_options: Vec::new(),
-        frame: None,
-        camera: None,
-        world: true,
         seed,
-        randomise: false,
-        scale: None,
-        calibration: None,
-        grasp_min_width: 0.0006,
-        settle_timeout: 60.0,
-        state_timeout_ms: 300,
-        robot: RobotKind::Sim,
-        zenoh: None,
-        confirm: false,
-        dry_run: false,
-        out: Some(out),
-        sim_speedup: 8.0,
-        source: SourceArgs { strategies: None },
-        ui: Default::default(),
-    }
+        ..OrganizeArgs::defaults(out)?
+    })
 }
 
 pub fn run(args: DemoArgs) -> Result<ExitCode> {
@@ -116,7 +102,7 @@ pub fn run(args: DemoArgs) -> Result<ExitCode> {
         let last = i + 1 == args.categories.len();
         let scene_dir = args.out.join(category);
         let mut organize_args =
-            demo_run_args(category, &args.plugin, args.weights.clone(), scene_dir.join("run"), args.seed);
+            demo_run_args(category, &args.plugin, args.weights.clone(), scene_dir.join("run"), args.seed)?;
         organize_args.ui = crate::console::UiArgs { ui: args.ui.ui, ui_hold: if last { args.ui.ui_hold } else { 0.0 } };
         if args.still || args.dry_run {
             let (frame, calibration) = synth_scene(category, args.seed, args.scale, &scene_dir)?;

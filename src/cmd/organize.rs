@@ -251,6 +251,22 @@ pub struct RunResult {
     pub world: Option<agdo_robots::world::WorldState>,
 }
 
+impl OrganizeArgs {
+    /// What `agdo organize --world` takes when nothing else is given (the command line's own
+    /// defaults), writing to `out`; callers set what differs.
+    pub fn defaults(out: PathBuf) -> Result<Self> {
+        #[derive(clap::Parser)]
+        struct Line {
+            #[command(flatten)]
+            args: OrganizeArgs,
+        }
+        let mut args =
+            <Line as clap::Parser>::try_parse_from(["organize", "--world"]).context("the organize defaults")?.args;
+        args.out = Some(out);
+        Ok(args)
+    }
+}
+
 /// Run `agdo organize` with parsed arguments; the category must already be chosen. With
 /// `recorded`, frames come from that run directory instead (`agdo replay`); with `console`,
 /// the run is shown live there (and its confirm gate and stop button act on it).

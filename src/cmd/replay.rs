@@ -8,7 +8,7 @@
 //! refused naming the file. Weights and scripts the record names are never opened from the
 //! record: pass them with `--weights` / `--script` (their hashes are compared with the record).
 
-use super::organize::{OrganizeArgs, RobotKind, organize, print_summary};
+use super::organize::{OrganizeArgs, organize, print_summary};
 use super::strategies::SourceArgs;
 use agdo_core::confine::{self, Origin};
 use agdo_core::record;
@@ -141,31 +141,18 @@ pub fn run(args: ReplayArgs) -> Result<ExitCode> {
         plugin,
         weights,
         script,
-        precision: agdo_core::Precision::Fp32,
         plugin_options: if args.plugin.is_some() {
             Vec::new()
         } else {
             serde_json::from_value(config["plugin_options"].clone()).unwrap_or_default()
         },
-        frame: None,
-        camera: None,
         world: false,
         seed: 0,
-        randomise: false,
-        scale: None,
         calibration: Some(calibration),
-        grasp_min_width: 0.0006,
-        settle_timeout: 60.0,
-        state_timeout_ms: 300,
-        robot: RobotKind::Sim,
-        zenoh: None,
-        confirm: false,
-        dry_run: false,
-        out: Some(out),
-        sim_speedup: 8.0,
-        ui: Default::default(),
         source: args.source.clone(),
+        ..OrganizeArgs::defaults(out)?
     };
+
     let result = organize(&organize_args, &category, Some(&args.run_dir), None)?;
     print_summary(&result);
     let replayed = record::read_jsonl(&result.run_dir.join("record.jsonl"))?;
