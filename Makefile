@@ -7,7 +7,7 @@ export LIBTORCH ?= $(AGDO_CACHE)/libtorch
 export AGDO_PYTHON ?= $(AGDO_CACHE)/venv/bin/python
 CARGO ?= cargo
 
-.PHONY: setup build run test lint
+.PHONY: setup build run test test-avx2 lint
 setup:
 	@tools/setup.sh
 
@@ -17,9 +17,13 @@ build: setup
 run: build
 	target/release/agdo demo --out runs/demo
 
+# Every part runs even when an earlier one fails; the end names the parts that failed.
 test: setup
-	$(CARGO) test --release --workspace
-	$(CARGO) test --release -p agdo-robots --features tls --test tls --test roles
+	@CARGO=$(CARGO) tools/test.sh
+
+# The whole suite as on a CPU with AVX2 only (no AVX-512, no AMX): libtorch and oneDNN capped.
+test-avx2: setup
+	@CARGO=$(CARGO) tools/test.sh --avx2
 
 lint: setup
 	$(CARGO) fmt --all -- --check

@@ -9,3 +9,17 @@ pub fn registry() -> PluginRegistry {
     agdo_robots::remote::register(&mut registry);
     registry
 }
+
+/// Build the named plugin and say on standard error which precision a learned one computes in
+/// (and why: `--precision auto` takes bf16 only where the CPU has native bf16 matrix support).
+pub fn create(
+    name: &str,
+    cfg: &agdo_core::PluginConfig,
+) -> Result<Box<dyn agdo_core::GroundingPlugin>, agdo_core::GroundingError> {
+    let plugin = registry().create(name, cfg)?;
+    if let Some((precision, why)) = plugin.precision() {
+        tracing::info!(plugin = name, %precision, %why, "precision");
+        eprintln!("{name}: computing in {precision} ({why})");
+    }
+    Ok(plugin)
+}

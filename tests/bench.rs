@@ -21,6 +21,8 @@ fn bench_ground_reports_every_case_against_the_reference() {
         "--threads",
         "1",
         "--reference",
+        "--precision",
+        "fp32,bf16",
         "--json",
         json.to_str().unwrap(),
     ]);
@@ -32,9 +34,21 @@ fn bench_ground_reports_every_case_against_the_reference() {
     for key in ["load_ms", "peak_rss_mb", "reference_ms_median"] {
         assert!(r[key].as_f64().is_some_and(|v| v > 0.0), "{key}: {}", r[key]);
     }
+    // A peak was measured for each precision (how fast is the CPU's business: an AVX2-only
+    // CPU emulates bf16 far below its fp32 rate), with the probe or step that reached it.
     for p in ["fp32", "bf16"] {
-        assert!(r["matmul_peak_gflops"][p].as_f64().is_some_and(|v| v > 1.0), "{p} peak");
+        assert!(r["matmul_peak_gflops"][p].as_f64().is_some_and(|v| v > 0.0), "{p} peak");
+        assert!(r["peak_source"][p].as_str().is_some_and(|s| !s.is_empty()), "{p} peak source");
     }
+    // The CPU is named with the instruction set libtorch dispatches to.
+    assert!(r["cpu"]["model"].as_str().is_some_and(|m| !m.is_empty()));
+    assert!(
+        ["avx512", "avx2", "default"].contains(&r["cpu"]["aten_capability"].as_str().unwrap_or("")),
+        "{}",
+        r["cpu"]
+    );
+    let auto = if r["cpu"]["native_bf16"].as_bool().unwrap() { "bf16" } else { "fp32" };
+    assert!(r["precision_auto"].as_str().unwrap().starts_with(auto), "{}", r["precision_auto"]);
     let cases = r["cases"].as_array().unwrap();
     let shape: Vec<(&str, u64)> =
         cases.iter().map(|c| (c["precision"].as_str().unwrap(), c["prompts"].as_u64().unwrap())).collect();
@@ -44,6 +58,7 @@ fn bench_ground_reports_every_case_against_the_reference() {
             assert!(c[key].as_f64().is_some_and(|v| v > 0.0), "{key}: {c}");
         }
         assert!(c["step_ms_p90"].as_f64() >= c["step_ms_median"].as_f64());
+        assert!(c["percent_of_peak"].as_f64().is_some_and(|v| v <= 100.0 + 1e-9), "above the peak: {c}");
     }
     // Fifteen prompts cost more than one.
     assert!(cases[1]["gflop"].as_f64() > cases[0]["gflop"].as_f64());

@@ -10,7 +10,9 @@
 //! the same fused map as the reference gives with those keypoints.
 
 use crate::common::{agdo, python, repo, text};
-use agdo_core::{Affordance, Frame, GroundingError, GroundingPlugin, Heatmap, PluginConfig, Precision, metrics};
+use agdo_core::{
+    Affordance, Frame, GroundingError, GroundingPlugin, Heatmap, PluginConfig, Precision, PrecisionChoice, metrics,
+};
 use agdo_plugins::learned::LearnedPlugin;
 use agdo_plugins::models::model::TRAINABLE_PREFIXES;
 use agdo_plugins::models::oekfm::{self, OekfmInput, OrbParams};
@@ -65,7 +67,8 @@ fn weights(kind: ModelKind) -> PathBuf {
 }
 
 fn plugin(kind: ModelKind, precision: Precision, no_oekfm: bool) -> LearnedPlugin {
-    let cfg = PluginConfig { weights: Some(weights(kind)), precision, no_oekfm, ..Default::default() };
+    let cfg =
+        PluginConfig { weights: Some(weights(kind)), precision: precision.into(), no_oekfm, ..Default::default() };
     LearnedPlugin::from_config(kind, &cfg).unwrap()
 }
 
@@ -339,10 +342,18 @@ fn random_models_save_and_reload_with_every_name() {
     let frame = Frame::rgb_only(6, image("image"));
     let prompts = &vocabulary()[3..6];
     let in_memory = LearnedPlugin::from_model(model, false).unwrap().ground(&frame, prompts).unwrap();
-    let cfg = PluginConfig { weights: Some(path), no_oekfm: true, ..Default::default() };
+    let cfg =
+        PluginConfig { weights: Some(path), no_oekfm: true, precision: PrecisionChoice::Fp32, ..Default::default() };
     let reloaded = LearnedPlugin::from_config(ModelKind::OsAgdo, &cfg).unwrap().ground(&frame, prompts).unwrap();
+    // The reloaded weights are the same numbers, but memory-mapped at another alignment, so
+    // libtorch may block and vectorise the products differently and sum in another order: the
+    // maps agree to fp32 rounding, not bit for bit (on an AVX2 EPYC they differ every time).
+    // TOLERANCE (1e-5 on maps in [0, 1]) is the bound the reference parity uses: a product of
+    // K <= 3072 fp32 terms reordered moves by about sqrt(K) * 6e-8 = 3e-6 of its magnitude.
     for (a, b) in in_memory.iter().zip(&reloaded) {
-        assert_eq!(a.heatmap, b.heatmap, "{} differs after save and load", a.prompt);
+        let d = max_abs_diff(&a.heatmap, &to_tensor(&b.heatmap));
+        assert!(d < TOLERANCE, "{} differs after save and load by {d:e}", a.prompt);
+        assert!(a.heatmap.max() > 0.0, "{}: an empty map proves nothing", a.prompt);
     }
 }
 
@@ -370,11 +381,14 @@ fn agdo_ground_writes_raw_heatmaps_and_overlays() {
         "--overlay",
         overlay.to_str().unwrap(),
         "--no-oekfm",
+        "--precision",
+        "fp32",
     ];
     let out = agdo(&args);
     let (stdout, stderr) = text(&out);
     assert!(out.status.success(), "{stdout}\n{stderr}");
     println!("{stdout}");
+    assert!(stderr.contains("os-agdo: computing in fp32 (fp32 as asked)"), "{stderr}");
     let reference = expected("os-agdo.raw");
     for (name, channel) in [("grasp_sleeve", 4), ("hang", 6)] {
         let map = Heatmap::read_npy(&dir.path().join(format!("heat-{name}.npy"))).unwrap();
@@ -382,6 +396,13 @@ fn agdo_ground_writes_raw_heatmaps_and_overlays() {
         let picture = image::open(dir.path().join(format!("overlay-{name}.png"))).unwrap();
         assert_eq!((picture.width(), picture.height()), (224, 224));
     }
+    // Without --precision the CPU decides, and says how.
+    let auto = agdo(&args[..args.len() - 2]);
+    let (_, auto_err) = text(&auto);
+    assert!(auto.status.success(), "{auto_err}");
+    let native = agdo_plugins::cpu::this_cpu().native_bf16;
+    let want = if native { "computing in bf16 (auto: bf16" } else { "computing in fp32 (auto: fp32" };
+    assert!(auto_err.contains(want), "{auto_err}");
     let bad = agdo(&[
         "ground",
         "--plugin",
@@ -401,7 +422,11 @@ fn agdo_ground_writes_raw_heatmaps_and_overlays() {
 fn released_orb_mode_matches_opencv_and_the_reference_fusion() {
     let photo = image("image");
     let cfg = |mode: &str| {
-        let mut c = PluginConfig { weights: Some(weights(ModelKind::OsAgdo)), ..Default::default() };
+        let mut c = PluginConfig {
+            weights: Some(weights(ModelKind::OsAgdo)),
+            precision: PrecisionChoice::Fp32,
+            ..Default::default()
+        };
         c.options.insert("oekfm_input".into(), mode.into());
         c
     };
@@ -483,4 +508,23 @@ fn fp32_weights_are_mapped_and_bf16_converted_once() {
     assert_eq!(full.weights_hash(), Some(want.as_str()));
     let p = plugin(ModelKind::OsAgdo, Precision::Bf16, false);
     assert_eq!(GroundingPlugin::weights_hash(&p), Some(want));
+}
+
+#[test]
+fn cpu_detection_agrees_with_libtorch() {
+    // The Python torch of the virtualenv is the same libtorch build; it reads the same
+    // environment caps (ATEN_CPU_CAPABILITY, ONEDNN_MAX_CPU_ISA) this process does.
+    let cpu = agdo_plugins::cpu::this_cpu();
+    let out = run_python(&[
+        "-c",
+        "import torch; print(torch.backends.cpu.get_cpu_capability()); print(torch.ops.mkldnn._is_mkldnn_bf16_supported())",
+    ]);
+    let mut lines = out.lines();
+    let capability = lines.next().unwrap_or_default().to_ascii_lowercase();
+    let mkldnn_bf16 = lines.next() == Some("True");
+    println!("{}; libtorch: {capability}, oneDNN bf16 {mkldnn_bf16}", cpu.describe());
+    assert_eq!(capability, cpu.aten_capability, "ATen's dispatch");
+    if cpu.native_bf16 {
+        assert!(mkldnn_bf16, "bf16 taken as native where libtorch's oneDNN has no bf16");
+    }
 }

@@ -12,7 +12,7 @@ use crate::common::{agdo, python, repo, text};
 use agdo_core::dataset::Dataset;
 use agdo_core::synth::{SynthConfig, write_dataset};
 use agdo_core::vocab::AGDDO15_AFFORDANCES;
-use agdo_core::{Frame, GroundingPlugin, PluginConfig, Precision, metrics};
+use agdo_core::{Frame, GroundingPlugin, PluginConfig, Precision, PrecisionChoice, metrics};
 use agdo_plugins::learned::LearnedPlugin;
 use agdo_plugins::models::weights::WeightFile;
 use agdo_plugins::models::{GroundingModel, ModelConfig, ModelKind};
@@ -273,15 +273,27 @@ fn fixed_recipe_trains_defosem_and_meta_net_and_published_does_not() {
 fn eval_json_matches_metrics_computed_directly() {
     let f = fixture();
     let out_dir = f.root.join("eval");
-    let out =
-        agdo(&["eval", "--plugin", "os-agdo", "--weights", s(&f.best()), "--data", s(&f.data()), "--out", s(&out_dir)]);
+    // In fp32, the precision training scores its checkpoints in.
+    let out = agdo(&[
+        "eval",
+        "--plugin",
+        "os-agdo",
+        "--weights",
+        s(&f.best()),
+        "--data",
+        s(&f.data()),
+        "--out",
+        s(&out_dir),
+        "--precision",
+        "fp32",
+    ]);
     let (stdout, stderr) = text(&out);
     assert!(out.status.success(), "agdo eval failed:\n{stdout}\n{stderr}");
     assert!(stdout.contains("-- per affordance") && stdout.contains("-- per object"), "{stdout}");
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("eval.json")).unwrap()).unwrap();
 
     let dataset = Dataset::open(&f.data()).unwrap();
-    let cfg = PluginConfig { weights: Some(f.best()), ..Default::default() };
+    let cfg = PluginConfig { weights: Some(f.best()), precision: PrecisionChoice::Fp32, ..Default::default() };
     let plugin = LearnedPlugin::from_config(ModelKind::OsAgdo, &cfg).unwrap();
     let samples = report["samples"].as_array().unwrap();
     assert_eq!(samples.len(), dataset.test.len());
@@ -321,7 +333,19 @@ fn compare_writes_a_self_contained_report() {
     let f = fixture();
     let out_dir = f.root.join("compare");
     let b = format!("os-agdo:{}", s(&f.best()));
-    let out = agdo(&["compare", "--a", "heuristic:", "--b", &b, "--data", s(&f.data()), "--out", s(&out_dir)]);
+    let out = agdo(&[
+        "compare",
+        "--a",
+        "heuristic:",
+        "--b",
+        &b,
+        "--data",
+        s(&f.data()),
+        "--out",
+        s(&out_dir),
+        "--precision",
+        "fp32",
+    ]);
     let (stdout, stderr) = text(&out);
     assert!(out.status.success(), "agdo compare failed:\n{stdout}\n{stderr}");
     let dataset = Dataset::open(&f.data()).unwrap();

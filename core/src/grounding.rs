@@ -24,13 +24,28 @@ pub enum GroundingError {
     Backend { plugin: String, reason: String },
 }
 
-/// Numeric precision of a learned model.
+/// Numeric precision a learned model computes in.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
     #[default]
     Fp32,
     Bf16,
+}
+
+impl Precision {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Fp32 => "fp32",
+            Self::Bf16 => "bf16",
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
 }
 
 impl std::str::FromStr for Precision {
@@ -44,6 +59,63 @@ impl std::str::FromStr for Precision {
     }
 }
 
+/// The precision asked for: `auto` lets the plugin pick what the hardware computes fastest
+/// without emulation (bf16 only where the CPU has native bf16 matrix support).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PrecisionChoice {
+    #[default]
+    Auto,
+    Fp32,
+    Bf16,
+}
+
+impl PrecisionChoice {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Auto => "auto",
+            Self::Fp32 => "fp32",
+            Self::Bf16 => "bf16",
+        }
+    }
+
+    /// The precision asked for outright (`None` for `auto`).
+    pub fn fixed(self) -> Option<Precision> {
+        match self {
+            Self::Auto => None,
+            Self::Fp32 => Some(Precision::Fp32),
+            Self::Bf16 => Some(Precision::Bf16),
+        }
+    }
+}
+
+impl From<Precision> for PrecisionChoice {
+    fn from(p: Precision) -> Self {
+        match p {
+            Precision::Fp32 => Self::Fp32,
+            Precision::Bf16 => Self::Bf16,
+        }
+    }
+}
+
+impl std::fmt::Display for PrecisionChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for PrecisionChoice {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(Self::Auto),
+            "fp32" => Ok(Self::Fp32),
+            "bf16" => Ok(Self::Bf16),
+            other => Err(format!("unknown precision `{other}` (expected auto, fp32 or bf16)")),
+        }
+    }
+}
+
 /// Typed configuration handed to a plugin constructor.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct PluginConfig {
@@ -51,7 +123,8 @@ pub struct PluginConfig {
     pub weights: Option<PathBuf>,
     /// Script file of the scripted plugin.
     pub script: Option<PathBuf>,
-    pub precision: Precision,
+    /// Precision asked of a learned model (`auto`: bf16 only on native bf16 hardware).
+    pub precision: PrecisionChoice,
     /// Compute device, e.g. `cpu` or `cuda`.
     pub device: Option<String>,
     /// Turn off keypoint refinement (OEKFM) in OS-AGDO.
@@ -84,6 +157,12 @@ pub trait GroundingPlugin: Send + Sync {
 
     /// A stable hash of the weights or script behind the answers, for provenance.
     fn weights_hash(&self) -> Option<String> {
+        None
+    }
+
+    /// The precision a learned model computes in and why it was chosen, for the run record
+    /// (`None` for plugins without one).
+    fn precision(&self) -> Option<(Precision, String)> {
         None
     }
 

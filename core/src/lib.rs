@@ -29,7 +29,9 @@ pub mod weights;
 pub mod world;
 
 pub use frame::{DepthImage, Frame, FrameReadError, Intrinsics};
-pub use grounding::{Grounding, GroundingError, GroundingPlugin, PluginConfig, PluginRegistry, Precision};
+pub use grounding::{
+    Grounding, GroundingError, GroundingPlugin, PluginConfig, PluginRegistry, Precision, PrecisionChoice,
+};
 pub use heatmap::{Heatmap, HeatmapSummary};
 pub use ids::{Affordance, Arm, Category, IdError, StepId};
 pub use strategy::{Action, Arms, Plan, Step, Strategy, StrategyError};

@@ -13,7 +13,10 @@ use crate::models::oekfm::{self, OekfmInput, OrbParams};
 use crate::models::preprocess;
 use crate::models::weights::WeightsHash;
 use crate::models::{GroundingModel, ModelError, ModelKind, StageTimes, VisualFeatures};
-use agdo_core::{Affordance, Frame, Grounding, GroundingError, GroundingPlugin, Heatmap, PluginConfig, PluginRegistry};
+use agdo_core::{
+    Affordance, Frame, Grounding, GroundingError, GroundingPlugin, Heatmap, PluginConfig, PluginRegistry, Precision,
+    PrecisionChoice,
+};
 use std::sync::Mutex;
 use tch::{Device, Kind, Tensor};
 
@@ -117,6 +120,8 @@ pub struct LearnedPlugin {
     use_oekfm: bool,
     orb: OrbParams,
     oekfm_input: OekfmInput,
+    precision: Precision,
+    precision_reason: String,
     state: Mutex<State>,
 }
 
@@ -134,7 +139,12 @@ impl LearnedPlugin {
             |reason: String| GroundingError::Weights { plugin: plugin.clone(), path: path.clone(), reason };
         let device = parse_device(cfg.device.as_deref())
             .map_err(|reason| GroundingError::Backend { plugin: plugin.clone(), reason })?;
-        let model = GroundingModel::load(path, device, cfg.precision).map_err(|e| weights_err(e.to_string()))?;
+        let resolved = resolve_precision(cfg.precision, device);
+        if let Some(w) = &resolved.warning {
+            tracing::warn!(plugin = %plugin, "{w}");
+        }
+        tracing::info!(plugin = %plugin, precision = %resolved.precision, reason = %resolved.reason, "precision");
+        let model = GroundingModel::load(path, device, resolved.precision).map_err(|e| weights_err(e.to_string()))?;
         if model.kind() != kind {
             return Err(weights_err(format!("holds a `{}` model, not `{}`", model.kind().name(), kind.name())));
         }
@@ -150,6 +160,7 @@ impl LearnedPlugin {
             None => OekfmInput::Photo,
         };
         let mut plugin = Self::from_model(model, !cfg.no_oekfm).map_err(|e| weights_err(e.to_string()))?;
+        plugin.precision_reason = resolved.reason;
         plugin.orb = orb;
         plugin.oekfm_input = oekfm_input;
         Ok(plugin)
@@ -169,6 +180,8 @@ impl LearnedPlugin {
             use_oekfm: use_oekfm && model.kind() == ModelKind::OsAgdo,
             orb: OrbParams::default(),
             oekfm_input: OekfmInput::Photo,
+            precision: model.precision(),
+            precision_reason: format!("{} (a model in memory)", model.precision()),
             state: Mutex::new(State { model, frame: None, ooal_text: None, fixed_keypoints: None, times: None }),
         })
     }
@@ -341,5 +354,22 @@ impl GroundingPlugin for LearnedPlugin {
 
     fn weights_hash(&self) -> Option<String> {
         self.weights_hash.as_ref().and_then(|h| h.get()).map(str::to_owned)
+    }
+
+    fn precision(&self) -> Option<(Precision, String)> {
+        Some((self.precision, self.precision_reason.clone()))
+    }
+}
+
+/// The precision to compute in on `device`: on a CPU as [`crate::cpu::CpuInfo::resolve`]
+/// says; on a CUDA device `auto` takes bf16 (native on every GPU since Ampere).
+pub fn resolve_precision(choice: PrecisionChoice, device: Device) -> crate::cpu::Resolved {
+    match device {
+        Device::Cpu => crate::cpu::this_cpu().resolve(choice),
+        _ => {
+            let precision = choice.fixed().unwrap_or(Precision::Bf16);
+            let how = if choice == PrecisionChoice::Auto { "auto" } else { "as asked" };
+            crate::cpu::Resolved { precision, reason: format!("{precision} on the GPU ({how})"), warning: None }
+        }
     }
 }

@@ -4,6 +4,7 @@
 
 use agdo_core::PluginRegistry;
 
+pub mod cpu;
 pub mod heuristic;
 pub mod learned;
 pub mod models;

@@ -37,6 +37,10 @@ pub struct CompareArgs {
     /// Compute device for learned plugins: cpu, cuda or cuda:N.
     #[arg(long)]
     pub device: Option<String>,
+    /// Numeric precision of learned plugins: auto (bf16 where the CPU has native bf16 matrix
+    /// support, else fp32), fp32 or bf16.
+    #[arg(long, default_value = "auto")]
+    pub precision: agdo_core::PrecisionChoice,
 }
 
 /// One side-by-side picture and what it shows.
@@ -188,8 +192,8 @@ pub fn run(args: CompareArgs) -> Result<ExitCode> {
     let spec_a = PluginSpec::parse(&args.a).context("--a")?;
     let spec_b = PluginSpec::parse(&args.b).context("--b")?;
     let dataset = Dataset::open(&args.data).with_context(|| format!("opening data set {}", args.data.display()))?;
-    let plugin_a = create_plugin(&spec_a, args.device.as_deref(), false).context("plugin A")?;
-    let plugin_b = create_plugin(&spec_b, args.device.as_deref(), false).context("plugin B")?;
+    let plugin_a = create_plugin(&spec_a, args.device.as_deref(), args.precision, false).context("plugin A")?;
+    let plugin_b = create_plugin(&spec_b, args.device.as_deref(), args.precision, false).context("plugin B")?;
     let pairs_dir = args.out.join("pairs");
     std::fs::create_dir_all(&pairs_dir).with_context(|| format!("creating {}", pairs_dir.display()))?;
 

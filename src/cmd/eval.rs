@@ -9,7 +9,7 @@
 use agdo_core::dataset::{Dataset, TestEntry};
 use agdo_core::eval::{self, EvalReport, GroupScore, SampleScore};
 use agdo_core::overlay::heatmap_overlay;
-use agdo_core::{GroundingPlugin, Heatmap, PluginConfig, Precision};
+use agdo_core::{GroundingPlugin, Heatmap, PluginConfig, PrecisionChoice};
 use agdo_plugins::models::{ModelKind, OekfmInput};
 use anyhow::{Context, Result, anyhow};
 use clap::Args;
@@ -45,6 +45,10 @@ pub struct EvalArgs {
     /// Compute device: cpu, cuda or cuda:N.
     #[arg(long)]
     pub device: Option<String>,
+    /// Numeric precision: auto (bf16 where the CPU has native bf16 matrix support, AMX or
+    /// AVX512_BF16, else fp32), fp32 or bf16.
+    #[arg(long, default_value = "auto")]
+    pub precision: PrecisionChoice,
 }
 
 /// A plugin and its weights as written on the command line: `NAME:WEIGHTS`, `NAME:` or
@@ -78,26 +82,32 @@ impl PluginSpec {
 }
 
 /// Build a plugin from the binary's registry.
-pub fn create_plugin(spec: &PluginSpec, device: Option<&str>, no_oekfm: bool) -> Result<Box<dyn GroundingPlugin>> {
-    create_plugin_with(spec, device, no_oekfm, BTreeMap::new())
+pub fn create_plugin(
+    spec: &PluginSpec,
+    device: Option<&str>,
+    precision: PrecisionChoice,
+    no_oekfm: bool,
+) -> Result<Box<dyn GroundingPlugin>> {
+    create_plugin_with(spec, device, precision, no_oekfm, BTreeMap::new())
 }
 
 /// [`create_plugin`] with plugin options (e.g. `oekfm_input`).
 pub fn create_plugin_with(
     spec: &PluginSpec,
     device: Option<&str>,
+    precision: PrecisionChoice,
     no_oekfm: bool,
     options: BTreeMap<String, String>,
 ) -> Result<Box<dyn GroundingPlugin>> {
     let cfg = PluginConfig {
         weights: spec.weights.clone(),
-        precision: Precision::Fp32,
+        precision,
         device: device.map(str::to_owned),
         no_oekfm,
         options,
         ..Default::default()
     };
-    crate::plugins::registry().create(&spec.name, &cfg).with_context(|| format!("creating plugin `{}`", spec.name))
+    crate::plugins::create(&spec.name, &cfg).with_context(|| format!("creating plugin `{}`", spec.name))
 }
 
 /// A progress bar over the test images.
@@ -196,7 +206,7 @@ pub fn run(args: EvalArgs) -> Result<ExitCode> {
     // Only OS-AGDO has OEKFM; the mode is recorded in eval.json where it applies.
     let oekfm_input = (spec.name == ModelKind::OsAgdo.name() && !args.no_oekfm).then_some(args.oekfm_input);
     let options = oekfm_input.iter().map(|m| ("oekfm_input".to_owned(), m.name().to_owned())).collect();
-    let plugin = create_plugin_with(&spec, args.device.as_deref(), args.no_oekfm, options)?;
+    let plugin = create_plugin_with(&spec, args.device.as_deref(), args.precision, args.no_oekfm, options)?;
     let bar = image_bar(dataset.test.len());
     let started = std::time::Instant::now();
     let report = eval::evaluate_plugin(plugin.as_ref(), &dataset, |p| {

@@ -4,7 +4,7 @@
 //! `--overlay` the photo with the map in a colour map and the peak marked. With several
 //! prompts each file gets the prompt in its name.
 
-use agdo_core::{Affordance, Frame, Heatmap, PluginConfig, Precision};
+use agdo_core::{Affordance, Frame, Heatmap, PluginConfig, PrecisionChoice};
 use agdo_plugins::models::{ModelKind, OekfmInput};
 use anyhow::{Context, Result};
 use clap::Args;
@@ -38,9 +38,10 @@ pub struct GroundArgs {
     /// 255 cast to uint8, as the released code did).
     #[arg(long, default_value = "photo")]
     pub oekfm_input: OekfmInput,
-    /// Numeric precision: fp32 or bf16.
-    #[arg(long, default_value = "fp32")]
-    pub precision: Precision,
+    /// Numeric precision: auto (bf16 where the CPU has native bf16 matrix support, AMX or
+    /// AVX512_BF16, else fp32), fp32 or bf16.
+    #[arg(long, default_value = "auto")]
+    pub precision: PrecisionChoice,
     /// Compute device: cpu, cuda or cuda:N.
     #[arg(long)]
     pub device: Option<String>,
@@ -75,7 +76,7 @@ pub fn run(args: GroundArgs) -> Result<ExitCode> {
     spinner.enable_steady_tick(std::time::Duration::from_millis(120));
     spinner.set_message(format!("loading {}", args.plugin));
     let started = std::time::Instant::now();
-    let plugin = crate::plugins::registry().create(&args.plugin, &cfg)?;
+    let plugin = crate::plugins::create(&args.plugin, &cfg)?;
     let loaded = started.elapsed();
     spinner.set_message(format!("grounding {} prompt(s)", prompts.len()));
     let frame = Frame::rgb_only(0, rgb);

@@ -15,7 +15,7 @@ use agdo_core::geometry::Calibration;
 use agdo_core::grasp::GraspParams;
 use agdo_core::planner::{FrameSource, Planner, RunOutcome, RunSummary};
 use agdo_core::record::RunRecorder;
-use agdo_core::{GroundingPlugin, PluginConfig, Precision};
+use agdo_core::{GroundingPlugin, PluginConfig, PrecisionChoice};
 use agdo_robots::SafetyEnvelope;
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
@@ -46,8 +46,10 @@ pub struct OrganizeArgs {
     /// Script of the scripted plugin.
     #[arg(long)]
     pub script: Option<PathBuf>,
-    #[arg(long, default_value = "fp32")]
-    pub precision: Precision,
+    /// Numeric precision: auto (bf16 where the CPU has native bf16 matrix support, AMX or
+    /// AVX512_BF16, else fp32), fp32 or bf16.
+    #[arg(long, default_value = "auto")]
+    pub precision: PrecisionChoice,
     /// Plugin-specific setting `key=value` (e.g. `key=agdo/ground` and `connect=tcp/host:7447`
     /// for the `remote` plugin); repeatable.
     #[arg(long = "plugin-option", value_name = "KEY=VALUE", value_parser = parse_option)]
@@ -163,11 +165,10 @@ pub fn make_plugin(
     name: &str,
     weights: Option<&Path>,
     script: Option<&Path>,
-    precision: Precision,
+    precision: PrecisionChoice,
     category: &str,
     options: &[(String, String)],
 ) -> Result<(Box<dyn GroundingPlugin>, Option<String>)> {
-    let registry = crate::plugins::registry();
     let learned = matches!(name, "os-agdo" | "ooal");
     let missing = match weights {
         None => Some("no --weights given".to_owned()),
@@ -191,7 +192,7 @@ pub fn make_plugin(
         options: options.iter().cloned().collect(),
         ..Default::default()
     };
-    let plugin = registry.create(name, &cfg).with_context(|| format!("creating plugin `{name}`"))?;
+    let plugin = crate::plugins::create(name, &cfg).with_context(|| format!("creating plugin `{name}`"))?;
     Ok((plugin, fallback))
 }
 
@@ -407,6 +408,7 @@ pub fn organize(
         "run_config",
         json!({"category": category, "plugin": plugin.name(), "requested_plugin": args.plugin,
                "fallback": fallback, "weights": args.weights.as_ref().map(|w| file_ref(w)),
+               "precision": plugin.precision().map(|(p, why)| json!({"asked": args.precision, "used": p, "why": why})),
                "script": args.script.as_ref().map(|w| file_ref(w)), "plugin_options": args.plugin_options, "frame": args.frame, "camera": args.camera,
                "world": cell.as_ref().map(|c| json!({"scene": c.scene_dir, "seed": args.seed, "randomise": args.randomise,
                    "scale": c.built.scene.object.scale, "vertices": c.built.scene.cloth.vertices.len()})),

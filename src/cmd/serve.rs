@@ -2,7 +2,7 @@
 //! GPU machine answers the grounding queries of a planner that runs next to the robot and
 //! reaches it with the `remote` plugin. Serves until interrupted.
 
-use agdo_core::{PluginConfig, Precision};
+use agdo_core::{PluginConfig, PrecisionChoice};
 use agdo_robots::remote::{self, GroundingServer, ServiceKeys};
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -28,9 +28,10 @@ pub struct ServeArgs {
     /// Compute device: cpu, cuda or cuda:N.
     #[arg(long)]
     pub device: Option<String>,
-    /// Numeric precision: fp32 or bf16.
-    #[arg(long, default_value = "fp32")]
-    pub precision: Precision,
+    /// Numeric precision: auto (bf16 where the CPU has native bf16 matrix support, AMX or
+    /// AVX512_BF16, else fp32), fp32 or bf16.
+    #[arg(long, default_value = "auto")]
+    pub precision: PrecisionChoice,
     /// Skip the OEKFM keypoint refinement (OS-AGDO).
     #[arg(long)]
     pub no_oekfm: bool,
@@ -66,7 +67,7 @@ pub fn run(args: ServeArgs) -> Result<ExitCode> {
     let spinner = indicatif::ProgressBar::new_spinner();
     spinner.enable_steady_tick(Duration::from_millis(120));
     spinner.set_message(format!("loading {}", args.plugin));
-    let plugin = crate::plugins::registry().create(&args.plugin, &cfg).context("building the served plugin")?;
+    let plugin = crate::plugins::create(&args.plugin, &cfg).context("building the served plugin")?;
     let (name, prompts, hash) = (plugin.name().to_owned(), plugin.vocabulary().len(), plugin.weights_hash());
     spinner.set_message("opening the zenoh session");
     let config = remote::session_config(args.zenoh_config.as_deref(), &args.listen, &args.connect)?;

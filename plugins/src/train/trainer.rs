@@ -19,7 +19,7 @@ use crate::models::{GroundingModel, ModelKind, OekfmInput, oekfm};
 use agdo_core::dataset::{CHANNELS, Dataset};
 use agdo_core::eval::{self, EvalReport};
 use agdo_core::vocab::AGDDO15_AFFORDANCES;
-use agdo_core::{PluginConfig, Precision};
+use agdo_core::{PluginConfig, Precision, PrecisionChoice};
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -181,8 +181,13 @@ pub fn trainable_params(model: &GroundingModel, recipe: Recipe) -> Result<Vec<(S
 
 /// Load a checkpoint through the plugin, as `agdo ground` would, and score the test split.
 fn evaluate(path: &Path, dataset: &Dataset, opts: &TrainOptions) -> Result<EvalReport, TrainError> {
-    let mut cfg =
-        PluginConfig { weights: Some(path.to_owned()), device: Some(device_name(opts.device)), ..Default::default() };
+    // Scored in the precision it trains in, so that `agdo eval --precision fp32` repeats it.
+    let mut cfg = PluginConfig {
+        weights: Some(path.to_owned()),
+        device: Some(device_name(opts.device)),
+        precision: PrecisionChoice::Fp32,
+        ..Default::default()
+    };
     cfg.options.insert("orb_features".into(), opts.orb.features.to_string());
     cfg.options.insert("oekfm_input".into(), opts.oekfm_input.name().to_owned());
     let plugin = LearnedPlugin::from_config(opts.kind, &cfg)?;

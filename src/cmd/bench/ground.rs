@@ -1,17 +1,21 @@
 //! `agdo bench ground`: how fast and how big the learned grounding models are on this machine.
 //! It takes a weight file or makes random weights of the real names and shapes (`--size
-//! base|tiny`), measures the matmul peak (2048^3 in fp32 and bf16, best of 8), then loads each
+//! base|tiny`), names the CPU and the instruction set libtorch dispatches to, measures the
+//! matrix-product peak of each precision on it (the best of square products up to 2048^3 and
+//! ViT-B layer shapes, see `measure::matmul_peak`), then loads each
 //! precision in a child process of its own (load time, peak RSS by getrusage) and grounds
 //! `--steps` steps per prompt count, each on a new 640x480 frame so that the visual pass runs
 //! every time. It reports the median and p90 step, the per-stage medians, the GFLOP of the step
-//! and the percentage of the peak reached. With `--reference`, the PyTorch reference of
+//! and the percentage of the peak reached (never above 100: where a model step runs faster
+//! than every probe, the peak is that step's rate and the report says so). `--precision auto`
+//! (the default) times the precision `auto` takes on this CPU. With `--reference`, the PyTorch reference of
 //! `tools/reference/` runs the same weights and frames the way the released code does (fp32
 //! eager, one forward giving every affordance) with the same thread count: the ratio to it and
 //! the parity of the raw maps of the first frame (fp32 max abs difference, bf16 SIM) are added.
 
 mod measure;
 
-use agdo_core::{Affordance, Heatmap, Precision, metrics};
+use agdo_core::{Affordance, Heatmap, Precision, PrecisionChoice, metrics};
 use agdo_plugins::models::config::ModelConfig;
 use agdo_plugins::models::tokenizer::ClipTokenizer;
 use agdo_plugins::models::weights::WeightFile;
@@ -39,9 +43,10 @@ pub struct GroundBenchArgs {
     /// Keep the random weights in this file (else a temporary file, removed at the end).
     #[arg(long, value_name = "FILE")]
     pub keep_weights: Option<PathBuf>,
-    /// Precisions to time, comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "fp32,bf16")]
-    pub precision: Vec<Precision>,
+    /// Precisions to time, comma-separated: auto (what `--precision auto` takes on this
+    /// CPU), fp32, bf16.
+    #[arg(long, value_delimiter = ',', default_value = "auto")]
+    pub precision: Vec<PrecisionChoice>,
     /// Prompt counts to time, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1,15")]
     pub prompts: Vec<usize>,
@@ -117,7 +122,15 @@ struct Report {
     load_ms: f64,
     peak_rss_mb: f64,
     precisions: BTreeMap<String, PrecisionLoad>,
+    /// The CPU, the instruction set libtorch dispatches to, and whether bf16 is native.
+    cpu: agdo_plugins::cpu::CpuInfo,
+    /// What `--precision auto` takes on this CPU, and why.
+    precision_auto: String,
     matmul_peak_gflops: BTreeMap<String, f64>,
+    /// What each peak is: the probe product that reached it, or `model step` where a step of
+    /// the model ran faster than every probe.
+    peak_source: BTreeMap<String, String>,
+    peak_probes: BTreeMap<String, Vec<(String, f64)>>,
     reference_ms_median: Option<f64>,
     reference_ms_p90: Option<f64>,
     reference_gflop: f64,
@@ -126,10 +139,7 @@ struct Report {
 }
 
 fn precision_name(p: Precision) -> &'static str {
-    match p {
-        Precision::Fp32 => "fp32",
-        Precision::Bf16 => "bf16",
-    }
+    p.name()
 }
 
 fn model_kind(name: &str) -> Result<ModelKind> {
@@ -190,17 +200,29 @@ pub fn run(args: GroundBenchArgs) -> Result<ExitCode> {
     let frames = work.path().join("frames.safetensors");
     measure::write_frames(&frames, args.warmup + args.steps + 1)?;
 
-    let mut peaks = BTreeMap::new();
-    for (name, k) in [("fp32", Kind::Float), ("bf16", Kind::BFloat16)] {
-        peaks.insert(name.to_owned(), measure::matmul_peak(k)?);
+    let cpu = agdo_plugins::cpu::this_cpu().clone();
+    let auto = cpu.resolve(PrecisionChoice::Auto);
+    eprintln!("cpu: {}", cpu.describe());
+    let mut precisions_timed: Vec<Precision> = Vec::new();
+    for choice in &args.precision {
+        let p = choice.fixed().unwrap_or(auto.precision);
+        if !precisions_timed.contains(&p) {
+            precisions_timed.push(p);
+        }
     }
-    eprintln!(
-        "matmul 2048^3 on {threads} thread(s): fp32 {:.0} GFLOP/s, bf16 {:.0} GFLOP/s",
-        peaks["fp32"], peaks["bf16"]
-    );
+    let mut peaks = BTreeMap::new();
+    let mut peak_source = BTreeMap::new();
+    let mut peak_probes = BTreeMap::new();
+    for (name, k) in [("fp32", Kind::Float), ("bf16", Kind::BFloat16)] {
+        let peak = measure::matmul_peak(k)?;
+        eprintln!("{name} matrix-product peak on {threads} thread(s): {:.1} GFLOP/s ({})", peak.gflops, peak.probe);
+        peaks.insert(name.to_owned(), peak.gflops);
+        peak_source.insert(name.to_owned(), peak.probe);
+        peak_probes.insert(name.to_owned(), peak.probes);
+    }
 
     let mut children = Vec::new();
-    for &precision in &args.precision {
+    for &precision in &precisions_timed {
         eprintln!("timing {} {} ...", kind.name(), precision_name(precision));
         let parity_out =
             args.reference.then(|| work.path().join(format!("raw_{}.safetensors", precision_name(precision))));
@@ -214,7 +236,7 @@ pub fn run(args: GroundBenchArgs) -> Result<ExitCode> {
     };
     let reference = reference.transpose()?;
 
-    let mut cases = Vec::new();
+    let mut cases: Vec<Case> = Vec::new();
     let mut precisions = BTreeMap::new();
     let mut parity = BTreeMap::new();
     for (child, parity_out) in &children {
@@ -236,7 +258,7 @@ pub fn run(args: GroundBenchArgs) -> Result<ExitCode> {
                 step_ms_median: median,
                 step_ms_p90: p90,
                 gflop,
-                percent_of_peak: 100.0 * gflop / (median * 1e-3) / peaks[name],
+                percent_of_peak: gflop / (median * 1e-3),
                 ratio_to_reference: reference.as_ref().map(|r| median / r.median),
                 stages_ms: c.stages_ms,
             });
@@ -244,6 +266,24 @@ pub fn run(args: GroundBenchArgs) -> Result<ExitCode> {
         if let (Some(r), Some(path)) = (&reference, parity_out) {
             parity.insert(name.to_owned(), compare_maps(&measure::read_raw(path)?, &r.maps)?);
         }
+    }
+    // `percent_of_peak` holds the rate so far; a step faster than every probe is the peak.
+    for c in &cases {
+        let name = precision_name(c.precision);
+        if let Some(peak) = peaks.get_mut(name)
+            && c.percent_of_peak > *peak
+        {
+            eprintln!(
+                "note: the {name} model step ({} prompts) ran at {:.1} GFLOP/s, faster than every probe ({:.1}); \
+                 it is the {name} peak",
+                c.prompts, c.percent_of_peak, *peak
+            );
+            *peak = c.percent_of_peak;
+            peak_source.insert(name.to_owned(), format!("model step, {} prompts", c.prompts));
+        }
+    }
+    for c in &mut cases {
+        c.percent_of_peak = 100.0 * c.percent_of_peak / peaks[precision_name(c.precision)];
     }
     let report = Report {
         size: if args.weights.is_some() { "file".into() } else { args.size.clone() },
@@ -254,7 +294,11 @@ pub fn run(args: GroundBenchArgs) -> Result<ExitCode> {
         load_ms: children.iter().map(|(c, _)| c.load_ms).fold(0.0, f64::max),
         peak_rss_mb: children.iter().map(|(c, _)| c.peak_rss_mb).fold(0.0, f64::max),
         precisions,
+        precision_auto: format!("{} ({})", auto.precision, auto.reason),
+        cpu,
         matmul_peak_gflops: peaks,
+        peak_source,
+        peak_probes,
         reference_ms_median: reference.as_ref().map(|r| r.median),
         reference_ms_p90: reference.as_ref().map(|r| r.p90),
         reference_gflop: flops::released_flops(&cfg).total,
@@ -390,10 +434,12 @@ fn compare_maps(ours: &[Heatmap], reference: &[Heatmap]) -> Result<Parity> {
 
 fn print_report(r: &Report) {
     println!("{} {} ({}), {} thread(s), {} steps per case", r.model, r.size, r.weights, r.threads, r.steps);
-    println!(
-        "matmul peak 2048^3: fp32 {:.0} GFLOP/s, bf16 {:.0} GFLOP/s",
-        r.matmul_peak_gflops["fp32"], r.matmul_peak_gflops["bf16"]
-    );
+    println!("cpu: {}", r.cpu.describe());
+    println!("precision auto: {}", r.precision_auto);
+    for (name, gflops) in &r.matmul_peak_gflops {
+        let source = r.peak_source.get(name).map(String::as_str).unwrap_or("-");
+        println!("{name} peak: {gflops:.1} GFLOP/s ({source})");
+    }
     for (name, p) in &r.precisions {
         println!(
             "{name}: load {:.0} ms, first step {:.0} ms, peak RSS {:.0} MB",

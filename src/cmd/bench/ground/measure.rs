@@ -97,20 +97,67 @@ fn read_frames(path: &Path) -> Result<Vec<image::RgbImage>> {
         .collect()
 }
 
-/// Best throughput of a 2048^3 matrix product in `kind`, in GFLOP/s.
-pub fn matmul_peak(kind: Kind) -> Result<f64> {
-    let n = 2048i64;
-    let a = Tensor::f_randn([n, n], (Kind::Float, Device::Cpu))?.f_to_kind(kind)?;
-    let b = Tensor::f_randn([n, n], (Kind::Float, Device::Cpu))?.f_to_kind(kind)?;
-    let _warm = a.f_matmul(&b)?;
-    let mut best = f64::INFINITY;
-    for _ in 0..8 {
-        let started = Instant::now();
-        let c = a.f_matmul(&b)?;
-        best = best.min(started.elapsed().as_secs_f64());
-        drop(c);
+/// The best matrix-product throughput measured in one precision.
+#[derive(Debug, Clone, Serialize)]
+pub struct Peak {
+    pub gflops: f64,
+    /// The product that reached it, e.g. `matmul 2048x2048x2048` or `linear 1024x768x3072`.
+    pub probe: String,
+    /// Every probe timed: (name, GFLOP/s); a probe left out was too slow to be worth timing.
+    pub probes: Vec<(String, f64)>,
+}
+
+/// Matrix products the peak is taken over: plain square products (`matmul`, libtorch's `mm`)
+/// and the ViT-B layer shapes as `linear` (bias and all, `addmm`), since libtorch may route
+/// them to different kernels: without native bf16, a bf16 `mm` falls back to a scalar loop
+/// while a bf16 `linear` goes to oneDNN's emulation.
+const PROBES: [(&str, i64, i64, i64); 5] = [
+    ("linear", 1024, 768, 3072),
+    ("linear", 1024, 3072, 768),
+    ("matmul", 512, 512, 512),
+    ("matmul", 1024, 1024, 1024),
+    ("matmul", 2048, 2048, 2048),
+];
+
+/// Best throughput of the probe products in `kind`, in GFLOP/s: each probe timed up to 8
+/// times within about a second; one whose first run suggests more than 3 s a run (a scalar
+/// fallback on a CPU without native support) is left out after the one run.
+pub fn matmul_peak(kind: Kind) -> Result<Peak> {
+    let mut probes = Vec::new();
+    let mut slow_seconds_per_gflop = 0.0f64;
+    for (op, m, k, n) in PROBES {
+        let gflop = 2.0 * (m * k * n) as f64 * 1e-9;
+        if slow_seconds_per_gflop * gflop > 3.0 {
+            continue;
+        }
+        let a = Tensor::f_randn([m, k], (Kind::Float, Device::Cpu))?.f_to_kind(kind)?;
+        let b = Tensor::f_randn([k, n], (Kind::Float, Device::Cpu))?.f_to_kind(kind)?;
+        let (w, bias) = (b.f_transpose(0, 1)?.f_contiguous()?, Tensor::f_zeros([n], (kind, Device::Cpu))?);
+        let run = || -> Result<f64> {
+            let started = Instant::now();
+            let c = if op == "linear" { a.f_linear(&w, Some(&bias))? } else { a.f_matmul(&b)? };
+            drop(c);
+            Ok(started.elapsed().as_secs_f64())
+        };
+        let first = run()?;
+        if op == "matmul" {
+            slow_seconds_per_gflop = slow_seconds_per_gflop.max(first / gflop);
+        }
+        let mut best = first;
+        let repeats = ((1.0 / first.max(1e-6)) as usize).clamp(1, 8);
+        if first < 3.0 {
+            for _ in 0..repeats {
+                best = best.min(run()?);
+            }
+        }
+        probes.push((format!("{op} {m}x{k}x{n}"), gflop / best));
     }
-    Ok(2.0 * (n * n * n) as f64 / best * 1e-9)
+    let (probe, gflops) =
+        probes.iter().cloned().fold((String::new(), 0.0), |acc, (p, g)| if g > acc.1 { (p, g) } else { acc });
+    if gflops <= 0.0 {
+        bail!("no matrix product could be timed in {kind:?}");
+    }
+    Ok(Peak { gflops, probe, probes })
 }
 
 /// Peak resident set size of this process in MB (getrusage).
@@ -148,7 +195,7 @@ pub fn run_child(plan: &ChildPlan<'_>) -> Result<ChildReport> {
     }
     let mut cfg = PluginConfig {
         weights: Some(plan.weights.to_owned()),
-        precision: plan.precision,
+        precision: plan.precision.into(),
         no_oekfm: plan.no_oekfm,
         ..Default::default()
     };
