@@ -266,3 +266,66 @@ fn shorts_are_folded_through_the_franky_sim_rig() {
     assert_eq!(s["success"], true, "{s}");
     assert!(s["measures"]["coverage"].as_f64().unwrap() < 0.65, "{s}");
 }
+
+/// Two busy loops for as long as the guard lives: the machine loaded beside a run.
+struct Load(Vec<std::process::Child>);
+
+impl Load {
+    fn start(n: usize) -> Self {
+        Self(
+            (0..n)
+                .map(|_| {
+                    std::process::Command::new("sh").args(["-c", "while :; do :; done"]).spawn().expect("a busy loop")
+                })
+                .collect(),
+        )
+    }
+}
+
+impl Drop for Load {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+#[test]
+fn a_seeded_world_run_repeats_its_decisions_and_score_under_load_and_replays() {
+    // The same randomised scene twice, the second time with two busy loops on the cores: on
+    // the cell's one clock every grounding, grasp point, command, outcome, the score and the
+    // world's simulated time, steps and frames are the same; only wall-clock figures differ.
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let extra = ["--randomise", "--seed", "4"];
+    let (first, log) = organize_world(a.path(), "shorts", &extra);
+    let (second, loaded_log) = {
+        let _load = Load::start(2);
+        organize_world(b.path(), "shorts", &extra)
+    };
+    assert_eq!(first.iter().find(|e| e["event"] == "run_config").unwrap()["clock"], "lockstep", "{log}");
+    let (ta, tb) = (record::timeless(&first, &a.path().join("run")), record::timeless(&second, &b.path().join("run")));
+    assert_eq!(record::first_difference(&ta, &tb), None, "the loaded run differs:\n{log}\n{loaded_log}");
+    // The comparison is not empty: grasps, commands and a score were compared.
+    let commands: usize = first
+        .iter()
+        .filter(|e| e["event"] == "step_executed")
+        .map(|e| e["detail"]["commands"].as_array().map_or(0, Vec::len))
+        .sum();
+    assert!(commands >= 8, "only {commands} commands compared");
+    assert!(scored(&first)["measures"]["iou"].as_f64().is_some(), "{}", scored(&first));
+    let stats = first.iter().find(|e| e["event"] == "world_stats").unwrap();
+    assert!(stats["steps"].as_u64().unwrap() > 100 && stats["frames"].as_u64().unwrap() > 3, "{stats}");
+    // The stamps are simulated time: the frames grounded on are stamped the same in both runs
+    // relative to the clock's start.
+    let rel = |events: &[Value]| -> Vec<u64> {
+        let start = events.iter().find_map(|e| e["capture"]["stamp_ms"].as_u64()).unwrap();
+        events.iter().filter_map(|e| e["capture"]["stamp_ms"].as_u64()).map(|t| t - start).collect()
+    };
+    assert_eq!(rel(&first), rel(&second));
+    // `agdo replay` of the world run, on its recorded frames, reproduces its decisions.
+    let out =
+        agdo(&["replay", a.path().join("run").to_str().unwrap(), "--out", a.path().join("replay").to_str().unwrap()]);
+    let (stdout, stderr) = text(&out);
+    assert!(out.status.success() && stdout.contains("replay: no differences"), "{stdout}\n{stderr}");
+}

@@ -262,6 +262,69 @@ pub fn recorded_files(events: &[Value]) -> Vec<RecordedFile> {
     out
 }
 
+/// Keys that hold wall-clock figures or stamps (durations, capture stamps, issue times and
+/// deadlines, physics and render wall time): they differ between two runs of one seeded scene
+/// even when every decision is the same.
+pub const TIMING_KEYS: [&str; 9] = [
+    "timings_ms",
+    "elapsed_ms",
+    "waited_ms",
+    "stamp_ms",
+    "stamp",
+    "issued_at_ms",
+    "deadline_ms",
+    "physics_wall_s",
+    "render_s",
+];
+
+/// A run's record without its timings and with its run directory written `<run>`: what two
+/// runs of the same seeded scene, plugin, weights and strategy must agree on exactly (every
+/// grounding and heatmap peak, grasp point, command and outcome, the score and the world's
+/// simulated time, steps and frames).
+pub fn timeless(events: &[Value], run_dir: &Path) -> Vec<Value> {
+    let root = run_dir.display().to_string();
+    fn strip(v: &Value, root: &str) -> Value {
+        match v {
+            Value::Object(m) => Value::Object(
+                m.iter()
+                    .filter(|(k, _)| !TIMING_KEYS.contains(&k.as_str()))
+                    .map(|(k, v)| (k.clone(), strip(v, root)))
+                    .collect(),
+            ),
+            Value::Array(a) => Value::Array(a.iter().map(|x| strip(x, root)).collect()),
+            Value::String(s) if !root.is_empty() => Value::String(s.replace(root, "<run>")),
+            other => other.clone(),
+        }
+    }
+    events.iter().map(|e| strip(e, &root)).collect()
+}
+
+/// Where two timeless records first differ: the event index, its kind, and the first key
+/// whose values differ; `None` when they agree.
+pub fn first_difference(a: &[Value], b: &[Value]) -> Option<String> {
+    for i in 0..a.len().max(b.len()) {
+        match (a.get(i), b.get(i)) {
+            (Some(x), Some(y)) if x == y => {}
+            (Some(x), Some(y)) => {
+                let key = x
+                    .as_object()
+                    .and_then(|m| m.iter().find(|(k, v)| y.get(k.as_str()) != Some(*v)).map(|(k, _)| k.clone()))
+                    .unwrap_or_default();
+                return Some(format!(
+                    "event {i} ({}): `{key}` differs: {} vs {}",
+                    x["event"],
+                    x[key.as_str()],
+                    y[key.as_str()]
+                ));
+            }
+            (Some(x), None) => return Some(format!("event {i} ({}) only in the first", x["event"])),
+            (None, Some(y)) => return Some(format!("event {i} ({}) only in the second", y["event"])),
+            (None, None) => {}
+        }
+    }
+    None
+}
+
 /// A copy of an event without the fields that vary between identical runs
 /// (`timings_ms`, `stamp`, and anything under them), for golden comparisons.
 pub fn comparable(event: &Value) -> Value {
@@ -297,6 +360,23 @@ mod tests {
     use super::*;
     use serde_json::json;
     use std::sync::{Arc, Mutex};
+
+    #[test]
+    fn timeless_records_compare_decisions_not_timings() {
+        let run = Path::new("/runs/a");
+        let one = [json!({"event": "step", "stamp_ms": 1, "heatmap_file": "/runs/a/heatmaps/x.npy",
+                          "detail": {"commands": [{"elapsed_ms": 3.0, "outcome": "succeeded"}]}})];
+        let two = [json!({"event": "step", "stamp_ms": 9, "heatmap_file": "/runs/a/heatmaps/x.npy",
+                          "detail": {"commands": [{"elapsed_ms": 7.5, "outcome": "succeeded"}]}})];
+        let (a, b) = (timeless(&one, run), timeless(&two, run));
+        assert_eq!(first_difference(&a, &b), None);
+        assert_eq!(a[0]["heatmap_file"], "<run>/heatmaps/x.npy");
+        let three = [json!({"event": "step", "stamp_ms": 9, "heatmap_file": "/runs/a/heatmaps/x.npy",
+                            "detail": {"commands": [{"elapsed_ms": 7.5, "outcome": "aborted"}]}})];
+        let d = first_difference(&a, &timeless(&three, run)).unwrap();
+        assert!(d.contains("event 0") && d.contains("`detail`"), "{d}");
+        assert!(first_difference(&a, &[]).unwrap().contains("only in the first"));
+    }
 
     #[test]
     fn observer_sees_every_event_and_inbox_events_come_before_the_next_emit() {

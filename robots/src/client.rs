@@ -8,7 +8,7 @@
 //! stale state stream or a vanished driver token fails the pending command with a typed error.
 
 use crate::plane::{
-    self, Action, ArmState, Command, CommandId, CommandReply, Lifecycle, PlaneError, RigKeys, StatusEvent, now_ms,
+    self, Action, ArmState, Command, CommandId, CommandReply, Lifecycle, PlaneError, RigKeys, StatusEvent,
 };
 use crate::safety::{Refusal, SafetyEnvelope};
 use agdo_core::Arm;
@@ -86,6 +86,8 @@ pub struct ClientOptions {
     pub planner_name: Option<String>,
     /// How long `connect` waits for a lease held by another planner to free before refusing.
     pub lease_wait: Duration,
+    /// The clock of issue times and deadlines: the wall clock, or a simulated cell's.
+    pub clock: crate::Clock,
 }
 
 /// `<host>-<pid>-<first 8 hex digits of the session id>`, as a planner name.
@@ -109,6 +111,7 @@ impl Default for ClientOptions {
             envelope: SafetyEnvelope::default(),
             planner_name: None,
             lease_wait: Duration::from_millis(1500),
+            clock: crate::Clock::Wall,
         }
     }
 }
@@ -321,7 +324,7 @@ impl ArmClient {
 
     /// A command to this arm that must finish within `timeout`.
     pub fn command(&self, action: Action, timeout: Duration) -> Command {
-        let now = now_ms();
+        let now = self.options.clock.now_ms();
         Command {
             command_id: self.new_id(),
             arm: self.arm,
@@ -335,9 +338,10 @@ impl ArmClient {
     /// Check a command against the envelope (with the current state when there is one).
     pub fn check(&self, command: &Command) -> Result<(), ClientError> {
         let envelope = &self.options.envelope;
+        let now = self.options.clock.now_ms();
         match self.state() {
-            Some(state) => envelope.check_with_state(command, &state).map(|_| ()),
-            None => envelope.check(command),
+            Some(state) => envelope.check_at(command, Some(&state), now).map(|_| ()),
+            None => envelope.check_at(command, None, now).map(|_| ()),
         }
         .map_err(|r| ClientError::Refused(r, self.arm))
     }
@@ -399,7 +403,7 @@ impl ArmClient {
     #[tracing::instrument(skip(self, ticket), fields(arm = %self.arm, id = %ticket.command.command_id))]
     pub async fn outcome(&self, ticket: &Ticket) -> Result<Outcome, ClientError> {
         let id = &ticket.command.command_id;
-        let remaining = Duration::from_millis(ticket.command.deadline_ms.saturating_sub(now_ms()));
+        let remaining = Duration::from_millis(ticket.command.deadline_ms.saturating_sub(self.options.clock.now_ms()));
         let until = Instant::now() + remaining + self.options.deadline_grace;
         let mut events = self.events.clone();
         let mut alive = self.alive.clone();

@@ -7,6 +7,7 @@
 
 pub mod camera;
 pub mod client;
+pub mod clock;
 pub mod config;
 pub mod kinematics;
 pub mod lease;
@@ -18,6 +19,7 @@ pub mod sim;
 pub mod world;
 
 pub use client::{ArmClient, ClientError, ClientOptions, Outcome, RigClient};
+pub use clock::Clock;
 pub use config::{ConfigError, LoopbackPair, Role, Settings};
 pub use kinematics::{Fr3Kinematics, IkError, JointLimits, Joints, RobotSystem};
 pub use plane::{

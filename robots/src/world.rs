@@ -69,6 +69,10 @@ pub struct WorldLaunch {
     pub seed: u64,
     pub python: PathBuf,
     pub ready_timeout: Duration,
+    /// Run on the simulated cell's one clock from this simulated time (Unix ms): the world
+    /// steps only when asked (`sim::lockstep`). `None`: it keeps wall time beside arms that
+    /// keep their own (a driver rig such as franky-sim).
+    pub lockstep_start_ms: Option<u64>,
 }
 
 impl WorldLaunch {
@@ -80,6 +84,7 @@ impl WorldLaunch {
             seed: 0,
             python: python(),
             ready_timeout: Duration::from_secs(120),
+            lockstep_start_ms: None,
         }
     }
 }
@@ -112,6 +117,9 @@ impl WorldProcess {
         }
         for l in &launch.listen {
             cmd.args(["--listen", l]);
+        }
+        if let Some(start) = launch.lockstep_start_ms {
+            cmd.args(["--lockstep", &start.to_string()]);
         }
         cmd.env("PYTHONPATH", &launch.scene_dir)
             .env("MUJOCO_GL", std::env::var("MUJOCO_GL").unwrap_or_else(|_| "egl".into()))
@@ -204,7 +212,7 @@ pub async fn query_state(
 }
 
 /// One query of a world queryable, its JSON answer decoded (an error reply names the reason).
-async fn query_json<T: serde::de::DeserializeOwned>(
+pub(crate) async fn query_json<T: serde::de::DeserializeOwned>(
     session: &zenoh::Session,
     key: &str,
     payload: Option<String>,

@@ -64,6 +64,10 @@ pub struct OrganizeArgs {
     /// camera the frames come from (the calibration is the cell's own).
     #[arg(long)]
     pub world: bool,
+    /// Move as in the simulated cell without one (park the arms out of the camera's view,
+    /// take a frame after each step): what `agdo replay` of a cell run does.
+    #[arg(long, hide = true)]
+    pub cell_motions: bool,
     /// Seed of the simulated scene (size, pose, look, wrinkles with `--randomise`).
     #[arg(long, default_value_t = 7)]
     pub seed: u64,
@@ -101,9 +105,14 @@ pub struct OrganizeArgs {
     /// Run directory (default: runs/<category>-<unix time>).
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Speed of the simulated arms relative to real time.
+    /// Speed of the simulated arms relative to real time (on the wall clock only).
     #[arg(long, default_value_t = 8.0)]
     pub sim_speedup: f64,
+    /// The simulated cell's clock with the in-process arms: `lockstep` (one simulated clock
+    /// drives the arms and the world; a seed repeats its run whatever the load) or `wall` (the
+    /// arms run on the wall clock at `--sim-speedup` and the world catches up at its own pace).
+    #[arg(long, value_enum, default_value = "lockstep")]
+    pub clock: CellClock,
     #[command(flatten)]
     pub source: SourceArgs,
     #[command(flatten)]
@@ -158,6 +167,17 @@ fn ask_confirmation(step: &str, overlay: &Path, summary: &str) -> Confirmation {
         }
     }
 }
+
+/// How the simulated cell keeps time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CellClock {
+    Lockstep,
+    Wall,
+}
+
+/// Ticks of the simulated cell's clock (the in-process arms' state rate, 100 Hz).
+pub const LOCKSTEP_TICK_MS: u64 = 10;
 
 /// Build the grounding plugin, standing in the heuristic one for a learned plugin whose
 /// weights are absent; the second value says why it stood in.
@@ -339,7 +359,9 @@ pub fn organize(
         (Some(_), RobotKind::Zenoh) => Some(agdo_robots::config::free_loopback_port()?),
         _ => None,
     };
-    let link = if args.dry_run {
+    // In the simulated cell with the in-process arms, one simulated clock drives arms and world.
+    let lockstep = scene.is_some() && args.robot == RobotKind::Sim && args.clock == CellClock::Lockstep;
+    let mut link = if args.dry_run {
         None
     } else {
         Some(match args.robot {
@@ -355,6 +377,7 @@ pub fn organize(
                         .map(|(b, _)| format!("{}/{}/world/grasp", b.scene.keys.prefix, b.scene.keys.rig)),
                     // A still scene has no cloth to catch: the fingers stop on 2 mm, a cloth's thickness.
                     default_object_width: scene.is_none().then_some(0.002),
+                    clock: if lockstep { agdo_robots::Clock::simulated_from_now() } else { agdo_robots::Clock::Wall },
                     ..Default::default()
                 };
                 RobotLink::simulated_with(crate::organize::cell::RIG, options)?
@@ -373,19 +396,24 @@ pub fn organize(
             }
         })
     };
-    let mut cell = match (scene, &link) {
+    let mut cell = match (scene, &mut link) {
         (Some((built, dir)), Some(link)) => {
             let (connect, listen) = match (world_port, link.listen_port(), &settings) {
                 (Some(port), _, Some(s)) => (s.connect.clone(), vec![format!("tcp/127.0.0.1:{port}")]),
                 (_, Some(port), _) => (vec![format!("tcp/127.0.0.1:{port}")], Vec::new()),
                 _ => bail!("the simulated cell needs the rig's endpoints"),
             };
-            let mut cell = SimCell::start(built, dir, connect, listen, args.seed)?;
+            let start = lockstep.then(|| link.now_ms());
+            let mut cell = SimCell::start(built, dir, connect, listen, args.seed, start)?;
+            if lockstep {
+                link.start_lockstep(cell.keys.clone(), LOCKSTEP_TICK_MS)?;
+            }
             cell.show_progress(link, category);
             Some(cell)
         }
         _ => None,
     };
+    let link = link;
     let mut frames: Box<dyn FrameSource> = match (&args.frame, &args.camera, &cell, &link) {
         _ if recorded.is_some() => Box::new(
             RecordedFrames::open(recorded.unwrap_or(Path::new(".")), Some(run_dir.clone()))
@@ -393,7 +421,11 @@ pub fn organize(
         ),
         (_, _, Some(cell), Some(link)) => {
             let session = link.session().context("the simulated rig has no session")?;
-            Box::new(CameraFrames::on_session(session, &cell.keys.camera, Some(run_dir.clone()))?)
+            let camera = CameraFrames::on_session(session, &cell.keys.camera, Some(run_dir.clone()))?;
+            match link.lockstep() {
+                Some(clock) => Box::new(crate::organize::frames::LockstepFrames::new(camera, clock.clone())),
+                None => Box::new(camera),
+            }
         }
         (Some(dir), _, _, _) => Box::new(DirFrames::open(dir.clone(), Some(run_dir.clone()))?),
         (None, Some(key), _, _) => Box::new(CameraFrames::open(key, args.zenoh.as_deref(), Some(run_dir.clone()))?),
@@ -414,6 +446,7 @@ pub fn organize(
                    "scale": c.built.scene.object.scale, "vertices": c.built.scene.cloth.vertices.len()})),
                "calibration": file_ref(&calibration_path), "dry_run": args.dry_run,
                "robot": format!("{:?}", args.robot).to_lowercase(), "grasp_params": params,
+               "clock": if lockstep { "lockstep" } else { "wall" },
                "grasp_min_width_m": args.grasp_min_width}),
     )?;
     let tag = run_dir
@@ -432,7 +465,8 @@ pub fn organize(
         tag,
     );
     executor.motion.grasp_min_width = args.grasp_min_width;
-    if cell.is_some() {
+    let cell_motions = cell.is_some() || args.cell_motions;
+    if cell_motions {
         executor.motion.park = Some(crate::organize::motions::default_park());
     }
     if args.confirm {
@@ -441,14 +475,14 @@ pub fn organize(
             None => Box::new(ask_confirmation),
         });
     }
-    if cell.is_some() {
+    if cell_motions {
         let parked = executor.prepare().context("moving the arms out of the camera's view")?;
         record.emit("arms_parked", json!({"detail": parked}))?;
     }
     let mut planner = Planner::new(plugin.as_ref());
     planner.heatmap_dir = Some(run_dir.join("heatmaps"));
     planner.frame_timeout = Some(std::time::Duration::from_secs_f64(args.settle_timeout.max(1.0)));
-    planner.after_frames = cell.is_some();
+    planner.after_frames = cell_motions;
     inject_panic_fault();
     let summary = match planner.run(&strategy, frames.as_mut(), &mut executor, &mut record) {
         Ok(summary) => summary,

@@ -147,6 +147,8 @@ pub fn run(args: ReplayArgs) -> Result<ExitCode> {
             serde_json::from_value(config["plugin_options"].clone()).unwrap_or_default()
         },
         world: false,
+        // A run of the simulated cell parked its arms and took a frame after each step.
+        cell_motions: config["world"].is_object(),
         seed: 0,
         calibration: Some(calibration),
         source: args.source.clone(),

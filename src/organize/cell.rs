@@ -43,17 +43,20 @@ impl SimCell {
     }
 
     /// Start the world on the link's session (in-process arms) or beside a rig reached over
-    /// `connect` endpoints, once the scene is written.
+    /// `connect` endpoints, once the scene is written; with `lockstep_start_ms` on the cell's
+    /// one clock from that simulated time.
     pub fn start(
         built: BuiltScene,
         scene_dir: PathBuf,
         connect: Vec<String>,
         listen: Vec<String>,
         seed: u64,
+        lockstep_start_ms: Option<u64>,
     ) -> Result<Self> {
         let mut launch = WorldLaunch::new(&scene_dir, connect);
         launch.listen = listen;
         launch.seed = seed;
+        launch.lockstep_start_ms = lockstep_start_ms;
         let world = WorldProcess::spawn(&launch).context("starting the simulated cell's world")?;
         let keys = built.scene.keys.clone();
         Ok(Self { built, scene_dir, keys, world, progress: None })

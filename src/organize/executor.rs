@@ -295,7 +295,7 @@ impl<'a> OrganizeExecutor<'a> {
                 }
             }
             if let Some((arm, e)) = failed {
-                self.motion_ended_ms = Some(agdo_robots::plane::now_ms());
+                self.motion_ended_ms = Some(link.now_ms());
                 return Err(ExecError::with_detail(
                     format!("step `{step}`, {arm} arm: {e}"),
                     json!({"commands": records, "fatal": true}),
@@ -303,7 +303,7 @@ impl<'a> OrganizeExecutor<'a> {
             }
             index += n;
         }
-        self.motion_ended_ms = Some(agdo_robots::plane::now_ms());
+        self.motion_ended_ms = Some(link.now_ms());
         Ok((records, check))
     }
 

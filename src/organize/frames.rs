@@ -184,3 +184,34 @@ impl FrameSource for CameraFrames {
         self.last
     }
 }
+
+/// The simulated cell's camera on its one clock: a wait for a fresh frame ticks the cell
+/// (arms and world) until the world has published a settled frame taken after the last motion
+/// ended, then takes that frame from the camera key as [`CameraFrames`] does. The timeout is
+/// simulated time.
+pub struct LockstepFrames {
+    camera: CameraFrames,
+    clock: super::link::LockstepHandle,
+}
+
+impl LockstepFrames {
+    pub fn new(camera: CameraFrames, clock: super::link::LockstepHandle) -> Self {
+        Self { camera, clock }
+    }
+}
+
+impl FrameSource for LockstepFrames {
+    fn next_frame(&mut self, request: &FrameRequest) -> Result<Frame, FrameError> {
+        if let Some(not_before_ms) = request.not_before_ms {
+            let limit = request.timeout.unwrap_or(FRESH_FRAME_TIMEOUT);
+            self.clock.run_until_frame(not_before_ms, limit).map_err(|e| {
+                FrameError(format!("no frame taken after the last motion ended at {not_before_ms}: {e}"))
+            })?;
+        }
+        self.camera.next_frame(request)
+    }
+
+    fn last_capture(&self) -> Option<Capture> {
+        self.camera.last_capture()
+    }
+}

@@ -7,7 +7,8 @@
 
 use agdo_core::Arm;
 use agdo_core::geometry::Calibration;
-use agdo_robots::{ArmState, ClientOptions, Outcome, RigClient, RigKeys, SimOptions, SimRig};
+use agdo_robots::sim::lockstep::{FrameNote, Lockstep, LockstepError};
+use agdo_robots::{ArmState, ClientOptions, Clock, Outcome, RigClient, RigKeys, SimOptions, SimRig};
 use anyhow::{Context, Result, bail};
 use nalgebra::Point3;
 use std::sync::{Arc, Mutex, Weak};
@@ -26,6 +27,26 @@ pub struct RobotLink {
     /// Why the arms were stopped, once they were: no command is sent after that.
     halted: Arc<Mutex<Option<String>>>,
     pub description: String,
+    /// The clock of the rig: the wall clock, or the simulated cell's one clock.
+    clock: Clock,
+    /// The simulated cell's clock driver, once its world runs (lockstep).
+    lockstep: Option<LockstepHandle>,
+}
+
+/// The lockstep driver of a simulated cell, shared by the link (commands) and the frame source
+/// (waits for a settled frame), on the link's runtime.
+#[derive(Clone)]
+pub struct LockstepHandle {
+    driver: Arc<tokio::sync::Mutex<Lockstep>>,
+    rt: tokio::runtime::Handle,
+}
+
+impl LockstepHandle {
+    /// Tick until the world publishes a settled frame after `not_before_ms` (simulated time).
+    pub fn run_until_frame(&self, not_before_ms: u64, limit: Duration) -> Result<FrameNote, LockstepError> {
+        let driver = self.driver.clone();
+        self.rt.block_on(async move { driver.lock().await.run_until_frame(not_before_ms, limit).await })
+    }
 }
 
 /// What one arm looks like from the planner's side of the command plane.
@@ -112,22 +133,54 @@ impl RobotLink {
     pub fn simulated_with(rig: &str, options: SimOptions) -> Result<Self> {
         let rt = runtime()?;
         let keys = RigKeys::new("agdo", rig)?;
-        let (speedup, envelope) = (options.speedup, options.envelope.clone());
+        let (speedup, envelope, clock) = (options.speedup, options.envelope.clone(), options.clock.clone());
         let (client, sim, sessions, port) = rt.block_on(async {
             let pair = agdo_robots::LoopbackPair::open().await?;
             let sim = SimRig::spawn(&pair.listener, keys.clone(), options).await?;
-            let client_options = ClientOptions { envelope, ..Default::default() };
+            let mut client_options = ClientOptions { envelope, clock: clock.clone(), ..Default::default() };
+            if clock.is_simulated() {
+                // The arms stand still between ticks and the world may step slower than real
+                // time: the in-process drivers' liveliness tokens, not wall-clock gaps in their
+                // state stream, tell the planner they are gone; deadlines are simulated time.
+                client_options.state_stale_after = Duration::from_secs(120);
+                client_options.deadline_grace = Duration::from_secs(300);
+            }
             let client = RigClient::connect(&pair.connector, keys, client_options).await?;
             anyhow::Ok((client, sim, vec![pair.listener, pair.connector], pair.port))
         })?;
-        Ok(Self::new(
-            rt,
-            client,
-            Some(sim),
-            sessions,
-            Some(port),
-            format!("simulated rig `{rig}` (in process, x{speedup} speed)"),
-        ))
+        let description = if clock.is_simulated() {
+            format!("simulated rig `{rig}` (in process, on the simulated cell's clock)")
+        } else {
+            format!("simulated rig `{rig}` (in process, x{speedup} speed)")
+        };
+        let mut link = Self::new(rt, client, Some(sim), sessions, Some(port), description);
+        link.clock = clock;
+        Ok(link)
+    }
+
+    /// The time on the rig's clock (Unix ms).
+    pub fn now_ms(&self) -> u64 {
+        self.clock.now_ms()
+    }
+
+    /// Drive the in-process arms and the world of `keys` in lockstep from now on (the world
+    /// must run with `--lockstep`); ticks of `dt_ms` simulated milliseconds.
+    pub fn start_lockstep(&mut self, keys: agdo_core::world::WorldKeys, dt_ms: u64) -> Result<LockstepHandle> {
+        if !self.clock.is_simulated() {
+            bail!("lockstep needs the in-process arms on a simulated clock");
+        }
+        let (Some(sim), Some(session)) = (&self.sim, self.sessions.first()) else {
+            bail!("lockstep needs the in-process simulated arms");
+        };
+        let driver = Lockstep::new(session.clone(), keys, self.clock.clone(), sim.ticker(), dt_ms);
+        let handle = LockstepHandle { driver: Arc::new(tokio::sync::Mutex::new(driver)), rt: self.rt.handle().clone() };
+        self.lockstep = Some(handle.clone());
+        Ok(handle)
+    }
+
+    /// The lockstep driver, when the cell runs on one clock.
+    pub fn lockstep(&self) -> Option<&LockstepHandle> {
+        self.lockstep.as_ref()
     }
 
     /// The loopback port the simulated rig's session listens on (a world connects there).
@@ -169,15 +222,54 @@ impl RobotLink {
         if let Some(why) = self.halted.lock().ok().and_then(|h| h.clone()) {
             bail!("the arms were stopped ({why}); no further command is sent");
         }
-        Ok(self.rt.block_on(async {
-            let futures = commands.into_iter().map(|mut cmd| async move {
-                let now = agdo_robots::plane::now_ms();
+        let now = self.clock.now_ms();
+        let commands: Vec<agdo_robots::Command> = commands
+            .into_iter()
+            .map(|mut cmd| {
                 cmd.issued_at_ms = now;
                 cmd.deadline_ms = now + timeout.as_millis() as u64;
-                (cmd.arm, client.arm(cmd.arm).execute_command(cmd).await)
-            });
-            futures::future::join_all(futures).await
-        }))
+                cmd
+            })
+            .collect();
+        let Some(lockstep) = &self.lockstep else {
+            return Ok(self.rt.block_on(async {
+                let futures = commands
+                    .into_iter()
+                    .map(|cmd| async move { (cmd.arm, client.arm(cmd.arm).execute_command(cmd).await) });
+                futures::future::join_all(futures).await
+            }));
+        };
+        // On the cell's one clock: the commands are accepted while time stands still, then the
+        // clock ticks until no arm runs a command, then their outcomes are read.
+        let driver = lockstep.driver.clone();
+        self.rt.block_on(async {
+            let mut accepted = Vec::new();
+            let mut results: Vec<Option<(Arm, Result<Outcome, agdo_robots::ClientError>)>> = Vec::new();
+            for cmd in commands {
+                let arm = cmd.arm;
+                match client.arm(arm).send(cmd).await {
+                    Ok(ticket) => {
+                        accepted.push((results.len(), ticket));
+                        results.push(None);
+                    }
+                    Err(e) => results.push(Some((arm, Err(e)))),
+                }
+            }
+            if !accepted.is_empty() {
+                let ran = driver.lock().await.run_while_active(timeout * 2).await;
+                if let Err(e) = ran {
+                    // Time cannot move on: stop the arms (a stop needs no tick) and say why.
+                    tracing::error!(error = %e, "the simulated cell's clock stopped");
+                    let _ = client.stop_all().await;
+                    bail!("{e}");
+                }
+            }
+            for (i, ticket) in accepted {
+                let arm = ticket.command.arm;
+                results[i] = Some((arm, client.arm(arm).outcome(&ticket).await));
+            }
+            Ok(results.into_iter().flatten().collect())
+        })
     }
 
     /// Real drivers reached through the Zenoh settings file, with client options (e.g. how
@@ -219,7 +311,18 @@ impl RobotLink {
                 }
             }
         });
-        Self { rt, client: Some(client), sim, sessions, listen_port, halted, stop_hook: Some(hook), description }
+        Self {
+            rt,
+            client: Some(client),
+            sim,
+            sessions,
+            listen_port,
+            halted,
+            stop_hook: Some(hook),
+            description,
+            clock: Clock::Wall,
+            lockstep: None,
+        }
     }
 
     fn client(&self) -> Result<&RigClient> {

@@ -114,6 +114,11 @@ impl WorldKeys {
     pub fn grasp(&self, arm: crate::Arm) -> String {
         format!("{}/{}/world/grasp/{arm}", self.prefix, self.rig)
     }
+    /// Queryable that advances a lockstep world to a simulated time (the simulated cell's
+    /// one clock): the arms' poses and closing grippers in, what it caught and framed out.
+    pub fn step(&self) -> String {
+        format!("{}/{}/world/step", self.prefix, self.rig)
+    }
     /// Liveliness token of the world.
     pub fn alive(&self) -> String {
         format!("{}/{}/world/alive", self.prefix, self.rig)

@@ -6,14 +6,21 @@
 //! over minimum-jerk profiles within the scaled FR3 joint limits (`arm`), models the gripper,
 //! publishes lifecycle events and the state stream, aborts motions whose deadline passed or
 //! whose planner's own token vanished (`lease`), and takes injected faults for tests.
+//!
+//! With a simulated [`Clock`] the arms keep no time of their own: they move only when the
+//! lockstep driver ticks them (`lockstep`), stamp their state and events with the simulated
+//! time, judge deadlines by it, and hand a closing gripper's question to the driver, which asks
+//! the world within the same tick.
 
 pub mod arm;
+pub mod lockstep;
 
+use crate::clock::Clock;
 use crate::kinematics::{Joints, START_POSE};
 use crate::lease::LeaseWatch;
 use crate::plane::{
     self, Action, ArmState, Command, CommandId, CommandReply, Lifecycle, PlaneError, RigKeys, RobotMode, StatusEvent,
-    error_flag, now_ms,
+    error_flag,
 };
 use crate::safety::SafetyEnvelope;
 use agdo_core::Arm;
@@ -32,6 +39,8 @@ pub enum SimError {
     Declare { what: &'static str, key: String, reason: String },
     #[error("bad simulator options: {0}")]
     Options(String),
+    #[error("the simulated {0} arm is gone")]
+    Gone(Arm),
 }
 
 /// How the simulated rig behaves.
@@ -56,6 +65,9 @@ pub struct SimOptions {
     /// Without a world: the width of an object the fingers always stop on (a still scene has
     /// no cloth to catch; `None` closes on nothing).
     pub default_object_width: Option<f64>,
+    /// The arms' time: the wall clock (they tick themselves at `state_rate_hz`), or a
+    /// simulated clock, on which they move only when ticked ([`SimRig::tick`]).
+    pub clock: Clock,
 }
 
 impl Default for SimOptions {
@@ -69,6 +81,7 @@ impl Default for SimOptions {
             planner_check: Duration::from_millis(300),
             world_grasp: None,
             default_object_width: None,
+            clock: Clock::Wall,
         }
     }
 }
@@ -98,6 +111,53 @@ enum Control {
     Die,
     Object(Option<f64>),
     Shutdown,
+    /// Lockstep: advance by this many simulated seconds and report.
+    Tick(f64, tokio::sync::oneshot::Sender<TickReport>),
+    /// Lockstep: what the world caught for a closing gripper.
+    Caught(CommandId, Result<f64, String>),
+}
+
+/// What one arm did in a lockstep tick.
+#[derive(Debug, Clone)]
+pub struct TickReport {
+    pub arm: Arm,
+    /// A motion or gripper action still runs (or waits for the world).
+    pub active: bool,
+    /// The state published at the end of the tick.
+    pub state: ArmState,
+    /// A gripper that starts closing: its command and the opening it closes from, for the
+    /// world to catch what lies between the fingers.
+    pub catch: Option<(CommandId, f64)>,
+}
+
+/// Sends ticks to the arms of a rig (cloneable, for the lockstep driver).
+#[derive(Clone)]
+pub struct RigTicker {
+    controls: Vec<(Arm, mpsc::UnboundedSender<Control>)>,
+}
+
+impl RigTicker {
+    /// Advance both arms by `dt` simulated seconds; their reports, left first.
+    pub async fn tick(&self, dt: f64) -> Result<Vec<TickReport>, SimError> {
+        let mut waits = Vec::new();
+        for (arm, tx) in &self.controls {
+            let (reply, rx) = tokio::sync::oneshot::channel();
+            tx.send(Control::Tick(dt, reply)).map_err(|_| SimError::Gone(*arm))?;
+            waits.push((*arm, rx));
+        }
+        let mut reports = Vec::new();
+        for (arm, rx) in waits {
+            reports.push(rx.await.map_err(|_| SimError::Gone(arm))?);
+        }
+        Ok(reports)
+    }
+
+    /// Hand an arm what the world caught for its closing gripper.
+    pub fn caught(&self, arm: Arm, id: CommandId, width: Result<f64, String>) {
+        if let Some((_, tx)) = self.controls.iter().find(|(a, _)| *a == arm) {
+            let _ = tx.send(Control::Caught(id, width));
+        }
+    }
 }
 
 /// Faults waiting to strike, shared with the arm task so an injection takes effect at once.
@@ -178,6 +238,11 @@ impl SimRig {
         }
     }
 
+    /// A handle that ticks the arms (lockstep, with a simulated clock).
+    pub fn ticker(&self) -> RigTicker {
+        RigTicker { controls: self.controls.iter().map(|(a, tx, _)| (*a, tx.clone())).collect() }
+    }
+
     /// Put an object of this width between the fingers of an arm (or take it away).
     pub fn place_object(&self, arm: Arm, width: Option<f64>) {
         self.send(arm, Control::Object(width));
@@ -222,6 +287,8 @@ struct ArmTask {
     world_rx: mpsc::UnboundedReceiver<(CommandId, Result<f64, String>)>,
     /// The grasp waiting for the world's answer, to start once it comes.
     awaiting_world: Option<GripperTask>,
+    /// Lockstep: a closing gripper's question for the world, for the next tick's report.
+    catch_request: Option<(CommandId, f64)>,
     /// Held-back lifecycle events of a command under `Fault::ReorderNextStatus`.
     reordered: Option<(CommandId, Vec<StatusEvent>)>,
 }
@@ -282,12 +349,25 @@ impl ArmTask {
             world_tx,
             world_rx,
             awaiting_world: None,
+            catch_request: None,
             reordered: None,
         })
     }
 
+    fn now(&self) -> u64 {
+        self.options.clock.now_ms()
+    }
+
     async fn run(mut self, mut controls: mpsc::UnboundedReceiver<Control>) {
-        let period = Duration::from_secs_f64(1.0 / self.options.state_rate_hz);
+        let lockstep = self.options.clock.is_simulated();
+        // On a simulated clock the arms move only when ticked; between ticks they repeat their
+        // state ten times a second (unchanged, stamped with the clock's time) so that a
+        // planner connecting sees them.
+        let period = if lockstep {
+            Duration::from_millis(100)
+        } else {
+            Duration::from_secs_f64(1.0 / self.options.state_rate_hz)
+        };
         let mut ticker = tokio::time::interval(period);
         ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         let mut last = Instant::now();
@@ -309,13 +389,28 @@ impl ArmTask {
                         break;
                     }
                     Some(Control::Object(width)) => self.sim.object_width = width,
+                    Some(Control::Tick(dt, reply)) => {
+                        self.step(dt).await;
+                        let report = TickReport {
+                            arm: self.arm,
+                            active: self.motion_cmd.is_some() || self.gripper_cmd.is_some(),
+                            state: self.state(),
+                            catch: self.catch_request.take(),
+                        };
+                        let _ = reply.send(report);
+                    }
+                    Some(Control::Caught(id, caught)) => self.on_world_answer(id, caught).await,
                     Some(Control::Shutdown) | None => break,
                 },
                 _ = ticker.tick() => {
-                    let now = Instant::now();
-                    let dt = now.duration_since(last).as_secs_f64() * self.options.speedup;
-                    last = now;
-                    self.step(dt).await;
+                    if lockstep {
+                        self.publish_state().await;
+                    } else {
+                        let now = Instant::now();
+                        let dt = now.duration_since(last).as_secs_f64() * self.options.speedup;
+                        last = now;
+                        self.step(dt).await;
+                    }
                 }
             }
         }
@@ -377,7 +472,7 @@ impl ArmTask {
         ArmState {
             arm: self.arm,
             seq: self.seq,
-            stamp_ms: now_ms(),
+            stamp_ms: self.now(),
             mode: self.sim.mode,
             q: self.sim.q,
             dq: self.sim.dq,
@@ -394,7 +489,7 @@ impl ArmTask {
             command_id: id.clone(),
             arm: self.arm,
             status,
-            stamp_ms: now_ms(),
+            stamp_ms: self.now(),
             errors: self.sim.errors.clone(),
             reason,
             guard_triggered: guard,
@@ -533,7 +628,7 @@ impl ArmTask {
             let reason = format!("gripper is busy with {}; send gripper_stop first", active.command_id);
             return self.reject(&cmd, reason).await;
         }
-        let goals = match self.options.envelope.check_with_state(&cmd, &self.state()) {
+        let goals = match self.options.envelope.check_at(&cmd, Some(&self.state()), self.now()) {
             Ok(goals) => goals,
             Err(refusal) => return self.reject(&cmd, refusal.to_string()).await,
         };
@@ -573,6 +668,11 @@ impl ArmTask {
                     epsilon_outer: *epsilon_outer,
                 };
                 match &self.options.world_grasp {
+                    Some(_) if self.options.clock.is_simulated() => {
+                        // The lockstep driver asks the world within the next tick.
+                        self.catch_request = Some((cmd.command_id.clone(), self.sim.gripper_width));
+                        self.awaiting_world = Some(task);
+                    }
                     Some(prefix) => {
                         // The fingers stop on what the world says lies between them.
                         let key = format!("{prefix}/{}", self.arm);
@@ -628,6 +728,7 @@ impl ArmTask {
         } else {
             self.sim.gripper = None;
             self.awaiting_world = None;
+            self.catch_request = None;
             self.gripper_cmd.take()
         };
         if let Some(active) = active {
@@ -647,8 +748,22 @@ impl ArmTask {
         reply
     }
 
+    /// One sample of the state stream (none while a fault freezes it).
+    async fn publish_state(&mut self) {
+        if self.plan(|p| p.frozen).unwrap_or(false) {
+            return;
+        }
+        self.seq += 1;
+        match plane::encode(&self.state()) {
+            Ok(payload) => {
+                let _ = self.state_pub.put(payload).await;
+            }
+            Err(e) => tracing::warn!(arm = %self.arm, error = %e, "state encode failed"),
+        }
+    }
+
     async fn step(&mut self, dt: f64) {
-        let now = now_ms();
+        let now = self.now();
         // Terminal events go out after the state sample that shows their end.
         let mut ended: Vec<(CommandId, Lifecycle, Option<String>, Option<usize>)> = Vec::new();
         if let Some(cmd) = self.motion_cmd.clone() {
@@ -696,15 +811,7 @@ impl ArmTask {
                 ended.push((cmd.command_id, status, reason, None));
             }
         }
-        if !self.plan(|p| p.frozen).unwrap_or(false) {
-            self.seq += 1;
-            match plane::encode(&self.state()) {
-                Ok(payload) => {
-                    let _ = self.state_pub.put(payload).await;
-                }
-                Err(e) => tracing::warn!(arm = %self.arm, error = %e, "state encode failed"),
-            }
-        }
+        self.publish_state().await;
         for (id, status, reason, guard) in ended {
             self.publish(&id, status, reason, guard).await;
         }

@@ -34,7 +34,8 @@ import numpy as np
 from . import scene as scene_mod
 
 ARMS = scene_mod.ARMS
-# An arm whose reported pose has not changed for this long (wall time) is still.
+# An arm whose reported pose has not changed for this long (on the world's clock: wall time,
+# or simulated time in lockstep) is still.
 STILL_AFTER_S = 0.3
 # Cloth held by a hand sways and may never come to rest the way cloth on the table does; it
 # counts as settled below this many times `settle_speed` (0.1 m/s: 3 mm in a 30 ms exposure).
@@ -57,8 +58,9 @@ def _yaw_of(q_xyzw) -> float:
 class Gripper:
     """One mirrored Franka Hand."""
 
-    def __init__(self, arm: str, base):
+    def __init__(self, arm: str, base, clock=time.monotonic):
         self.arm = arm
+        self.clock = clock
         self.base = np.asarray(base, dtype=float)
         self.pos = None  # world position of the TCP as simulated
         self.yaw = 0.0
@@ -77,7 +79,7 @@ class Gripper:
 
     def report(self, tcp_base_pos, tcp_quat, width, moving: bool):
         p = self.base + np.asarray(tcp_base_pos, dtype=float)
-        now = time.monotonic()
+        now = self.clock()
         # Moving while the reported pose changes: some arm states report joint velocities only
         # during motions, so the pose is the sure sign.
         if self.latest is not None and (
@@ -101,7 +103,7 @@ class Gripper:
             return False
         if self.latest is None:
             return True
-        return time.monotonic() - self.last_change >= STILL_AFTER_S
+        return self.clock() - self.last_change >= STILL_AFTER_S
 
 
 class ClothWorld:
@@ -109,6 +111,10 @@ class ClothWorld:
 
     def __init__(self, scene: dict, render: bool = True):
         self.scene = scene
+        # The world's clock: wall time while it runs free beside arms that keep their own,
+        # simulated time (`clock_time`, advanced by `advance_to`) in lockstep.
+        self.clock_time = 0.0
+        self.lockstep = False
         try:
             self.model = mujoco.MjModel.from_xml_string(scene_mod.build_xml(scene))
         except Exception as e:  # noqa: BLE001 - MuJoCo raises ValueError or its own errors
@@ -134,7 +140,7 @@ class ClothWorld:
         self.slots = {arm: [eq(f"{arm}_hold_{k}") for k in range(held)] for arm in ARMS}
         self.tuck_slots = [eq(f"tuck_{k}") for k in range(len(scene["cloth"]["tucked"]))]
         self.tucked = list(scene["cloth"]["tucked"])
-        self.grippers = {arm: Gripper(arm, scene[f"{arm}_base"]) for arm in ARMS}
+        self.grippers = {arm: Gripper(arm, scene[f"{arm}_base"], self.now) for arm in ARMS}
         for arm in ARMS:
             # Out of the way until the arm reports where it is.
             self._place_gripper(arm, self.grippers[arm].base + np.array([0.3, 0.0, 0.5]), 0.0, 0.08)
@@ -159,6 +165,25 @@ class ClothWorld:
             self.depth_renderer = mujoco.Renderer(m, intr["height"], intr["width"])
             self.depth_renderer.enable_depth_rendering()
         mujoco.mj_forward(m, self.data)
+
+    def now(self) -> float:
+        """The world's clock in seconds: simulated in lockstep, else wall (monotonic)."""
+        return self.clock_time if self.lockstep else time.monotonic()
+
+    def start_clock(self):
+        """Lockstep from now on: the world's clock is simulated time from 0, moved only by
+        `advance_to`."""
+        self.lockstep = True
+        self.clock_time = 0.0
+
+    def advance_to(self, t: float):
+        """Lockstep: bring the world to simulated time `t` (s from the clock's start), one
+        physics step at a time (none while the cloth rests untouched); the grippers follow
+        what was reported."""
+        while self.clock_time + self.dt <= t + 1e-9 and not self.error:
+            self.clock_time += self.dt
+            self.step(1)
+        # Whatever is left of the interval (less than a step) carries over to the next call.
 
     # -- state ---------------------------------------------------------------------------
     def vertices(self) -> np.ndarray:

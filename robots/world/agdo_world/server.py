@@ -13,6 +13,17 @@ cloth had settled and the arms were still when it was taken. It answers two quer
 - `<prefix>/<rig>/world/state`: the cloth's vertices now and when first settled, and the
   world's flags (for scoring and tests).
 
+With `--lockstep START_MS` the world keeps no clock of its own: it runs on the simulated cell's
+one clock, which the planner's process drives with the in-process arms. Each query on
+`<prefix>/<rig>/world/step` (`{"t_ms", "arms": {arm: {"position", "orientation", "width",
+"moving"}}, "catch": {arm: opening}}`) brings it to that simulated time with the arms where
+their controllers put them at that instant, closes the grippers asked for once they are still,
+publishes a frame when one is due (4 Hz of simulated time while anything moves, on every change
+of its flags, 1 Hz at rest), and answers `{"t_ms", "caught": {arm: ...}, "frame": {...} | null,
+"error"}`. Frames are stamped with the simulated time, so what the cloth does and what the
+camera shows depend on nothing but the scene, the seed and the commands, never on how fast the
+machine is. The `state` topics of the arms are not read in lockstep.
+
 A liveliness token `<prefix>/<rig>/world/alive` says it runs. It prints `ready` once the cloth
 has settled and the first frame is out, and stops when standard input closes or on SIGTERM."""
 
@@ -54,8 +65,11 @@ def now_ms() -> int:
 
 
 class WorldNode:
-    def __init__(self, session, scene: dict, world: physics.ClothWorld, seed: int = 0):
+    def __init__(self, session, scene: dict, world: physics.ClothWorld, seed: int = 0, lockstep_start_ms=None):
         self.session, self.scene, self.world = session, scene, world
+        self.lockstep_start_ms = lockstep_start_ms
+        self.catches = {}  # lockstep: arm -> opening of a gripper waiting to close
+        self.wake = threading.Event()
         keys = scene["keys"]
         self.prefix, self.rig = keys["prefix"], keys["rig"]
         self.samples = collections.deque()
@@ -65,16 +79,18 @@ class WorldNode:
         self.seq = 0
         self.stop = threading.Event()
         base = f"{self.prefix}/{self.rig}"
-        self.subs = [
+        self.subs = [] if lockstep_start_ms is not None else [
             session.declare_subscriber(f"{base}/arm/{arm}/state", self._on_state(arm)) for arm in scene_mod.ARMS
         ]
         self.queryables = [
             session.declare_queryable(f"{base}/world/grasp/{arm}", self._on_query("grasp", arm)) for arm in scene_mod.ARMS
         ]
         self.queryables.append(session.declare_queryable(f"{base}/world/state", self._on_query("state", None)))
+        if lockstep_start_ms is not None:
+            self.queryables.append(session.declare_queryable(f"{base}/world/step", self._on_query("step", None)))
         self.publisher = session.declare_publisher(keys["camera"], encoding=f"application/octet-stream;{RGBD_SCHEMA}")
         self.token = session.liveliness().declare_token(f"{base}/world/alive")
-        self.last_frame = 0.0
+        self.last_frame = -1e9
         self.last_state = None
         self.frame_period = 1.0 / float(scene["physics"]["camera_rate_hz"])
         self.stats = {"frames": 0, "render_s": 0.0}
@@ -98,6 +114,7 @@ class WorldNode:
         def on(query):
             with self.lock:
                 self.pending.append((kind, arm, query, time.monotonic()))
+            self.wake.set()
         return on
 
     def scene_state(self) -> dict:
@@ -127,6 +144,14 @@ class WorldNode:
                 query.reply_err(json.dumps({"error": w.error}))
                 query.drop()
                 continue
+            if kind == "step":
+                try:
+                    self._reply(query, self._step(query))
+                except (ValueError, KeyError, TypeError) as e:
+                    log.warning("bad step query: %s", e)
+                    query.reply_err(json.dumps({"error": f"bad step query: {e}"}))
+                    query.drop()
+                continue
             if kind == "state":
                 self._reply(query, {
                     "vertices": w.vertices().round(6).tolist(),
@@ -152,18 +177,55 @@ class WorldNode:
         with self.lock:
             self.pending.extendleft(reversed(keep))
 
-    def publish_frame(self):
+    def _step(self, query) -> dict:
+        """Lockstep: advance to the asked simulated time and answer what happened there."""
+        w = self.world
+        p = json.loads(query.payload.to_bytes())
+        t_ms = int(p["t_ms"])
+        for arm, a in p.get("arms", {}).items():
+            w.grippers[arm].report(a["position"], a["orientation"], float(a["width"]), bool(a["moving"]))
+        for arm, opening in p.get("catch", {}).items():
+            self.catches[arm] = opening
+        w.advance_to((t_ms - self.lockstep_start_ms) / 1000.0)
+        caught = {}
+        for arm in sorted(self.catches):
+            if w.error or w.grippers[arm].still():
+                caught[arm] = w.catch(arm, self.catches.pop(arm))
+                log.info("%s grasp at t = %d ms: %s", arm, t_ms, caught[arm])
+        frame = self._maybe_frame(stamp=t_ms)
+        return {"t_ms": t_ms, "caught": caught, "frame": frame, "error": w.error}
+
+    def _maybe_frame(self, stamp=None):
+        """A frame at the camera rate while anything moves, on every change of the scene's
+        state, and once a second while it rests (on the world's clock); its header if one went out."""
+        w = self.world
+        state = (w.settled, w.arms_still(), w.error)
+        since = w.now() - self.last_frame
+        if state != self.last_state or since >= (self.frame_period if not (state[0] and state[1]) else 1.0):
+            self.last_state = state
+            return self.publish_frame(stamp)
+        return None
+
+    def publish_frame(self, stamp=None):
         t0 = time.perf_counter()
-        stamp = now_ms()
+        stamp = now_ms() if stamp is None else stamp
         state = self.scene_state()
         rgb, depth = self.world.render(self.rng)
         self.stats["render_s"] += time.perf_counter() - t0
         self.stats["frames"] += 1
         self.seq += 1
         self.publisher.put(encode_frame(rgb, depth, self.scene["intrinsics"], self.seq, stamp, state))
-        self.last_frame = time.monotonic()
+        self.last_frame = self.world.now()
+        return {"seq": self.seq, "stamp_ms": stamp, "settled": state["settled"], "arms_still": state["arms_still"]}
 
     def run(self):
+        if self.lockstep_start_ms is not None:
+            # Nothing moves but on a step query.
+            while not self.stop.is_set():
+                self.wake.wait(0.05)
+                self.wake.clear()
+                self._resolve()
+            return
         w = self.world
         while not self.stop.is_set():
             with self.lock:
@@ -173,13 +235,7 @@ class WorldNode:
                 w.grippers[arm].report(pos, quat, width, moving)
             self._resolve()
             w.step(10)
-            # Frames at the camera rate while anything moves, on every change of the scene's
-            # state, and once a second while it rests.
-            state = (w.settled, w.arms_still(), w.error)
-            since = time.monotonic() - self.last_frame
-            if state != self.last_state or since >= (self.frame_period if not (state[0] and state[1]) else 1.0):
-                self.publish_frame()
-                self.last_state = state
+            self._maybe_frame()
             if w.frozen and not samples:
                 time.sleep(0.005)
 
@@ -208,6 +264,8 @@ def main(argv=None):
     p.add_argument("--connect", action="append", default=[], help="zenoh endpoint to connect to")
     p.add_argument("--listen", action="append", default=[], help="zenoh endpoint to listen on")
     p.add_argument("--seed", type=int, default=0, help="seed of the camera noise")
+    p.add_argument("--lockstep", type=int, default=None, metavar="START_MS",
+                   help="run on the cell's one clock from START_MS (simulated Unix ms), stepped by world/step queries")
     p.add_argument("-v", "--verbose", action="store_true")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, stream=sys.stderr)
@@ -222,8 +280,11 @@ def main(argv=None):
     world.start_vertices = world.vertices()
     log.info("laid out in %.2f s of simulated time (%.2f s)", world.sim_time, time.perf_counter() - t0)
     session = zenoh.open(zenoh_config(args.connect, args.listen))
-    node = WorldNode(session, scene, world, args.seed)
-    node.publish_frame()
+    if args.lockstep is not None:
+        world.start_clock()
+    node = WorldNode(session, scene, world, args.seed, args.lockstep)
+    node.publish_frame(args.lockstep)
+    node.last_state = (world.settled, world.arms_still(), world.error)
     print("ready", flush=True)
     signal.signal(signal.SIGTERM, lambda *_: node.stop.set())
     threading.Thread(target=lambda: (sys.stdin.read(), node.stop.set()), daemon=True).start()

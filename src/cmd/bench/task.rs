@@ -4,6 +4,11 @@
 //! `agdo organize --world --randomise` process per run (`--jobs` at once), reads each run's
 //! record, and writes `summary.json` (success per category, mean steps, failure reasons, mean
 //! measures) and `summary.html` (one row per category, one column per measure).
+//!
+//! `--repeat N` runs every seed N times (the first under `runs/`, the others under
+//! `repeat-K/`, with the same run names) and reports per category how many seeds gave the
+//! same record every time, timings aside (`agdo_core::record::timeless`): every grounding,
+//! grasp point, command, outcome and the score. Success figures count the first run only.
 
 use agdo_core::record;
 use agdo_core::vocab::AGDDO15_CATEGORIES;
@@ -34,6 +39,9 @@ pub struct TaskBenchArgs {
     /// Folder for the runs and the summary.
     #[arg(long, default_value = "runs/bench-task")]
     pub out: PathBuf,
+    /// Run every seed this many times and report how many agree (residual noise).
+    #[arg(long, default_value_t = 1)]
+    pub repeat: u32,
 }
 
 /// The outcome of one run, read back from its record.
@@ -49,6 +57,10 @@ struct RunOutcome {
     /// The world's own figures: simulated seconds, wall seconds in physics, frames rendered,
     /// wall seconds rendering.
     world: Option<[f64; 4]>,
+    /// Which run of the seed this is (1 for the first).
+    repetition: u32,
+    /// The record without its timings, to compare repetitions.
+    timeless: Vec<Value>,
 }
 
 /// A short class of why a run did not reach its goal, for counting.
@@ -88,6 +100,8 @@ fn read_run(dir: &Path, category: &str, seed: u64, seconds: f64) -> RunOutcome {
         measures: BTreeMap::new(),
         seconds,
         world: None,
+        repetition: 1,
+        timeless: Vec::new(),
     };
     let events = match record::read_jsonl(&dir.join("record.jsonl")) {
         Ok(e) => e,
@@ -96,6 +110,7 @@ fn read_run(dir: &Path, category: &str, seed: u64, seconds: f64) -> RunOutcome {
             return out;
         }
     };
+    out.timeless = record::timeless(&events, dir);
     out.steps = events.iter().filter(|e| e["event"] == "step_executed" && e["outcome"] == "done").count();
     let finished = events.iter().rev().find(|e| e["event"] == "run_finished");
     let scored = events.iter().rev().find(|e| e["event"] == "scored");
@@ -118,7 +133,36 @@ fn read_run(dir: &Path, category: &str, seed: u64, seconds: f64) -> RunOutcome {
     out
 }
 
-fn summarize(args: &TaskBenchArgs, runs: &[RunOutcome]) -> Value {
+/// Per category: (seeds whose repetitions all agree, seeds repeated, the first difference
+/// of each seed that disagrees).
+fn agreement(runs: &[RunOutcome]) -> BTreeMap<&str, (usize, usize, Vec<String>)> {
+    let mut out: BTreeMap<&str, (usize, usize, Vec<String>)> = BTreeMap::new();
+    for first in runs.iter().filter(|r| r.repetition == 1) {
+        let others: Vec<&RunOutcome> =
+            runs.iter().filter(|r| r.repetition > 1 && r.category == first.category && r.seed == first.seed).collect();
+        if others.is_empty() {
+            continue;
+        }
+        let entry = out.entry(first.category.as_str()).or_default();
+        entry.1 += 1;
+        let diff = others.iter().find_map(|o| {
+            if first.timeless.is_empty() || o.timeless.is_empty() {
+                return Some(format!("repetition {}: no record to compare", o.repetition));
+            }
+            record::first_difference(&first.timeless, &o.timeless).map(|d| format!("repetition {}: {d}", o.repetition))
+        });
+        match diff {
+            None => entry.0 += 1,
+            Some(d) => entry.2.push(format!("seed {}: {d}", first.seed)),
+        }
+    }
+    out
+}
+
+fn summarize(args: &TaskBenchArgs, all_runs: &[RunOutcome]) -> Value {
+    let agree = agreement(all_runs);
+    let runs: Vec<RunOutcome> = all_runs.iter().filter(|r| r.repetition == 1).cloned().collect();
+    let runs = runs.as_slice();
     let mut categories = serde_json::Map::new();
     let mut by_cat: BTreeMap<&str, Vec<&RunOutcome>> = BTreeMap::new();
     for r in runs {
@@ -147,6 +191,7 @@ fn summarize(args: &TaskBenchArgs, runs: &[RunOutcome]) -> Value {
                 "mean_seconds": round3(rs.iter().map(|r| r.seconds).sum::<f64>() / n),
                 "failures": failures,
                 "measures": means,
+                "repeat_agreement": agree.get(c).map(|(same, n, diffs)| json!({"agree": same, "seeds": n, "differences": diffs})),
                 "seeds": rs.iter().map(|r| json!({"seed": r.seed, "success": r.success, "failure": r.failure})).collect::<Vec<_>>(),
             }),
         );
@@ -166,6 +211,7 @@ fn summarize(args: &TaskBenchArgs, runs: &[RunOutcome]) -> Value {
         "plugin": args.plugin,
         "weights": args.weights,
         "seeds": args.seeds,
+        "repeat": args.repeat,
         "runs": runs.len(),
         "success_rate": round3(runs.iter().filter(|r| r.success).count() as f64 / total),
         "world": world,
@@ -230,14 +276,15 @@ pub fn run(args: TaskBenchArgs) -> Result<ExitCode> {
             bail!("unknown category `{c}`; known: {}", AGDDO15_CATEGORIES.join(", "));
         }
     }
-    if args.seeds == 0 || args.jobs == 0 {
-        bail!("--seeds and --jobs must be at least 1");
+    if args.seeds == 0 || args.jobs == 0 || args.repeat == 0 {
+        bail!("--seeds, --jobs and --repeat must be at least 1");
     }
     let runs_dir = args.out.join("runs");
     std::fs::create_dir_all(&runs_dir).with_context(|| format!("creating {}", runs_dir.display()))?;
     let exe = std::env::current_exe().context("finding the agdo binary")?;
-    let jobs: Vec<(String, u64)> =
-        categories.iter().flat_map(|c| (1..=args.seeds).map(move |s| (c.clone(), s))).collect();
+    let jobs: Vec<(String, u64, u32)> = (1..=args.repeat)
+        .flat_map(|k| categories.iter().flat_map(move |c| (1..=args.seeds).map(move |s| (c.clone(), s, k))))
+        .collect();
     let bar = indicatif::ProgressBar::new(jobs.len() as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} runs, {msg} [{elapsed}, about {eta} left]")
@@ -248,8 +295,12 @@ pub fn run(args: TaskBenchArgs) -> Result<ExitCode> {
     std::thread::scope(|scope| {
         for _ in 0..args.jobs {
             scope.spawn(|| {
-                while let Some((category, seed)) = queue.lock().ok().and_then(|mut q| q.next()) {
-                    let dir = runs_dir.join(format!("{category}-{seed}"));
+                while let Some((category, seed, repetition)) = queue.lock().ok().and_then(|mut q| q.next()) {
+                    // Repetitions keep the run's name (it tags the command ids) in folders of their own.
+                    let folder =
+                        if repetition == 1 { runs_dir.clone() } else { args.out.join(format!("repeat-{repetition}")) };
+                    let _ = std::fs::create_dir_all(&folder);
+                    let dir = folder.join(format!("{category}-{seed}"));
                     let _ = std::fs::remove_dir_all(&dir);
                     let started = std::time::Instant::now();
                     let mut cmd = std::process::Command::new(&exe);
@@ -264,7 +315,7 @@ pub fn run(args: TaskBenchArgs) -> Result<ExitCode> {
                     if let Some(w) = &args.weights {
                         cmd.arg("--weights").arg(w);
                     }
-                    let log = std::fs::File::create(runs_dir.join(format!("{category}-{seed}.log")));
+                    let log = std::fs::File::create(folder.join(format!("{category}-{seed}.log")));
                     let status = match log {
                         Ok(f) => {
                             let err =
@@ -274,6 +325,7 @@ pub fn run(args: TaskBenchArgs) -> Result<ExitCode> {
                         Err(e) => Err(e),
                     };
                     let mut outcome = read_run(&dir, &category, seed, started.elapsed().as_secs_f64());
+                    outcome.repetition = repetition;
                     if let Err(e) = status {
                         outcome.failure = Some(format!("could not run agdo organize: {e}"));
                     }
@@ -291,23 +343,28 @@ pub fn run(args: TaskBenchArgs) -> Result<ExitCode> {
     });
     bar.finish_and_clear();
     let mut runs = results.into_inner().unwrap_or_default();
-    runs.sort_by(|a, b| (a.category.as_str(), a.seed).cmp(&(b.category.as_str(), b.seed)));
+    runs.sort_by(|a, b| (a.category.as_str(), a.seed, a.repetition).cmp(&(b.category.as_str(), b.seed, b.repetition)));
     let summary = summarize(&args, &runs);
     let json_path = args.out.join("summary.json");
     std::fs::write(&json_path, serde_json::to_string_pretty(&summary)? + "\n")
         .with_context(|| format!("writing {}", json_path.display()))?;
     let html_path = args.out.join("summary.html");
     std::fs::write(&html_path, html(&summary)).with_context(|| format!("writing {}", html_path.display()))?;
-    println!("{:<18} {:>5} {:>9} {:>7} {:>6}  failures", "category", "runs", "succeeded", "steps", "cov");
+    println!(
+        "{:<18} {:>5} {:>9} {:>7} {:>6} {:>7}  failures",
+        "category", "runs", "succeeded", "steps", "cov", "agree"
+    );
     if let Some(cats) = summary["categories"].as_object() {
         for (c, v) in cats {
+            let agree = &v["repeat_agreement"];
             println!(
-                "{:<18} {:>5} {:>9} {:>7} {:>6}  {}",
+                "{:<18} {:>5} {:>9} {:>7} {:>6} {:>7}  {}",
                 c,
                 v["runs"],
                 v["succeeded"],
                 v["mean_steps"],
                 v["measures"]["coverage"].as_f64().map(|x| format!("{x:.2}")).unwrap_or("-".into()),
+                if agree.is_null() { "-".to_owned() } else { format!("{}/{}", agree["agree"], agree["seeds"]) },
                 v["failures"]
                     .as_object()
                     .map(|f| f.iter().map(|(k, n)| format!("{k} ({n})")).collect::<Vec<_>>().join(", "))
@@ -315,7 +372,15 @@ pub fn run(args: TaskBenchArgs) -> Result<ExitCode> {
             );
         }
     }
-    println!("success rate {:.0} % over {} runs", summary["success_rate"].as_f64().unwrap_or(0.0) * 100.0, runs.len());
+    println!(
+        "success rate {:.0} % over {} runs",
+        summary["success_rate"].as_f64().unwrap_or(0.0) * 100.0,
+        summary["runs"]
+    );
+    if args.repeat > 1 {
+        let (same, n) = agreement(&runs).values().fold((0, 0), |(a, b), (s, k, _)| (a + s, b + k));
+        println!("repeated {} times: {same} of {n} seeds gave the same record every time (timings aside)", args.repeat);
+    }
     let w = &summary["world"];
     println!(
         "world: {:.0} s simulated in {:.0} s of physics ({:.2}x real time), {} frames at {:.0} ms each; {:.0} s a run",
