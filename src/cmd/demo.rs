@@ -35,6 +35,10 @@ pub struct DemoArgs {
     /// Ground every step on one still synthetic picture instead of the simulated cell.
     #[arg(long)]
     pub still: bool,
+    /// The simulated cell's clock: lockstep (one simulated clock, a seed repeats its run) or
+    /// wall (the arms on the wall clock at 8x, the world at its own pace).
+    #[arg(long, value_enum, default_value = "lockstep")]
+    pub clock: super::organize::CellClock,
     /// Plan everything on the still picture, send nothing.
     #[arg(long)]
     pub dry_run: bool,
@@ -103,6 +107,7 @@ pub fn run(args: DemoArgs) -> Result<ExitCode> {
         let scene_dir = args.out.join(category);
         let mut organize_args =
             demo_run_args(category, &args.plugin, args.weights.clone(), scene_dir.join("run"), args.seed)?;
+        organize_args.clock = args.clock;
         organize_args.ui = crate::console::UiArgs { ui: args.ui.ui, ui_hold: if last { args.ui.ui_hold } else { 0.0 } };
         if args.still || args.dry_run {
             let (frame, calibration) = synth_scene(category, args.seed, args.scale, &scene_dir)?;
@@ -117,14 +122,15 @@ pub fn run(args: DemoArgs) -> Result<ExitCode> {
         rows.push((category.clone(), result, started.elapsed().as_secs_f64()));
     }
     println!(
-        "\n{:<16} {:<10} {:<18} {:>6} {:<40} {:>8}  report",
-        "category", "outcome", "plan", "steps", "score", "seconds"
+        "\n{:<16} {:<10} {:<18} {:>6} {:<40} {:>8} {:>8}  report",
+        "category", "outcome", "plan", "steps", "score", "robot s", "wall s"
     );
     let mut ok = true;
     for (c, r, secs) in &rows {
         let outcome = if r.summary.outcome == RunOutcome::Succeeded { "succeeded" } else { "failed" };
-        let reached = r.score.as_ref().map(|s| s.success).unwrap_or(r.summary.outcome == RunOutcome::Succeeded);
-        ok &= r.summary.outcome == RunOutcome::Succeeded && reached;
+        // A run is reached only when scored so; a still run organizes nothing and is not scored.
+        let reached = r.score.as_ref().is_some_and(|s| s.success);
+        ok &= r.summary.outcome == RunOutcome::Succeeded && (reached || args.still || args.dry_run);
         let done = r.summary.steps.iter().filter(|s| s.outcome == "done").count();
         let score = match &r.score {
             Some(s) => {
@@ -137,15 +143,17 @@ pub fn run(args: DemoArgs) -> Result<ExitCode> {
                     m("layers_median")
                 )
             }
-            None => "-".to_owned(),
+            None => "not scored".to_owned(),
         };
+        let robot = r.robot_time_s.map(|t| format!("{t:.1}")).unwrap_or_else(|| "-".into());
         println!(
-            "{:<16} {:<10} {:<18} {:>6} {:<40} {:>8.1}  {}",
+            "{:<16} {:<10} {:<18} {:>6} {:<40} {:>8} {:>8.1}  {}",
             c,
             outcome,
             r.summary.plan.as_deref().unwrap_or("-"),
             done,
             score,
+            robot,
             secs,
             r.report.display()
         );

@@ -270,6 +270,9 @@ pub struct RunResult {
     /// Physics and rendering figures of the simulated cell.
     #[allow(dead_code)]
     pub world: Option<agdo_robots::world::WorldState>,
+    /// Seconds from the first motion of a step to the last motion's end at the FR3's own
+    /// speed (simulated time in the cell), where the clock gives it.
+    pub robot_time_s: Option<f64>,
 }
 
 impl OrganizeArgs {
@@ -501,6 +504,15 @@ pub fn organize(
         }
     };
     let commands_planned = executor.commands_planned;
+    // Robot time means seconds of a real FR3 pair only on a clock that runs at the arms' real
+    // pace: the simulated cell's one clock, or a real (or driver) rig's wall clock.
+    let robot_time_s = executor.robot_time_s().filter(|_| lockstep || args.robot == RobotKind::Zenoh);
+    if let Some(t) = robot_time_s {
+        record.emit(
+            "robot_time",
+            json!({"robot_time_s": t, "per_hour": 3600.0 / t.max(1e-3), "clock": if lockstep { "simulated" } else { "wall" }}),
+        )?;
+    }
     drop(executor);
     let (mut score, mut world) = (None, None);
     if let (Some(c), Some(link)) = (cell.as_mut(), link.as_ref()) {
@@ -550,7 +562,7 @@ pub fn organize(
     if let Some(link) = link {
         link.close();
     }
-    Ok(RunResult { summary, run_dir, report, commands_sent, commands_planned, score, world })
+    Ok(RunResult { summary, run_dir, report, commands_sent, commands_planned, score, world, robot_time_s })
 }
 
 /// The summary table of an organize run.
@@ -587,6 +599,9 @@ pub fn print_summary(r: &RunResult) {
         _ => println!("outcome: failed"),
     }
     println!("commands: {} planned, {} sent", r.commands_planned, r.commands_sent);
+    if let Some(t) = r.robot_time_s {
+        println!("robot time: {t:.1} s from the first motion to the last ({:.0} runs an hour)", 3600.0 / t.max(1e-3));
+    }
     if let Some(score) = &r.score {
         let m = |k: &str| score.measures.get(k).copied().unwrap_or(f64::NAN);
         println!(

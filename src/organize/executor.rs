@@ -66,6 +66,9 @@ pub struct OrganizeExecutor<'a> {
     next_id: u64,
     run_tag: String,
     motion_ended_ms: Option<u64>,
+    /// When the first motion of a step began, on the rig's clock (the parking before the
+    /// first step is set-up, not task time).
+    first_motion_ms: Option<u64>,
     /// Commands planned (and, unless dry, sent) so far.
     pub commands_planned: u64,
 }
@@ -117,6 +120,7 @@ impl<'a> OrganizeExecutor<'a> {
             next_id: 1,
             run_tag,
             motion_ended_ms: None,
+            first_motion_ms: None,
             commands_planned: 0,
         }
     }
@@ -232,6 +236,15 @@ impl<'a> OrganizeExecutor<'a> {
         Ok((records, batches))
     }
 
+    /// Robot time of the run so far (s): from the first motion of a step to the end of the
+    /// last motion, on the rig's clock (simulated time in the simulated cell).
+    pub fn robot_time_s(&self) -> Option<f64> {
+        match (self.first_motion_ms, self.motion_ended_ms) {
+            (Some(a), Some(b)) if b >= a => Some((b - a) as f64 / 1000.0),
+            _ => None,
+        }
+    }
+
     /// Send the batches in order; at a grasp check, the gripper widths of `checked` arms must
     /// show cloth. Returns the command records and the check (`Err` detail on a miss).
     fn run_batches(
@@ -242,6 +255,9 @@ impl<'a> OrganizeExecutor<'a> {
         checked: &BTreeMap<Arm, ()>,
     ) -> Result<(Vec<Value>, Option<Value>), ExecError> {
         let Some(link) = self.link else { return Ok((records, None)) };
+        if step.as_str() != "park" && self.first_motion_ms.is_none() {
+            self.first_motion_ms = Some(link.now_ms());
+        }
         let mut index = 0;
         let mut check = None;
         for batch in batches {

@@ -110,6 +110,15 @@ pub fn render(run_dir: &Path, events: &[Value]) -> String {
     if let Some(scored) = events.iter().rev().find(|e| e["event"] == "scored") {
         body.push_str(&score_block(scored));
     }
+    if let Some(t) = events.iter().rev().find(|e| e["event"] == "robot_time") {
+        let _ = write!(
+            body,
+            "<p class=\"robot-time\">robot time {:.1} s from the first motion to the last ({:.0} runs an hour, {} clock)</p>",
+            t["robot_time_s"].as_f64().unwrap_or(f64::NAN),
+            t["per_hour"].as_f64().unwrap_or(f64::NAN),
+            encode_text(field(t, "clock"))
+        );
+    }
     body.push_str("<ol class=\"timeline\">");
     for e in events {
         match e["event"].as_str().unwrap_or("") {

@@ -57,6 +57,8 @@ struct RunOutcome {
     /// The world's own figures: simulated seconds, wall seconds in physics, frames rendered,
     /// wall seconds rendering.
     world: Option<[f64; 4]>,
+    /// Robot time (s) from the record, where the clock gives it.
+    robot_time_s: Option<f64>,
     /// Which run of the seed this is (1 for the first).
     repetition: u32,
     /// The record without its timings, to compare repetitions.
@@ -102,6 +104,7 @@ fn read_run(dir: &Path, category: &str, seed: u64, seconds: f64) -> RunOutcome {
         world: None,
         repetition: 1,
         timeless: Vec::new(),
+        robot_time_s: None,
     };
     let events = match record::read_jsonl(&dir.join("record.jsonl")) {
         Ok(e) => e,
@@ -111,6 +114,8 @@ fn read_run(dir: &Path, category: &str, seed: u64, seconds: f64) -> RunOutcome {
         }
     };
     out.timeless = record::timeless(&events, dir);
+    out.robot_time_s =
+        events.iter().rev().find(|e| e["event"] == "robot_time").and_then(|e| e["robot_time_s"].as_f64());
     out.steps = events.iter().filter(|e| e["event"] == "step_executed" && e["outcome"] == "done").count();
     let finished = events.iter().rev().find(|e| e["event"] == "run_finished");
     let scored = events.iter().rev().find(|e| e["event"] == "scored");
@@ -189,6 +194,7 @@ fn summarize(args: &TaskBenchArgs, all_runs: &[RunOutcome]) -> Value {
                 "success_rate": round3(rs.iter().filter(|r| r.success).count() as f64 / n),
                 "mean_steps": round3(rs.iter().map(|r| r.steps as f64).sum::<f64>() / n),
                 "mean_seconds": round3(rs.iter().map(|r| r.seconds).sum::<f64>() / n),
+                "mean_robot_time_s": mean_robot_time(rs),
                 "failures": failures,
                 "measures": means,
                 "repeat_agreement": agree.get(c).map(|(same, n, diffs)| json!({"agree": same, "seeds": n, "differences": diffs})),
@@ -217,6 +223,12 @@ fn summarize(args: &TaskBenchArgs, all_runs: &[RunOutcome]) -> Value {
         "world": world,
         "categories": categories,
     })
+}
+
+/// Mean robot time of the runs that give one.
+fn mean_robot_time(runs: &[&RunOutcome]) -> Option<f64> {
+    let t: Vec<f64> = runs.iter().filter_map(|r| r.robot_time_s).collect();
+    (!t.is_empty()).then(|| round3(t.iter().sum::<f64>() / t.len() as f64))
 }
 
 fn round3(v: f64) -> f64 {
@@ -351,19 +363,20 @@ pub fn run(args: TaskBenchArgs) -> Result<ExitCode> {
     let html_path = args.out.join("summary.html");
     std::fs::write(&html_path, html(&summary)).with_context(|| format!("writing {}", html_path.display()))?;
     println!(
-        "{:<18} {:>5} {:>9} {:>7} {:>6} {:>7}  failures",
-        "category", "runs", "succeeded", "steps", "cov", "agree"
+        "{:<18} {:>5} {:>9} {:>7} {:>6} {:>8} {:>7}  failures",
+        "category", "runs", "succeeded", "steps", "cov", "robot s", "agree"
     );
     if let Some(cats) = summary["categories"].as_object() {
         for (c, v) in cats {
             let agree = &v["repeat_agreement"];
             println!(
-                "{:<18} {:>5} {:>9} {:>7} {:>6} {:>7}  {}",
+                "{:<18} {:>5} {:>9} {:>7} {:>6} {:>8} {:>7}  {}",
                 c,
                 v["runs"],
                 v["succeeded"],
                 v["mean_steps"],
                 v["measures"]["coverage"].as_f64().map(|x| format!("{x:.2}")).unwrap_or("-".into()),
+                v["mean_robot_time_s"].as_f64().map(|x| format!("{x:.1}")).unwrap_or("-".into()),
                 if agree.is_null() { "-".to_owned() } else { format!("{}/{}", agree["agree"], agree["seeds"]) },
                 v["failures"]
                     .as_object()
