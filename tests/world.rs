@@ -267,7 +267,9 @@ fn shorts_are_folded_through_the_franky_sim_rig() {
     assert!(s["measures"]["coverage"].as_f64().unwrap() < 0.65, "{s}");
 }
 
-/// Two busy loops for as long as the guard lives: the machine loaded beside a run.
+/// Busy loops for as long as the guard lives: the machine loaded beside a run. They run at
+/// nice 5 (about a third of a core's share each against a normal process), so that the
+/// timing-sensitive tests running beside this one in the suite keep their margins.
 struct Load(Vec<std::process::Child>);
 
 impl Load {
@@ -275,7 +277,10 @@ impl Load {
         Self(
             (0..n)
                 .map(|_| {
-                    std::process::Command::new("sh").args(["-c", "while :; do :; done"]).spawn().expect("a busy loop")
+                    std::process::Command::new("nice")
+                        .args(["-n", "5", "sh", "-c", "while :; do :; done"])
+                        .spawn()
+                        .expect("a busy loop")
                 })
                 .collect(),
         )

@@ -7,6 +7,11 @@
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 
+/// Where the simulated cell's clock starts (ms): the same for every run, so that two runs of
+/// one seeded scene stamp everything alike (1 s, so that a frame stamped at the start is still
+/// "after" time zero).
+pub const SIM_START_MS: u64 = 1_000;
+
 /// Where the time comes from.
 #[derive(Debug, Clone, Default)]
 pub enum Clock {
@@ -21,11 +26,6 @@ impl Clock {
     /// A simulated clock that starts at `start_ms`.
     pub fn simulated(start_ms: u64) -> Self {
         Self::Simulated(Arc::new(AtomicU64::new(start_ms)))
-    }
-
-    /// A simulated clock starting at the wall clock's time now (so stamps read as dates).
-    pub fn simulated_from_now() -> Self {
-        Self::simulated(crate::plane::now_ms())
     }
 
     /// The time now (Unix ms).

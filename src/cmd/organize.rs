@@ -380,7 +380,11 @@ pub fn organize(
                         .map(|(b, _)| format!("{}/{}/world/grasp", b.scene.keys.prefix, b.scene.keys.rig)),
                     // A still scene has no cloth to catch: the fingers stop on 2 mm, a cloth's thickness.
                     default_object_width: scene.is_none().then_some(0.002),
-                    clock: if lockstep { agdo_robots::Clock::simulated_from_now() } else { agdo_robots::Clock::Wall },
+                    clock: if lockstep {
+                        agdo_robots::Clock::simulated(agdo_robots::clock::SIM_START_MS)
+                    } else {
+                        agdo_robots::Clock::Wall
+                    },
                     ..Default::default()
                 };
                 RobotLink::simulated_with(crate::organize::cell::RIG, options)?
