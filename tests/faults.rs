@@ -313,8 +313,7 @@ fn grounding_service_dying_mid_run_fails_the_run_and_stops_the_arms() {
         assert!(!exit.success(), "the run fails");
         assert!(!stderr.contains("panicked"), "{stderr}");
         let events = agdo_core::record::read_jsonl(&out.join("record.jsonl")).unwrap();
-        let last = events.last().unwrap();
-        assert_eq!(last["event"], "run_finished");
+        let last = run_finished(&events);
         assert_eq!(last["outcome"], "failed");
         assert!(last["reason"].as_str().unwrap().contains("agdo/gdie/grounding"), "{last}");
         assert!(stops.iter().any(|(a, _)| *a == Arm::Left) && stops.iter().any(|(a, _)| *a == Arm::Right));
@@ -626,9 +625,8 @@ async fn camera_fault_run(dir: &Path, trial: usize, fault: CameraFault) -> Durat
     assert_eq!(after_stop, 0, "no motion after the stop");
     assert!(!stderr.contains("panicked"), "{stderr}");
     let events = agdo_core::record::read_jsonl(&out.join("record.jsonl")).unwrap();
-    let last = events.last().unwrap();
-    assert_eq!(last["event"], "run_finished", "{stderr}");
-    assert_eq!(last["outcome"], "failed", "{last}");
+    let last = run_finished(&events);
+    assert_eq!(last["outcome"], "failed", "{last}\n{stderr}");
     let reason = last["reason"].as_str().unwrap();
     assert!(reason.contains(&format!("no frame on `{key}` taken after the last motion ended")), "{reason}");
     if fault == CameraFault::Stale {
@@ -648,6 +646,19 @@ async fn camera_fault_run(dir: &Path, trial: usize, fault: CameraFault) -> Durat
     sim.shutdown().await;
     let _ = session.close().await;
     stopped
+}
+
+/// The run's end: the planner's last event, after which only the run's summaries (robot
+/// time, and in the simulated cell the score and the world's figures) may come.
+fn run_finished(events: &[serde_json::Value]) -> &serde_json::Value {
+    let at = events.iter().rposition(|e| e["event"] == "run_finished").expect("a run_finished event");
+    for e in &events[at + 1..] {
+        assert!(
+            ["robot_time", "scored", "world_stats"].contains(&e["event"].as_str().unwrap_or("")),
+            "{e} after the end"
+        );
+    }
+    &events[at]
 }
 
 #[test]
