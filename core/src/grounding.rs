@@ -109,9 +109,10 @@ impl std::str::FromStr for PrecisionChoice {
     fn from_str(s: &str) -> Result<Self, String> {
         match s {
             "auto" => Ok(Self::Auto),
-            "fp32" => Ok(Self::Fp32),
-            "bf16" => Ok(Self::Bf16),
-            other => Err(format!("unknown precision `{other}` (expected auto, fp32 or bf16)")),
+            other => other
+                .parse::<Precision>()
+                .map(Self::from)
+                .map_err(|_| format!("unknown precision `{other}` (expected auto, fp32 or bf16)")),
         }
     }
 }

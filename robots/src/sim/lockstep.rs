@@ -71,7 +71,6 @@ pub struct Lockstep {
     waiting: BTreeMap<Arm, crate::plane::CommandId>,
     /// How long (wall time) one world step may take before the world counts as lost.
     pub step_timeout: Duration,
-    ticks: u64,
 }
 
 impl Lockstep {
@@ -86,17 +85,7 @@ impl Lockstep {
             dt_ms: dt_ms.max(1),
             waiting: BTreeMap::new(),
             step_timeout: Duration::from_secs(60),
-            ticks: 0,
         }
-    }
-
-    pub fn clock(&self) -> &Clock {
-        &self.clock
-    }
-
-    /// Ticks taken so far.
-    pub fn ticks(&self) -> u64 {
-        self.ticks
     }
 
     /// One tick: the arms, then the world, to the next instant of the clock.
@@ -122,7 +111,6 @@ impl Lockstep {
         let payload = serde_json::json!({"t_ms": t_ms, "arms": arms, "catch": catch}).to_string();
         let answer: StepAnswer =
             crate::world::query_json(&self.session, &self.keys.step(), Some(payload), self.step_timeout).await?;
-        self.ticks += 1;
         for (name, caught) in &answer.caught {
             let arm = match name.as_str() {
                 "left" => Arm::Left,

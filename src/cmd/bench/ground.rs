@@ -258,6 +258,7 @@ pub fn run(args: GroundBenchArgs) -> Result<ExitCode> {
                 step_ms_median: median,
                 step_ms_p90: p90,
                 gflop,
+                // The rate for now (GFLOP/s); a percentage of the peak once every case is in.
                 percent_of_peak: gflop / (median * 1e-3),
                 ratio_to_reference: reference.as_ref().map(|r| median / r.median),
                 stages_ms: c.stages_ms,
@@ -267,7 +268,7 @@ pub fn run(args: GroundBenchArgs) -> Result<ExitCode> {
             parity.insert(name.to_owned(), compare_maps(&measure::read_raw(path)?, &r.maps)?);
         }
     }
-    // `percent_of_peak` holds the rate so far; a step faster than every probe is the peak.
+    // A step faster than every probe is the peak of its precision.
     for c in &cases {
         let name = precision_name(c.precision);
         if let Some(peak) = peaks.get_mut(name)
