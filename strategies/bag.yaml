@@ -16,5 +16,5 @@ plans:
       - { id: pick_bag, prompt: pick, arms: either, regions: 1, action: grasp }
       - { id: place_bag, prompt: place, arms: either, regions: 1, action: place, continues: pick_bag }
     goal:
-      description: Picked up and laid down again, flat.
-      success: { coverage_min: 0.6, area_change_max: 0.05 }
+      description: Picked up and laid down again elsewhere, flat.
+      success: { moved_min: 0.08, iou_aligned_min: 0.6, area_change_max: 0.05 }

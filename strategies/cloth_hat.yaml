@@ -11,11 +11,11 @@ plans:
       description: Folded in half, right onto left.
       ideal:
         - { line: vertical_centre, moving: right }
-      success: { coverage_max: 0.7, layers_median_min: 2, area_change_max: 0.05 }
+      success: { coverage_max: 0.7, iou_min: 0.6, layers_median_min: 2, area_change_max: 0.05 }
   - id: tidy
     steps:
       - { id: grasp_hat, prompt: grasp_hat, arms: either, regions: 1, action: grasp }
       - { id: place_hat, prompt: place, arms: either, regions: 1, action: place, continues: grasp_hat }
     goal:
-      description: Picked up and laid down again.
-      success: { coverage_min: 0.5, area_change_max: 0.05 }
+      description: Picked up and laid down again elsewhere, in shape.
+      success: { moved_min: 0.08, iou_aligned_min: 0.6, area_change_max: 0.05 }

@@ -12,7 +12,7 @@ plans:
       description: Folded in half from the shoulders onto the hem.
       ideal:
         - { line: horizontal_centre, moving: top }
-      success: { coverage_max: 0.65, iou_min: 0.5, layers_median_min: 2, area_change_max: 0.05 }
+      success: { coverage_max: 0.65, iou_min: 0.65, layers_median_min: 2, area_change_max: 0.05 }
   - id: right_to_left
     steps:
       - { id: pick_right, prompt: pick, arms: both, regions: 2, action: grasp, side: right }
@@ -21,4 +21,4 @@ plans:
       description: Folded in half, right onto left.
       ideal:
         - { line: vertical_centre, moving: right }
-      success: { coverage_max: 0.65, iou_min: 0.5, layers_median_min: 2, area_change_max: 0.05 }
+      success: { coverage_max: 0.65, iou_min: 0.65, layers_median_min: 2, area_change_max: 0.05 }

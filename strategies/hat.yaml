@@ -16,5 +16,5 @@ plans:
       - { id: grasp_brim_b, prompt: grasp_hat, arms: either, regions: 1, action: grasp }
       - { id: place_hat, prompt: place, arms: either, regions: 1, action: place, continues: grasp_brim_b }
     goal:
-      description: Picked up and laid down again.
-      success: { coverage_min: 0.5, area_change_max: 0.05 }
+      description: Picked up and laid down again elsewhere, in shape.
+      success: { moved_min: 0.08, iou_aligned_min: 0.6, area_change_max: 0.05 }

@@ -17,7 +17,7 @@ plans:
         - { line: right_side, moving: outside }
         - { line: left_side, moving: outside }
         - { line: horizontal_centre, moving: top }
-      success: { coverage_max: 0.55, iou_min: 0.45, layers_median_min: 2, area_change_max: 0.05 }
+      success: { coverage_max: 0.55, iou_min: 0.55, layers_median_min: 2, area_change_max: 0.05 }
   - id: half_first
     description: Fold the body in half first, then bring the visible sleeve in with one arm.
     steps:
@@ -29,4 +29,4 @@ plans:
       description: Folded in half from the shoulders onto the hem.
       ideal:
         - { line: horizontal_centre, moving: top }
-      success: { coverage_max: 0.65, layers_median_min: 2, area_change_max: 0.05 }
+      success: { coverage_max: 0.65, iou_min: 0.6, layers_median_min: 2, area_change_max: 0.05 }

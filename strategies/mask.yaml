@@ -9,8 +9,8 @@ plans:
       - { id: grasp_straps, prompt: grasp_strap, arms: both, regions: 2, action: grasp }
       - { id: place_mask, prompt: place, arms: both, regions: 2, action: place, continues: grasp_straps }
     goal:
-      description: Picked up by its straps and laid flat.
-      success: { coverage_min: 0.75, area_change_max: 0.05 }
+      description: Picked up by its straps and laid flat elsewhere.
+      success: { moved_min: 0.08, iou_aligned_min: 0.6, area_change_max: 0.05 }
   - id: hang_by_strap
     steps:
       - { id: grasp_strap, prompt: grasp_strap, arms: either, regions: 1, action: grasp }

@@ -44,4 +44,4 @@ goal:
     - { line: right_side, moving: outside }
     - { line: left_side, moving: outside }
     - { line: horizontal_centre, moving: top }
-  success: { coverage_max: 0.55, iou_min: 0.45, layers_median_min: 2, area_change_max: 0.05 }
+  success: { coverage_max: 0.55, iou_min: 0.55, layers_median_min: 2, area_change_max: 0.05 }

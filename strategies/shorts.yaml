@@ -12,7 +12,7 @@ plans:
     goal:
       description: The right leg laid on the left one.
       ideal: [{ line: vertical_centre, moving: right }]
-      success: { coverage_max: 0.65, iou_min: 0.5, layers_median_min: 2, area_change_max: 0.05 }
+      success: { coverage_max: 0.65, iou_min: 0.65, layers_median_min: 2, area_change_max: 0.05 }
   - id: B
     preference: 1
     steps:
@@ -21,4 +21,4 @@ plans:
     goal:
       description: The waist folded onto the legs.
       ideal: [{ line: horizontal_centre, moving: top }]
-      success: { coverage_max: 0.65, iou_min: 0.5, layers_median_min: 2, area_change_max: 0.05 }
+      success: { coverage_max: 0.65, iou_min: 0.65, layers_median_min: 2, area_change_max: 0.05 }

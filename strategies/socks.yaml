@@ -13,4 +13,4 @@ plans:
       description: The right sock on the left one, then rolled (folded over) together.
       ideal:
         - { line: vertical_centre, moving: right }
-      success: { coverage_max: 0.45, layers_median_min: 2, area_change_max: 0.05 }
+      success: { coverage_max: 0.45, iou_min: 0.5, layers_median_min: 2, area_change_max: 0.05 }

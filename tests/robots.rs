@@ -84,8 +84,10 @@ async fn pick_and_place(client: &RigClient, arm: Arm) {
     };
     let touched = a.execute(descent, T).await.unwrap();
     assert_eq!(touched.event.guard_triggered, Some(0), "the descent stops on the surface");
-    let z = a.state().unwrap().tcp.position[2];
-    assert!(z > 0.045 && z < 0.05, "{arm}: stopped at z = {z}");
+    // The fingertips, 8 mm below the TCP, stopped on the surface (pressed in by at most the
+    // guard's force over the surface's stiffness).
+    let tip = a.state().unwrap().tcp.position[2] - agdo_robots::sim::arm::FINGERTIP_BELOW_TCP;
+    assert!(tip > 0.045 && tip < 0.05, "{arm}: fingertips stopped at z = {tip}");
     let grasp =
         Action::GripperGrasp { width: 0.03, speed: 0.1, force: 20.0, epsilon_inner: 0.005, epsilon_outer: 0.005 };
     a.execute(grasp, T).await.unwrap();

@@ -4,6 +4,7 @@
 
 mod assign;
 mod bench;
+mod cell;
 mod common;
 mod console;
 mod data;

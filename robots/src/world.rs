@@ -13,13 +13,68 @@ use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
 /// The world's Python package, embedded: (file name, text).
-const PACKAGE: [(&str, &str); 5] = [
+const PACKAGE: [(&str, &str); 6] = [
     ("__init__.py", include_str!("../world/agdo_world/__init__.py")),
     ("__main__.py", include_str!("../world/agdo_world/__main__.py")),
     ("scene.py", include_str!("../world/agdo_world/scene.py")),
     ("physics.py", include_str!("../world/agdo_world/physics.py")),
     ("server.py", include_str!("../world/agdo_world/server.py")),
+    ("probe.py", include_str!("../world/agdo_world/probe.py")),
 ];
+
+/// Write the world's Python package into `dir` (as `dir/agdo_world`).
+pub fn write_package(dir: &Path) -> Result<(), WorldError> {
+    let pkg = dir.join("agdo_world");
+    std::fs::create_dir_all(&pkg).map_err(|source| WorldError::Package { path: pkg.clone(), source })?;
+    for (name, text) in PACKAGE {
+        let path = pkg.join(name);
+        std::fs::write(&path, text).map_err(|source| WorldError::Package { path, source })?;
+    }
+    Ok(())
+}
+
+/// What a scripted probe of the world did (`agdo_world.probe`).
+#[derive(Debug, Clone, Deserialize)]
+pub struct ProbeResult {
+    pub start_vertices: Vec<[f64; 3]>,
+    pub end_vertices: Vec<[f64; 3]>,
+    /// What each catch caught: arm, TCP, width, vertices, layers, and why nothing if nothing.
+    pub catches: Vec<serde_json::Value>,
+    /// Every slip: arm, time, vertices slipped and still held, pull and what the grip held.
+    pub slips: Vec<serde_json::Value>,
+    /// Vertices each hand holds at the end.
+    pub held: std::collections::BTreeMap<String, u32>,
+    pub sim_time_s: f64,
+}
+
+/// Run the world's hands through `ops` (see `agdo_world.probe`) on the scene in `scene_dir`,
+/// without the command plane.
+pub fn probe(scene_dir: &Path, ops: &serde_json::Value, python: &Path) -> Result<ProbeResult, WorldError> {
+    write_package(scene_dir)?;
+    let script = scene_dir.join("probe-script.json");
+    let out = scene_dir.join("probe-out.json");
+    let werr = |path: &Path, source| WorldError::Package { path: path.to_owned(), source };
+    std::fs::write(&script, ops.to_string()).map_err(|e| werr(&script, e))?;
+    let _ = std::fs::remove_file(&out);
+    let output = Command::new(python)
+        .args(["-m", "agdo_world.probe", "--scene"])
+        .arg(scene_dir.join(agdo_core::world::scene::SCENE_FILE))
+        .arg("--script")
+        .arg(&script)
+        .arg("--out")
+        .arg(&out)
+        .env("PYTHONPATH", scene_dir)
+        .stdin(Stdio::null())
+        .output()
+        .map_err(|source| WorldError::Spawn { python: python.to_owned(), source })?;
+    let key = format!("probe of {}", scene_dir.display());
+    if !output.status.success() {
+        let reason = String::from_utf8_lossy(&output.stderr).trim().to_owned();
+        return Err(WorldError::Query { key, reason: format!("{}: {reason}", output.status) });
+    }
+    let text = std::fs::read_to_string(&out).map_err(|e| werr(&out, e))?;
+    serde_json::from_str(&text).map_err(|e| WorldError::Query { key, reason: format!("bad result: {e}") })
+}
 
 /// Why the world could not start or answer.
 #[derive(Debug, thiserror::Error)]
@@ -99,12 +154,7 @@ impl WorldProcess {
     /// Write the package next to the scene, start the world and wait for its `ready`.
     #[tracing::instrument(skip_all, fields(scene = %launch.scene_dir.display()))]
     pub fn spawn(launch: &WorldLaunch) -> Result<Self, WorldError> {
-        let pkg = launch.scene_dir.join("agdo_world");
-        std::fs::create_dir_all(&pkg).map_err(|source| WorldError::Package { path: pkg.clone(), source })?;
-        for (name, text) in PACKAGE {
-            let path = pkg.join(name);
-            std::fs::write(&path, text).map_err(|source| WorldError::Package { path, source })?;
-        }
+        write_package(&launch.scene_dir)?;
         let log = launch.scene_dir.join("world.log");
         let log_file =
             std::fs::File::create(&log).map_err(|source| WorldError::Package { path: log.clone(), source })?;
@@ -200,6 +250,10 @@ pub struct WorldState {
     /// Frames published and the wall time spent rendering them.
     pub frames: u64,
     pub render_s: f64,
+    /// Every slip of cloth from a grip: arm, simulated time, vertices slipped and still held,
+    /// the pull and what the grip's friction held (N).
+    #[serde(default)]
+    pub slips: Vec<serde_json::Value>,
 }
 
 /// Ask the world for its state.
@@ -248,8 +302,9 @@ pub async fn query_grasp(
     session: &zenoh::Session,
     key: &str,
     opening: f64,
+    force: f64,
     timeout: Duration,
 ) -> Result<Caught, WorldError> {
-    let payload = serde_json::json!({ "opening": opening }).to_string();
+    let payload = serde_json::json!({ "opening": opening, "force": force }).to_string();
     query_json(session, key, Some(payload), timeout).await
 }

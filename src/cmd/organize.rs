@@ -546,7 +546,7 @@ pub fn organize(
                 record.emit(
                     "world_stats",
                     json!({"sim_time_s": state.sim_time_s, "steps": state.steps, "physics_wall_s": state.physics_wall_s,
-                           "frames": state.frames, "render_s": state.render_s}),
+                           "frames": state.frames, "render_s": state.render_s, "slips": state.slips}),
                 )?;
                 world = Some(state);
             }

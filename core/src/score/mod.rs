@@ -9,6 +9,9 @@
 //! - `iou`: intersection over union of the final top view with the ideal folded outline, as
 //!   DeformableRavens scores goal masks, the result allowed to lie up to 2 cm off (the
 //!   placement accuracy of a grasp);
+//! - `iou_aligned`: the same, with the ideal moved onto the end state first (centroids
+//!   matched, the best turn within +-45 degrees): the object's shape wherever it was laid, for
+//!   goals that move it (picked up and laid down again, flat);
 //! - `particle_distance`: mean distance of the cloth's vertices from their positions in the
 //!   ideal fold (SoftGym's folding measure), metres;
 //! - `layers_median`: median number of cloth layers over the final footprint (a fold stacks);
@@ -64,6 +67,8 @@ pub struct Thresholds {
     pub coverage_min: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub iou_min: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub iou_aligned_min: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub particle_distance_max: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -129,6 +134,7 @@ impl Thresholds {
             ("coverage_max", self.coverage_max),
             ("coverage_min", self.coverage_min),
             ("iou_min", self.iou_min),
+            ("iou_aligned_min", self.iou_aligned_min),
             ("particle_distance_max", self.particle_distance_max),
             ("layers_median_min", self.layers_median_min),
             ("area_change_max", self.area_change_max),
@@ -256,6 +262,9 @@ pub fn score(goal: &Goal, t: &PlacedTemplate<'_>, start: &[[f64; 3]], end: &[[f6
     let coverage = v_end.footprint_area() / v_start.footprint_area().max(1e-9);
     m.insert("coverage".to_owned(), coverage);
     m.insert("iou".to_owned(), v_end.iou(&v_ideal, 0.02));
+    if goal.success.iou_aligned_min.is_some() {
+        m.insert("iou_aligned".to_owned(), aligned_iou(&ideal, &xy(end), t.triangles, bounds));
+    }
     let pd = end.iter().zip(&ideal).map(|(p, q)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt()).sum::<f64>()
         / end.len().max(1) as f64;
     m.insert("particle_distance".to_owned(), pd);
@@ -307,6 +316,37 @@ pub fn score(goal: &Goal, t: &PlacedTemplate<'_>, start: &[[f64; 3]], end: &[[f6
         checks,
         failure,
     })
+}
+
+/// IoU of the end state's top view with the ideal moved onto it: centroids matched, the best
+/// turn about the centroid within +-45 degrees (5 degree steps), the result allowed 2 cm off.
+fn aligned_iou(ideal: &[[f64; 2]], end: &[[f64; 2]], triangles: &[[u32; 3]], bounds: [f64; 4]) -> f64 {
+    let centroid = |v: &[[f64; 2]]| {
+        let n = v.len().max(1) as f64;
+        [v.iter().map(|p| p[0]).sum::<f64>() / n, v.iter().map(|p| p[1]).sum::<f64>() / n]
+    };
+    let (ci, ce) = (centroid(ideal), centroid(end));
+    // A raster wide enough for the ideal wherever it lands.
+    let r = ideal.iter().map(|p| (p[0] - ci[0]).hypot(p[1] - ci[1])).fold(0.0, f64::max) + 0.05;
+    let b = [bounds[0].min(ce[0] - r), bounds[1].min(ce[1] - r), bounds[2].max(ce[0] + r), bounds[3].max(ce[1] + r)];
+    let mut v_end = TopView::new(b, 0.005);
+    v_end.add_triangles(end, triangles);
+    (-9..=9)
+        .map(|k| {
+            let a = f64::from(k) * 5f64.to_radians();
+            let (c, s) = (a.cos(), a.sin());
+            let moved: Vec<[f64; 2]> = ideal
+                .iter()
+                .map(|p| {
+                    let d = [p[0] - ci[0], p[1] - ci[1]];
+                    [ce[0] + c * d[0] - s * d[1], ce[1] + s * d[0] + c * d[1]]
+                })
+                .collect();
+            let mut v = TopView::new(b, 0.005);
+            v.add_triangles(&moved, triangles);
+            v_end.iou(&v, 0.02)
+        })
+        .fold(0.0, f64::max)
 }
 
 fn round4(v: f64) -> f64 {
@@ -421,6 +461,34 @@ mod tests {
         assert!(serde_yaml::from_str::<Goal>("success: {coverage: 1}\n").is_err(), "unknown threshold key");
         let short = world(&rest[..10], 0.0);
         assert!(matches!(score(&quarter_goal(), &t, &short, &short), Err(ScoreError::VertexCount { .. })));
+    }
+
+    #[test]
+    fn a_sheet_laid_down_elsewhere_in_shape_is_aligned_and_a_bunched_one_is_not() {
+        let (rest, tris) = sheet();
+        let lines = lines();
+        let t = placed(&rest, &tris, &lines);
+        let goal: Goal = serde_yaml::from_str("success: {moved_min: 0.08, iou_aligned_min: 0.8}\n").unwrap();
+        let start = world(&rest, 0.001);
+        // Carried 15 cm and turned by 20 degrees: in shape, moved.
+        let (c, s) = (20f64.to_radians().cos(), 20f64.to_radians().sin());
+        let moved: Vec<[f64; 3]> = start
+            .iter()
+            .map(|p| {
+                let d = [p[0] - 0.4, p[1]];
+                [0.4 + c * d[0] - s * d[1] + 0.15, s * d[0] + c * d[1], p[2]]
+            })
+            .collect();
+        let sc = score(&goal, &t, &start, &moved).unwrap();
+        assert!(sc.success, "{sc:?}");
+        assert!(sc.measures["iou_aligned"] > 0.9 && sc.measures["iou"] < 0.5, "{sc:?}");
+        // Carried as far but bunched to half its width: not in shape.
+        let bunched: Vec<[f64; 3]> = start.iter().map(|p| [0.4 + 0.5 * (p[0] - 0.4) + 0.15, p[1], p[2]]).collect();
+        let sc = score(&goal, &t, &start, &bunched).unwrap();
+        assert!(!sc.success && sc.measures["iou_aligned"] < 0.6, "{sc:?}");
+        // Untouched: in shape, not moved.
+        let sc = score(&goal, &t, &start, &start).unwrap();
+        assert_eq!(sc.failure.as_deref(), Some("moved 0.000 below the minimum 0.080"));
     }
 
     #[test]

@@ -53,31 +53,37 @@ pub struct ClothMaterial {
     pub friction: f64,
     /// Damping of the edge constraints.
     pub damping: f64,
+    /// Friction of the cloth on the Franka Hand's fingertip pads: what a pinch holds per
+    /// newton of squeeze and pad face.
+    pub grip_friction: f64,
 }
 
 impl ClothMaterial {
     /// The material of a category's object.
     pub fn of(category: &str) -> Self {
-        let m = |spacing, areal_density, thickness| Self {
+        // Pad friction: terry cloth and knits grip best, denim and felt less, a silk tie and
+        // paper tissue least (fabric on rubber-like pads: about 0.3 to 0.8).
+        let m = |spacing, areal_density, thickness, grip_friction| Self {
             spacing,
             areal_density,
             thickness,
             friction: 0.8,
             damping: 0.01,
+            grip_friction,
         };
         match category {
-            "towel" => m(0.03, 0.40, 0.003),
-            "curtains" => m(0.035, 0.25, 0.002),
-            "pants" | "shorts" => m(0.03, 0.28, 0.0025),
-            "short_T-shirt" | "long_T-shirt" | "dress" | "cloth_sleeveless" => m(0.03, 0.16, 0.002),
-            "socks" => m(0.016, 0.30, 0.003),
-            "tie" => m(0.014, 0.25, 0.002),
-            "mask" => m(0.012, 0.20, 0.002),
-            "cloth_hat" => m(0.02, 0.30, 0.003),
-            "hat" => m(0.025, 0.35, 0.003),
-            "bag" => m(0.025, 0.40, 0.003),
-            "tissue" => m(0.012, 0.03, 0.001),
-            _ => m(0.03, 0.2, 0.002),
+            "towel" => m(0.03, 0.40, 0.003, 0.8),
+            "curtains" => m(0.035, 0.25, 0.002, 0.5),
+            "pants" | "shorts" => m(0.03, 0.28, 0.0025, 0.5),
+            "short_T-shirt" | "long_T-shirt" | "dress" | "cloth_sleeveless" => m(0.03, 0.16, 0.002, 0.6),
+            "socks" => m(0.016, 0.30, 0.003, 0.7),
+            "tie" => m(0.014, 0.25, 0.002, 0.3),
+            "mask" => m(0.012, 0.20, 0.002, 0.5),
+            "cloth_hat" => m(0.02, 0.30, 0.003, 0.6),
+            "hat" => m(0.025, 0.35, 0.003, 0.5),
+            "bag" => m(0.025, 0.40, 0.003, 0.5),
+            "tissue" => m(0.012, 0.03, 0.001, 0.4),
+            _ => m(0.03, 0.2, 0.002, 0.5),
         }
     }
 }
@@ -166,16 +172,95 @@ pub struct BoxFixture {
     pub rgba: [f64; 4],
 }
 
-/// The Franka Hand as the world models it: fingers close along the hand's y axis.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+/// The hand the world models: a Franka Hand, its fingers closing along the hand's y axis.
+///
+/// Geometry of the standard Franka Hand fingers (Franka's MJCF/URDF as franky-sim ships it:
+/// fingertip pad boxes 17 mm wide, 17 mm high, the finger 8 mm thick; the TCP 103.4 mm from
+/// the flange, 8 mm above the fingertips' lower edge), its 80 mm stroke and 70 N continuous
+/// grasp force (140 N peak). A vertex is caught when it lies within `pad_half_width` across
+/// the pads, within the opening along them, and in height between the fingertips' lower edge
+/// (less one cloth layer, the layer the fingertips press on and drag together as they close)
+/// and the pads' top; see `robots/world/agdo_world/physics.py`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct GripperScene {
-    /// Half extent of a finger pad along the hand's x axis (m).
+    /// The hand model; the world refuses one it does not know.
+    pub model: String,
+    /// Half extent of a fingertip pad across the hand's x axis (m).
     pub pad_half_width: f64,
-    /// Height of the pads above and below the TCP that still pinches cloth (m).
-    pub pad_half_height: f64,
+    /// Half the thickness of a finger along the closing axis (m).
+    pub finger_half_thickness: f64,
+    /// How far the fingertips' lower edge lies below the TCP (m).
+    pub tip_below_tcp: f64,
+    /// How far the pads' top lies above the TCP (m).
+    pub pad_top_above_tcp: f64,
+    /// Full stroke (m).
     pub max_width: f64,
+    /// Continuous grasp force the hand can hold (N).
+    pub force_continuous_n: f64,
+    /// Squeeze of a grasp whose command names none (N): what the planner commands.
+    pub grasp_force_n: f64,
     /// Most cloth vertices one gripper holds.
     pub max_held: u32,
+}
+
+/// The name of the Franka Hand model.
+pub const FRANKA_HAND: &str = "franka_hand";
+/// The Franka Hand's fingertips' lower edge below its TCP (m).
+pub const FINGERTIP_BELOW_TCP: f64 = 0.008;
+
+impl GripperScene {
+    /// The Franka Hand with its standard fingers.
+    pub fn franka_hand() -> Self {
+        Self {
+            model: FRANKA_HAND.into(),
+            pad_half_width: 0.0085,
+            finger_half_thickness: 0.004,
+            tip_below_tcp: FINGERTIP_BELOW_TCP,
+            pad_top_above_tcp: 0.009,
+            max_width: 0.08,
+            force_continuous_n: 70.0,
+            grasp_force_n: 20.0,
+            max_held: 8,
+        }
+    }
+}
+
+/// How the camera's picture varies from scene to scene: auto exposure and white balance as
+/// they settle differently, and the room's light (with shadows).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CameraLook {
+    /// Gain on all channels (1 = nominal exposure).
+    pub exposure: f64,
+    /// Gains on red, green, blue (white balance).
+    pub white_balance: [f64; 3],
+    /// Where the key light stands, world frame; it points at the table centre and casts shadows.
+    pub light_position: [f64; 3],
+    /// Brightness of the key light (diffuse, 0 to 1).
+    pub light_diffuse: f64,
+}
+
+impl Default for CameraLook {
+    fn default() -> Self {
+        Self { exposure: 1.0, white_balance: [1.0; 3], light_position: [0.8, 0.3, 2.2], light_diffuse: 0.55 }
+    }
+}
+
+/// A rigid object on the table that is not the one to organize (a mug, a box).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Distractor {
+    /// `box` (half sizes x, y, z) or `cylinder` (radius, radius, half height).
+    pub shape: DistractorShape,
+    pub centre: [f64; 3],
+    pub half_size: [f64; 3],
+    pub yaw: f64,
+    pub rgba: [f64; 4],
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DistractorShape {
+    Box,
+    Cylinder,
 }
 
 /// Physics and camera settings of the world.
@@ -192,8 +277,24 @@ pub struct PhysicsScene {
     pub carry_speed: f64,
     /// Frames published per second of wall time.
     pub camera_rate_hz: f64,
-    /// Depth noise (m, standard deviation), like a D435 at a metre.
-    pub depth_noise: f64,
+    /// The depth camera's noise model: RMS error `z^2 * subpixel / (f * baseline)` (Intel's
+    /// D400 figure), with `f = 0.5 * depth_width / tan(depth_hfov / 2)` pixels: a D435 at
+    /// 848 px, 87 degrees, 0.08 subpixel and 50 mm baseline gives 4.7 mm at 1.15 m.
+    pub depth_subpixel: f64,
+    pub depth_baseline_m: f64,
+    pub depth_width_px: f64,
+    pub depth_hfov_deg: f64,
+    /// A depth pixel is missing where the surface is steeper than this to the view (degrees),
+    /// and in the band beside a depth step that one imager cannot see.
+    pub depth_max_slope_deg: f64,
+}
+
+impl PhysicsScene {
+    /// RMS depth error at distance `z` (m) of the depth camera modelled.
+    pub fn depth_rms(&self, z: f64) -> f64 {
+        let f = 0.5 * self.depth_width_px / (0.5 * self.depth_hfov_deg.to_radians()).tan();
+        z * z * self.depth_subpixel / (f * self.depth_baseline_m)
+    }
 }
 
 impl Default for PhysicsScene {
@@ -206,7 +307,11 @@ impl Default for PhysicsScene {
             settle_time: 0.2,
             carry_speed: 0.3,
             camera_rate_hz: 4.0,
-            depth_noise: 0.0005,
+            depth_subpixel: 0.08,
+            depth_baseline_m: 0.05,
+            depth_width_px: 848.0,
+            depth_hfov_deg: 87.0,
+            depth_max_slope_deg: 75.0,
         }
     }
 }
@@ -233,6 +338,9 @@ pub struct WorldScene {
     pub gripper: GripperScene,
     pub rails: Vec<RailSpec>,
     pub tissue_box: Option<BoxFixture>,
+    /// Other things on the table (with `randomise`), away from the object.
+    pub distractors: Vec<Distractor>,
+    pub camera_look: CameraLook,
     pub physics: PhysicsScene,
 }
 
@@ -505,6 +613,15 @@ pub fn build(
         bounds: template.bounds(),
         points: template.points.iter().map(|(a, p)| ((*a).to_owned(), to_world(*p))).collect(),
     };
+    // The camera's look and the room's light vary with every seed; distractors only in
+    // randomised scenes (drawn last, so that they change nothing else of the scene).
+    let camera_look = random_camera_look(&mut rng, layout);
+    let footprint: Vec<[f64; 2]> = cloth.vertices.iter().map(|v| [v[0], v[1]]).collect();
+    let distractors = if options.randomise {
+        place_distractors(&mut rng, layout, &footprint, tissue_box.as_ref())
+    } else {
+        Vec::new()
+    };
     let cloth_texture = render::paint_texture(&template, &look, mesh.bounds, 700.0);
     let table_texture = render::paint_table(&look.table, layout.table_size, 400.0);
     let scene = WorldScene {
@@ -523,12 +640,86 @@ pub fn build(
         intrinsics: layout.intrinsics,
         left_base: layout.left_base,
         right_base: layout.right_base,
-        gripper: GripperScene { pad_half_width: 0.012, pad_half_height: 0.012, max_width: 0.08, max_held: 8 },
+        gripper: GripperScene::franka_hand(),
         rails: layout.rails.clone(),
         tissue_box,
+        distractors,
+        camera_look,
         physics: PhysicsScene::default(),
     };
     Ok(BuiltScene { scene, mesh, cloth_texture, table_texture, layout: layout.clone() })
+}
+
+fn random_camera_look(rng: &mut impl rand::Rng, layout: &CellLayout) -> CameraLook {
+    let wb = [rng.random_range(0.92..1.08), 1.0, rng.random_range(0.92..1.08)];
+    let azimuth: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+    let (r, h) = (rng.random_range(0.4..0.9), rng.random_range(1.8..2.4));
+    let c = layout.table_centre;
+    CameraLook {
+        exposure: rng.random_range(0.85..1.15),
+        white_balance: wb,
+        light_position: [c[0] + r * azimuth.cos(), c[1] + r * azimuth.sin(), layout.table_z + h],
+        light_diffuse: rng.random_range(0.45..0.65),
+    }
+}
+
+/// Clear space between a distractor and the object's cloth, or the tissue box (m).
+pub const DISTRACTOR_CLEARANCE: f64 = 0.08;
+/// Distractors stand taller than a laid-out object rises (m), as mugs and boxes do.
+pub const TALLER_THAN_CLOTH_M: f64 = 0.085;
+
+/// One or two mugs or boxes on the table, inside the camera's view, at least
+/// [`DISTRACTOR_CLEARANCE`] from the cloth, and out of the arms' way to the rails; fewer where
+/// the object leaves no room. Taller than a laid-out object rises (9 to 12 cm).
+fn place_distractors(
+    rng: &mut impl rand::Rng,
+    layout: &CellLayout,
+    cloth: &[[f64; 2]],
+    tissue_box: Option<&BoxFixture>,
+) -> Vec<Distractor> {
+    let want = rng.random_range(1..=2usize);
+    let h = layout.camera_height();
+    let i = &layout.intrinsics;
+    // The view on the table, less a margin: image right is world -y, image down world -x.
+    let half_y = (i.ppx.min(f64::from(i.width) - i.ppx) - 30.0) / i.fx * h;
+    let half_x = (i.ppy.min(f64::from(i.height) - i.ppy) - 30.0) / i.fy * h;
+    let (cx, cy) = (layout.camera_position[0], layout.camera_position[1]);
+    let mut out: Vec<Distractor> = Vec::new();
+    for _ in 0..200 {
+        if out.len() == want {
+            break;
+        }
+        let shape = if rng.random_bool(0.5) { DistractorShape::Box } else { DistractorShape::Cylinder };
+        let r = rng.random_range(0.03..0.045);
+        let half_z = rng.random_range(0.045f64..0.06).max(TALLER_THAN_CLOTH_M / 2.0 + 0.001);
+        let p =
+            [rng.random_range(cx - half_x + r..cx + half_x - r), rng.random_range(cy - half_y + r..cy + half_y - r)];
+        let reach = r * std::f64::consts::SQRT_2 + DISTRACTOR_CLEARANCE;
+        let clear_of = |q: &[f64; 2]| (q[0] - p[0]).hypot(q[1] - p[1]) > reach;
+        let rails_clear = layout.rails.iter().all(|rail| (rail.y - p[1]).abs() > 0.2);
+        let box_clear = tissue_box.is_none_or(|b| {
+            (b.centre[0] - p[0]).hypot(b.centre[1] - p[1]) > reach + b.half_size[0].hypot(b.half_size[1])
+        });
+        let apart = out.iter().all(|d| (d.centre[0] - p[0]).hypot(d.centre[1] - p[1]) > 2.0 * reach);
+        if !(cloth.iter().all(clear_of) && rails_clear && box_clear && apart) {
+            continue;
+        }
+        let grey: f64 = rng.random_range(0.2..0.9);
+        let tint = [rng.random_range(-0.15..0.15), rng.random_range(-0.15..0.15), rng.random_range(-0.15..0.15)];
+        out.push(Distractor {
+            shape,
+            centre: [p[0], p[1], layout.table_z + half_z],
+            half_size: [r, r, half_z],
+            yaw: rng.random_range(0.0..std::f64::consts::PI),
+            rgba: [
+                (grey + tint[0]).clamp(0.0, 1.0),
+                (grey + tint[1]).clamp(0.0, 1.0),
+                (grey + tint[2]).clamp(0.0, 1.0),
+                1.0,
+            ],
+        });
+    }
+    out
 }
 
 impl BuiltScene {
@@ -608,6 +799,42 @@ mod tests {
             assert_eq!(c == "tissue", !s.cloth.tucked.is_empty(), "{c}");
             assert!(s.object.lines.contains_key("vertical_centre"));
         }
+    }
+
+    #[test]
+    fn randomised_scenes_have_distractors_clear_of_the_cloth_and_every_scene_a_seeded_look() {
+        let layout = CellLayout::default();
+        let mut placed = 0;
+        for c in AGDDO15_CATEGORIES {
+            for seed in 1..=3 {
+                let s = build(c, &layout, keys(), SceneOptions { seed, randomise: true, scale: None }).unwrap().scene;
+                assert!(s.distractors.len() <= 2);
+                placed += s.distractors.len();
+                for d in &s.distractors {
+                    let r = d.half_size[0] * std::f64::consts::SQRT_2;
+                    let nearest = s
+                        .cloth
+                        .vertices
+                        .iter()
+                        .map(|v| (v[0] - d.centre[0]).hypot(v[1] - d.centre[1]))
+                        .fold(f64::INFINITY, f64::min);
+                    assert!(
+                        nearest > r + DISTRACTOR_CLEARANCE,
+                        "{c} seed {seed}: a distractor {nearest:.3} m from the cloth"
+                    );
+                    assert!(2.0 * d.half_size[2] > crate::world::scene::TALLER_THAN_CLOTH_M, "{c}: {d:?}");
+                }
+                assert!((0.85..=1.15).contains(&s.camera_look.exposure));
+                let flat =
+                    build(c, &layout, keys(), SceneOptions { seed, randomise: false, scale: None }).unwrap().scene;
+                assert!(flat.distractors.is_empty(), "{c}: distractors only with randomise");
+            }
+        }
+        assert!(placed >= 20, "distractors fit beside most objects: {placed} in 45 scenes");
+        // The D435 at the table: 4.7 mm RMS, growing with the square of the distance.
+        let ph = PhysicsScene::default();
+        assert!((ph.depth_rms(1.15) - 0.0047).abs() < 0.0002, "{}", ph.depth_rms(1.15));
+        assert!((ph.depth_rms(2.3) / ph.depth_rms(1.15) - 4.0).abs() < 1e-9);
     }
 
     #[test]

@@ -22,6 +22,10 @@ pub const MIN_OBJECT_FRACTION: f64 = 0.005;
 /// Components smaller than this fraction of the largest one are dropped (a pair of socks
 /// keeps both socks, a speck is dropped).
 pub const MIN_COMPONENT_RATIO: f64 = 0.15;
+/// How far around what stands higher than an object rises (a mug, a box, an arm) the colour
+/// is not trusted either (pixels): its sides, its shadow on the table and the depth camera's
+/// occlusion band beside it.
+pub const ABOVE_MARGIN_PX: i32 = 20;
 /// ORB settings: the paper's best keypoint count, scale factor 1.2, 8 levels.
 pub const ORB_FEATURES: i32 = 400;
 
@@ -96,7 +100,9 @@ fn colour_foreground(frame: &Frame, border: &[usize]) -> opencv::Result<Vec<u8>>
     Ok(dist.iter().map(|&d| u8::from(d > t)).collect())
 }
 
-/// Pixels higher than [`MIN_HEIGHT_M`] above the table plane fitted to the border.
+/// Pixels higher than [`MIN_HEIGHT_M`] above the table plane fitted to the border, or than
+/// three standard deviations of the depth noise there (measured on the border, robustly) where
+/// that is more: a D435 at a metre is noisier than a thin cloth is thick.
 fn depth_foreground(frame: &Frame, border: &[usize]) -> Option<Vec<u8>> {
     let depth = frame.depth.as_ref()?;
     let w = depth.width as usize;
@@ -133,6 +139,7 @@ fn depth_foreground(frame: &Frame, border: &[usize]) -> Option<Vec<u8>> {
         .collect();
     let cut = 3.0 * median(resid).max(0.0005) * 1.4826;
     let plane = fit(&|i, z| (z - plane_z(&first, i)).abs() <= cut)?;
+    let min_height = MIN_HEIGHT_M.max(cut);
     Some(
         (0..depth.data.len())
             .map(|i| {
@@ -142,7 +149,7 @@ fn depth_foreground(frame: &Frame, border: &[usize]) -> Option<Vec<u8>> {
                     DepthClass::Unknown as u8
                 } else if height > MAX_HEIGHT_M {
                     DepthClass::Above as u8
-                } else if height > MIN_HEIGHT_M {
+                } else if height > min_height {
                     DepthClass::Object as u8
                 } else {
                     DepthClass::Table as u8
@@ -195,9 +202,16 @@ pub fn segment(frame: &Frame) -> opencv::Result<Option<Segmentation>> {
         .and_then(|_| depth_foreground(frame, &border));
     let used_depth = depth_fg.is_some();
     if let Some(d) = depth_fg {
-        fg.iter_mut().zip(d).for_each(|(a, b)| match b {
+        let above: Vec<u8> = d.iter().map(|&b| if b == DepthClass::Above as u8 { 255 } else { 0 }).collect();
+        let above = Mat::new_rows_cols_with_data(h as i32, w as i32, &above)?;
+        let k = 2 * ABOVE_MARGIN_PX + 1;
+        let disc = imgproc::get_structuring_element_def(imgproc::MORPH_ELLIPSE, Size::new(k, k))?;
+        let mut near_above = Mat::default();
+        imgproc::dilate_def(&above, &mut near_above, &disc)?;
+        let near_above = near_above.data_bytes()?;
+        fg.iter_mut().zip(d).zip(near_above).for_each(|((a, b), &near)| match b {
+            _ if near > 0 => *a = 0,
             b if b == DepthClass::Object as u8 => *a = 1,
-            b if b == DepthClass::Above as u8 => *a = 0,
             _ => {}
         });
     }

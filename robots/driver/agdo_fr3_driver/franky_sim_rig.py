@@ -28,6 +28,23 @@ def settle(seconds=2.0):
     time.sleep(seconds)
 
 
+def add_table(sim, near_x: float, far_x: float, surface_z: float, thickness: float = 0.04):
+    """The cell's table top in franky-sim's world, under both arms (their bases 1.6 m apart
+    along y): a box whose top is the table surface in the arms' base frames, which the Franka
+    Hand's finger and fingertip-pad collision geoms meet, so that a guarded descent stops there
+    on contact as it would on the real table."""
+    import xml.etree.ElementTree as ET
+
+    if not far_x > near_x:
+        raise ValueError(f"--table: far edge {far_x} must lie beyond the near edge {near_x}")
+    ET.SubElement(
+        sim.worldbody, "geom", name="table", type="box",
+        size=f"{(far_x - near_x) / 2} 1.4 {thickness / 2}",
+        pos=f"{(far_x + near_x) / 2} 0 {surface_z - thickness / 2}",
+        rgba="0.55 0.45 0.35 1", friction="0.8 0.005 0.0001",
+    )
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--rig", required=True)
@@ -37,6 +54,10 @@ def main(argv=None):
     p.add_argument(
         "--world-grasp", default=None,
         help="key prefix of a simulated cell's grasp queryables (e.g. agdo/fsim/world/grasp): grasps close on what its cloth puts between the fingers",
+    )
+    p.add_argument(
+        "--table", default="0.05 1.2 0.0",
+        help="the cell's table in the arms' base frames: near edge x, far edge x, surface z (m); the fingers collide with it",
     )
     p.add_argument("-v", "--verbose", action="store_true")
     args = p.parse_args(argv)
@@ -49,6 +70,7 @@ def main(argv=None):
     with MujocoSimulator(enable_visualization=False) as sim:
         # Bases 1.6 m apart (left at +y): robots added at the same place would collide.
         robots = [sim.add_robot(initial_q=START_POSE, position=(0.0, y, 0.0)) for y in (0.8, -0.8)]
+        add_table(sim, *(float(v) for v in args.table.split()))
         with franky_sim.SimulationServer(sim) as server:
             server.run_async()
             arms = {

@@ -1,11 +1,15 @@
 //! The physics of one simulated FR3 with a Franka Hand: joint motions follow minimum-jerk
 //! (quintic) profiles whose peak velocity, acceleration and jerk stay within the FR3 joint
 //! limits scaled by the command's dynamics factors, segment by segment through waypoints; an
-//! optional flat surface pushes back on the TCP with a spring so force guards can fire; the
-//! gripper moves at its commanded speed and stops on an object between its fingers.
+//! optional surface under the fingertips (the table, or in the simulated cell whatever the world
+//! says lies under them) pushes back on them with a spring so force guards fire where the
+//! fingertips land; the gripper moves at its commanded speed and stops on an object between its
+//! fingers.
 
 use crate::kinematics::{DDDQ_MAX, DDQ_MAX, DOF, DQ_MAX, Fr3Kinematics, Joints};
 use crate::plane::{Dynamics, ForceAxis, ForceGuard, GripperState, Pose, RobotMode};
+
+pub use agdo_core::world::scene::FINGERTIP_BELOW_TCP;
 
 /// Maximum opening of the Franka Hand.
 pub const GRIPPER_MAX_WIDTH: f64 = 0.08;
@@ -139,7 +143,8 @@ pub struct SimArm {
     pub is_grasped: bool,
     /// Width of an object between the fingers, if any (m).
     pub object_width: Option<f64>,
-    /// Height of a flat surface below the TCP that pushes back (m).
+    /// Height of the surface under the fingertips that pushes back (m, base frame); the
+    /// fingertips' lower edge lies [`FINGERTIP_BELOW_TCP`] below the TCP.
     pub surface_z: Option<f64>,
     pub motion: Option<Motion>,
     pub gripper: Option<GripperTask>,
@@ -166,9 +171,10 @@ impl SimArm {
         Pose::from_isometry(&self.kinematics.forward(&self.q))
     }
 
-    /// External force on the TCP in the base frame (N): the surface spring, if pressed.
+    /// External force on the TCP in the base frame (N): the surface spring, if the fingertips
+    /// press on it.
     pub fn external_force(&self) -> [f64; 3] {
-        let z = self.kinematics.forward(&self.q).translation.vector.z;
+        let z = self.kinematics.forward(&self.q).translation.vector.z - FINGERTIP_BELOW_TCP;
         match self.surface_z {
             Some(s) if z < s => [0.0, 0.0, SURFACE_STIFFNESS * (s - z)],
             _ => [0.0; 3],
@@ -240,6 +246,19 @@ impl SimArm {
             return MotionEvent::Finished;
         }
         MotionEvent::Running
+    }
+
+    /// Cloth slipped from the grip and `width` is what is still held: fingers closed on cloth
+    /// squeeze on to it (to 0, not grasped, when nothing is left), as a Franka Hand's grasp
+    /// keeps its force.
+    pub fn cloth_slipped(&mut self, width: f64) {
+        self.object_width = (width > 0.0).then_some(width);
+        if self.gripper.is_none() && self.gripper_width > width {
+            self.gripper_width = width.max(0.0);
+            if width <= 0.0 {
+                self.is_grasped = false;
+            }
+        }
     }
 
     /// Advance the gripper by `dt` simulated seconds.

@@ -46,6 +46,12 @@ pub struct FrameNote {
 struct StepAnswer {
     #[serde(default)]
     caught: BTreeMap<String, Caught>,
+    /// Height of the surface under each arm's fingertips, its base frame.
+    #[serde(default)]
+    surface: BTreeMap<String, f64>,
+    /// Width still held by each arm whose grip lost cloth in this tick.
+    #[serde(default)]
+    held: BTreeMap<String, f64>,
     frame: Option<FrameNote>,
     error: Option<String>,
 }
@@ -103,22 +109,34 @@ impl Lockstep {
                     "width": r.state.gripper.width, "moving": moving,
                 }),
             );
-            if let Some((id, opening)) = &r.catch {
-                catch.insert(r.arm.to_string(), serde_json::json!(opening));
-                self.waiting.insert(r.arm, id.clone());
+            if let Some(c) = &r.catch {
+                catch.insert(r.arm.to_string(), serde_json::json!({"opening": c.opening, "force": c.force}));
+                self.waiting.insert(r.arm, c.id.clone());
             }
         }
         let payload = serde_json::json!({"t_ms": t_ms, "arms": arms, "catch": catch}).to_string();
         let answer: StepAnswer =
             crate::world::query_json(&self.session, &self.keys.step(), Some(payload), self.step_timeout).await?;
+        let arm_of = |name: &str| match name {
+            "left" => Some(Arm::Left),
+            "right" => Some(Arm::Right),
+            _ => None,
+        };
         for (name, caught) in &answer.caught {
-            let arm = match name.as_str() {
-                "left" => Arm::Left,
-                "right" => Arm::Right,
-                _ => continue,
-            };
+            let Some(arm) = arm_of(name) else { continue };
             if let Some(id) = self.waiting.remove(&arm) {
                 self.ticker.caught(arm, id, Ok(caught.width));
+            }
+        }
+        for (name, z) in &answer.surface {
+            if let Some(arm) = arm_of(name) {
+                self.ticker.surface(arm, *z);
+            }
+        }
+        for (name, width) in &answer.held {
+            if let Some(arm) = arm_of(name) {
+                tracing::debug!(%arm, width, "cloth slipped from the grip");
+                self.ticker.held(arm, *width);
             }
         }
         if let Some(reason) = answer.error {

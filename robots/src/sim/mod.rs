@@ -115,6 +115,10 @@ enum Control {
     Tick(f64, tokio::sync::oneshot::Sender<TickReport>),
     /// Lockstep: what the world caught for a closing gripper.
     Caught(CommandId, Result<f64, String>),
+    /// Lockstep: the height of what lies under the fingertips now (base frame, m).
+    Surface(f64),
+    /// Lockstep: cloth slipped from the grip; the width of what is still held (0: nothing).
+    Held(f64),
 }
 
 /// What one arm did in a lockstep tick.
@@ -125,9 +129,19 @@ pub struct TickReport {
     pub active: bool,
     /// The state published at the end of the tick.
     pub state: ArmState,
-    /// A gripper that starts closing: its command and the opening it closes from, for the
-    /// world to catch what lies between the fingers.
-    pub catch: Option<(CommandId, f64)>,
+    /// A gripper that starts closing: its command, the opening it closes from and its grasp
+    /// force, for the world to catch what lies between the fingers.
+    pub catch: Option<CatchRequest>,
+}
+
+/// A closing gripper's request to the world.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CatchRequest {
+    pub id: CommandId,
+    /// Width the fingers close from (m).
+    pub opening: f64,
+    /// Grasp force (N).
+    pub force: f64,
 }
 
 /// Sends ticks to the arms of a rig (cloneable, for the lockstep driver).
@@ -154,8 +168,23 @@ impl RigTicker {
 
     /// Hand an arm what the world caught for its closing gripper.
     pub fn caught(&self, arm: Arm, id: CommandId, width: Result<f64, String>) {
+        self.send(arm, Control::Caught(id, width));
+    }
+
+    /// Tell an arm how high the surface under its fingertips lies (base frame, m), so that
+    /// its force guards fire where the fingertips land on the table or the cloth.
+    pub fn surface(&self, arm: Arm, z: f64) {
+        self.send(arm, Control::Surface(z));
+    }
+
+    /// Tell an arm that cloth slipped from its grip: the width of what it still holds.
+    pub fn held(&self, arm: Arm, width: f64) {
+        self.send(arm, Control::Held(width));
+    }
+
+    fn send(&self, arm: Arm, control: Control) {
         if let Some((_, tx)) = self.controls.iter().find(|(a, _)| *a == arm) {
-            let _ = tx.send(Control::Caught(id, width));
+            let _ = tx.send(control);
         }
     }
 }
@@ -288,7 +317,7 @@ struct ArmTask {
     /// The grasp waiting for the world's answer, to start once it comes.
     awaiting_world: Option<GripperTask>,
     /// Lockstep: a closing gripper's question for the world, for the next tick's report.
-    catch_request: Option<(CommandId, f64)>,
+    catch_request: Option<CatchRequest>,
     /// Held-back lifecycle events of a command under `Fault::ReorderNextStatus`.
     reordered: Option<(CommandId, Vec<StatusEvent>)>,
 }
@@ -400,6 +429,8 @@ impl ArmTask {
                         let _ = reply.send(report);
                     }
                     Some(Control::Caught(id, caught)) => self.on_world_answer(id, caught).await,
+                    Some(Control::Surface(z)) => self.sim.surface_z = Some(z),
+                    Some(Control::Held(width)) => self.sim.cloth_slipped(width),
                     Some(Control::Shutdown) | None => break,
                 },
                 _ = ticker.tick() => {
@@ -660,7 +691,7 @@ impl ArmTask {
                 self.sim.gripper = Some(GripperTask::Move { target: *width, speed: *speed });
                 self.gripper_cmd = Some(cmd.clone());
             }
-            Action::GripperGrasp { width, speed, epsilon_inner, epsilon_outer, .. } => {
+            Action::GripperGrasp { width, speed, force, epsilon_inner, epsilon_outer } => {
                 let task = GripperTask::Grasp {
                     target: *width,
                     speed: *speed,
@@ -670,23 +701,29 @@ impl ArmTask {
                 match &self.options.world_grasp {
                     Some(_) if self.options.clock.is_simulated() => {
                         // The lockstep driver asks the world within the next tick.
-                        self.catch_request = Some((cmd.command_id.clone(), self.sim.gripper_width));
+                        self.catch_request = Some(CatchRequest {
+                            id: cmd.command_id.clone(),
+                            opening: self.sim.gripper_width,
+                            force: *force,
+                        });
                         self.awaiting_world = Some(task);
                     }
                     Some(prefix) => {
                         // The fingers stop on what the world says lies between them.
                         let key = format!("{prefix}/{}", self.arm);
-                        let (session, tx, id, opening) = (
+                        let (session, tx, id, opening, force) = (
                             self.session.clone(),
                             self.world_tx.clone(),
                             cmd.command_id.clone(),
                             self.sim.gripper_width,
+                            *force,
                         );
                         tokio::spawn(async move {
-                            let answer = crate::world::query_grasp(&session, &key, opening, Duration::from_secs(120))
-                                .await
-                                .map(|c| c.width)
-                                .map_err(|e| e.to_string());
+                            let answer =
+                                crate::world::query_grasp(&session, &key, opening, force, Duration::from_secs(120))
+                                    .await
+                                    .map(|c| c.width)
+                                    .map_err(|e| e.to_string());
                             let _ = tx.send((id, answer));
                         });
                         self.awaiting_world = Some(task);

@@ -9,12 +9,29 @@ runs faster than this world (the in-process arms run at several times real time;
 self-collision step slower than real time here) cannot tear the cloth: the world plays the
 motion at a physical pace and reports itself busy until it has caught up.
 
-A closing gripper catches the cloth vertices inside the volume swept by its pads: within
-`pad_half_width` of the hand's x axis, between the open fingers along its y axis, and within
-`pad_half_height` of the TCP height. Each caught vertex is held by a `connect` constraint to
-the hand at the offset it had when caught; the width the fingers stop at is the thickness of
-the layers caught (distinct heights of the caught vertices). Opening the gripper releases
-them. A gripper that closes where there is no cloth catches nothing and closes fully.
+The hand is a Franka Hand (`scene["gripper"]`, see `GripperScene` in agdo's
+`core/src/world/scene.rs`): two fingers closing along the hand's y axis over an 80 mm stroke,
+pads 17 mm wide across its x axis, the fingertips' lower edge `tip_below_tcp` (8 mm) below the
+TCP and the pads' top `pad_top_above_tcp` (9 mm) above it. A closing gripper catches a cloth
+vertex only when the cloth it stands for (half a mesh spacing around it) lies between the pads
+across (within `pad_half_width`) and along (within the opening), and in height between the fingertips' lower edge, less the one layer the
+fingertips press on and drag together as they close, and the pads' top. A hand that hovers
+above the cloth closes on air; flat cloth on the table is caught only with the fingertips down
+at the table (a guarded descent stops there), the pads closing across it. The fingertips meet
+the table and the tissue box (they stop at its surface: the world clamps them there) and the
+cloth: `surface_under` is the highest surface under either fingertip, which the lockstep cell
+hands to its arms so that their force guards fire where the fingertips land. The fingers do not
+push the cloth aside (kinematic fingers pressing into a flex make it diverge).
+
+Each caught vertex is held by a `connect` constraint to the hand at the offset it had when
+caught, as long as the grip's friction holds it: the fingers squeeze with the grasp's force
+(at most the hand's 70 N continuous), shared by the caught vertices, and two pad faces hold
+each with `grip_friction` (a property of the cloth's material) times its share. A vertex pulled
+harder than that (the constraint's force, averaged over `SLIP_AVERAGE_S`) slips out and is let
+go; the width the fingers stop at follows the layers still held, and when nothing is left the
+fingers close on nothing. The width is the thickness of the layers caught (distinct heights of
+the caught vertices). Opening the gripper releases them. A gripper that closes where there is
+no cloth catches nothing and closes fully.
 
 The world pauses physics when nothing holds the cloth and it has settled (its fastest vertex
 slower than `settle_speed` for `settle_time`): nothing else can move it, since the grippers
@@ -40,6 +57,11 @@ STILL_AFTER_S = 0.3
 # Cloth held by a hand sways and may never come to rest the way cloth on the table does; it
 # counts as settled below this many times `settle_speed` (0.1 m/s: 3 mm in a 30 ms exposure).
 HELD_SETTLE_FACTOR = 10.0
+# The pull on a held vertex is averaged over this long before it is compared with what the
+# grip's friction holds: a real pinch slips over milliseconds, not on one solver step's spike.
+SLIP_AVERAGE_S = 0.02
+# The hand models the world knows.
+HAND_MODELS = ("franka_hand",)
 
 
 class PhysicsError(RuntimeError):
@@ -70,6 +92,10 @@ class Gripper:
         self.held: list[int] = []  # cloth vertex ids
         self.caught_width = 0.0
         self.narrowest = 0.08  # narrowest reported width since the catch
+        self.force = 0.0  # grasp force of the catch (N)
+        self.pull = None  # averaged pull on each held vertex (N)
+        self.slipped = 0  # vertices that slipped out since the catch
+        self.changed = False  # what it holds changed since last asked (a slip)
         self.last_change = 0.0  # when the reported pose last changed
         self.last_sample = 0.0
 
@@ -111,6 +137,9 @@ class ClothWorld:
 
     def __init__(self, scene: dict, render: bool = True):
         self.scene = scene
+        hand = scene["gripper"]
+        if hand.get("model") not in HAND_MODELS:
+            raise PhysicsError(f"scene of {scene['category']}: hand model {hand.get('model')!r} is unknown (known: {', '.join(HAND_MODELS)})")
         # The world's clock: wall time while it runs free beside arms that keep their own,
         # simulated time (`clock_time`, advanced by `advance_to`) in lockstep.
         self.clock_time = 0.0
@@ -157,6 +186,7 @@ class ClothWorld:
         self.tuck_origin = None
         self.start_vertices = None
         self.error: str | None = None
+        self.slips: list[dict] = []  # every slip: arm, time, vertices slipped and still held
         self.renderer = None
         self.depth_renderer = None
         if render:
@@ -227,9 +257,13 @@ class ClothWorld:
         d.mocap_quat[hand] = q
         # Fingers close along the hand's y axis (turned by yaw in the table plane).
         axis = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
-        half = max(width, 0.0) / 2 + 0.004
-        d.mocap_pos[f0] = pos + axis * half
-        d.mocap_pos[f1] = pos - axis * half
+        hand = self.scene["gripper"]
+        half = max(width, 0.0) / 2 + hand["finger_half_thickness"]
+        # The fingertips stop at the table (or the box) they press on.
+        lift = max(0.0, self.floor_under(pos) - (pos[2] - hand["tip_below_tcp"]))
+        up = np.array([0.0, 0.0, lift])
+        d.mocap_pos[f0] = pos + axis * half + up
+        d.mocap_pos[f1] = pos - axis * half + up
         d.mocap_quat[f0] = q
         d.mocap_quat[f1] = q
         g = self.grippers[arm]
@@ -271,31 +305,85 @@ class ClothWorld:
                 budget = 0
         self._place_gripper(g.arm, pos, yaw, width)
 
-    def catch(self, arm: str, opening: float | None = None) -> dict:
-        """Close `arm`'s gripper where it is now: hold the cloth between its pads."""
+    def floor_under(self, p) -> float:
+        """Height of the rigid surface under a point (world z): the tissue box's top over the
+        box, else the table."""
+        box = self.scene.get("tissue_box")
+        if box:
+            c, hs, yaw = box["centre"], box["half_size"], box["yaw"]
+            dx, dy = p[0] - c[0], p[1] - c[1]
+            u = dx * math.cos(yaw) + dy * math.sin(yaw)
+            v = -dx * math.sin(yaw) + dy * math.cos(yaw)
+            if abs(u) <= hs[0] and abs(v) <= hs[1]:
+                return c[2] + hs[2]
+        return self.scene["table_z"]
+
+    def _frame(self, g: Gripper, verts):
+        """Vertices in the hand's frame: across the pads (x), along the closing (y), height above the TCP."""
+        rel = verts - g.pos
+        cx, sy = math.cos(g.yaw), math.sin(g.yaw)
+        return rel, rel[:, 0] * cx + rel[:, 1] * sy, -rel[:, 0] * sy + rel[:, 1] * cx
+
+    def surface_under(self, arm: str) -> float | None:
+        """The highest surface under either fingertip of `arm` (world z): the table or box, or
+        the top of the cloth there (vertex tops within the fingertip's footprint, grown by half
+        the mesh spacing). None until the arm has reported its pose."""
+        g = self.grippers[arm]
+        if g.pos is None:
+            return None
+        hand = self.scene["gripper"]
+        mat = self.scene["cloth"]["material"]
+        verts = self.vertices()
+        _, ax, ay = self._frame(g, verts)
+        grow = mat["spacing"] / 2
+        half = g.width / 2 + hand["finger_half_thickness"]
+        top = -math.inf
+        for side in (-1.0, 1.0):
+            centre = g.pos + side * half * np.array([-math.sin(g.yaw), math.cos(g.yaw), 0.0])
+            top = max(top, self.floor_under(centre))
+            under = (np.abs(ax) <= hand["pad_half_width"] + grow) & (np.abs(ay - side * half) <= hand["finger_half_thickness"] + grow)
+            # Only cloth below the fingertips now (cloth above them is beside the fingers).
+            under &= verts[:, 2] <= g.pos[2] - hand["tip_below_tcp"] + mat["thickness"]
+            if under.any():
+                top = max(top, float(verts[under, 2].max()) + mat["thickness"] / 2)
+        return top
+
+    def catch(self, arm: str, opening: float | None = None, force: float | None = None) -> dict:
+        """Close `arm`'s gripper where it is now: hold the cloth between its pads (see the
+        module's text), squeezed with `force` (N; the scene's grasp force if not given)."""
         g = self.grippers[arm]
         gs = self.scene["gripper"]
         if g.pos is None:
             return {"width": 0.0, "vertices": 0, "layers": 0, "reason": "the arm has not reported its pose"}
         self.release(arm)
         verts = self.vertices()
-        rel = verts - g.pos
-        cx, sy = math.cos(g.yaw), math.sin(g.yaw)
-        along_x = rel[:, 0] * cx + rel[:, 1] * sy
-        along_y = -rel[:, 0] * sy + rel[:, 1] * cx
+        rel, along_x, along_y = self._frame(g, verts)
         half_open = (opening if opening is not None else g.width) / 2
-        inside = (
-            (np.abs(along_x) <= gs["pad_half_width"])
-            & (np.abs(along_y) <= half_open)
-            & (np.abs(rel[:, 2]) <= gs["pad_half_height"])
-        )
+        thickness = self.scene["cloth"]["material"]["thickness"]
+        # A hand commanded into the table stands on it: its fingertips at the table.
+        tcp_z = max(g.pos[2], self.floor_under(g.pos) + gs["tip_below_tcp"])
+        tip = tcp_z - gs["tip_below_tcp"]
+        top = tcp_z + gs["pad_top_above_tcp"]
+        # A vertex stands for the cloth within half a mesh spacing of it: the pads catch it
+        # when they cover any of that cloth.
+        cell = self.scene["cloth"]["material"]["spacing"] / 2
+        between = (np.abs(along_x) <= gs["pad_half_width"] + cell) & (np.abs(along_y) <= half_open)
+        inside = between & (verts[:, 2] >= tip - thickness) & (verts[:, 2] <= top)
         ids = np.nonzero(inside)[0]
         if ids.size == 0:
-            return {"width": 0.0, "vertices": 0, "layers": 0}
+            answer = {"width": 0.0, "vertices": 0, "layers": 0}
+            if between.any():
+                gap = float(tip - thickness - verts[between, 2].max())
+                answer["reason"] = (
+                    f"the fingertips closed {1000 * gap:.1f} mm above the cloth between them" if gap > 0
+                    else "the cloth between the fingers lay above the pads"
+                )
+            else:
+                answer["reason"] = "no cloth between the fingers"
+            return answer
         # The vertices nearest the closing line are pinched first.
         order = ids[np.argsort(np.abs(along_x[ids]) + 0.25 * np.abs(along_y[ids]))]
         chosen = [int(i) for i in order[: len(self.slots[arm])]]
-        thickness = self.scene["cloth"]["material"]["thickness"]
         zs = np.sort(verts[chosen, 2])
         layers = 1 + int(np.sum(np.diff(zs) > 0.6 * thickness))
         m, d = self.model, self.data
@@ -309,13 +397,75 @@ class ClothWorld:
             m.eq_data[slot, 0:3] = local
             d.eq_active[slot] = 1
         g.held = chosen
-        g.caught_width = min(layers * thickness, gs["max_width"])
+        g.force = float(min(gs["force_continuous_n"], force if force is not None else gs["grasp_force_n"]))
+        g.pull = np.zeros(len(chosen))
+        g.slipped = 0
+        g.caught_width = self._held_width(g)
         g.narrowest = g.width
         self.frozen = False
         self.quiet_steps = 0
         if self.tucked and self.tuck_origin is None:
             self.tuck_origin = g.pos.copy()
-        return {"width": g.caught_width, "vertices": len(chosen), "layers": layers}
+        return {"width": g.caught_width, "vertices": len(chosen), "layers": layers, "force": g.force}
+
+    def _held_width(self, g: Gripper) -> float:
+        """Width of the layers a gripper holds (distinct heights of its held vertices)."""
+        if not g.held:
+            return 0.0
+        thickness = self.scene["cloth"]["material"]["thickness"]
+        zs = np.sort(self.data.xpos[self.vbody[g.held], 2])
+        layers = 1 + int(np.sum(np.diff(zs) > 0.6 * thickness))
+        return min(layers * thickness, self.scene["gripper"]["max_width"])
+
+    def grip_capacity(self, g: Gripper) -> float:
+        """The pull (N) the grip's friction holds on each held vertex: two pad faces, each
+        with the material's friction times the vertex's share of the squeeze."""
+        mu = self.scene["cloth"]["material"]["grip_friction"]
+        return 2.0 * mu * g.force / max(1, len(g.held))
+
+    def _slip(self):
+        """Let go of held vertices pulled harder than the grip's friction holds."""
+        holders = [g for g in self.grippers.values() if g.held]
+        if not holders:
+            return
+        d = self.data
+        n = d.nefc
+        rows = d.efc_type[:n] == mujoco.mjtConstraint.mjCNSTR_EQUALITY
+        per_eq = np.bincount(d.efc_id[:n][rows], weights=d.efc_force[:n][rows] ** 2, minlength=self.model.neq)
+        alpha = min(1.0, self.dt / SLIP_AVERAGE_S)
+        for g in holders:
+            slots = self.slots[g.arm][: len(g.held)]
+            pull = np.sqrt(per_eq[slots])
+            g.pull = (1 - alpha) * g.pull + alpha * pull
+            cap = self.grip_capacity(g)
+            slipping = g.pull > cap
+            if not slipping.any():
+                continue
+            keep = [v for v, s in zip(g.held, slipping) if not s]
+            g.slipped += int(slipping.sum())
+            log_pull = float(g.pull.max())
+            self._rehold(g, keep)
+            g.changed = True
+            self.slips.append({"arm": g.arm, "t": round(self.sim_time, 4), "slipped": int(slipping.sum()),
+                               "held": len(keep), "pull_n": round(log_pull, 3), "capacity_n": round(cap, 3)})
+
+    def _rehold(self, g: Gripper, keep: list[int]):
+        """Hold only `keep` of a gripper's vertices, in its first slots, at their offsets now."""
+        m, d = self.model, self.data
+        hand_q = self._inverse(d.mocap_quat[self.mocap[g.arm][0]])
+        pos = d.mocap_pos[self.mocap[g.arm][0]]
+        for slot in self.slots[g.arm]:
+            d.eq_active[slot] = 0
+        for slot, v in zip(self.slots[g.arm], keep):
+            local = np.zeros(3)
+            mujoco.mju_rotVecQuat(local, d.xpos[self.vbody[v]] - pos, hand_q)
+            m.eq_obj2id[slot] = self.vbody[v]
+            m.eq_data[slot, :6] = 0.0
+            m.eq_data[slot, 0:3] = local
+            d.eq_active[slot] = 1
+        g.held = keep
+        g.pull = np.zeros(len(keep))
+        g.caught_width = self._held_width(g)
 
     @staticmethod
     def _inverse(q):
@@ -330,6 +480,7 @@ class ClothWorld:
             self.frozen = False
         g.held = []
         g.caught_width = 0.0
+        g.pull = None
 
     # -- stepping ------------------------------------------------------------------------
     def step(self, n: int = 10):
@@ -351,6 +502,7 @@ class ClothWorld:
                     self._advance_gripper(g, self.dt)
                 self._untuck()
                 mujoco.mj_step(m, d)
+                self._slip()
                 self.sim_time += self.dt
                 self.steps += 1
                 limit = self.settle_speed * (HELD_SETTLE_FACTOR if self.holding() else 1.0)
@@ -391,7 +543,12 @@ class ClothWorld:
 
     # -- camera --------------------------------------------------------------------------
     def render(self, rng=None):
-        """RGB (uint8, H x W x 3) and depth in millimetres (uint16, 0 = no data)."""
+        """RGB (uint8, H x W x 3) and depth in millimetres (uint16, 0 = no data), as a D435i
+        gives them at this range (with `rng`; without it, the exact render): the scene's
+        exposure and white balance on the colour, with sensor noise; depth with the D400 RMS
+        error growing with the square of the distance (`depth_rms`), missing on surfaces
+        steeper to the view than `depth_max_slope_deg` and in the band beside a depth step
+        that the second imager cannot see, quantised to millimetres."""
         if self.renderer is None:
             raise PhysicsError("this world was built without a renderer")
         # Grippers may have moved while physics paused: bring the body poses up to date.
@@ -401,8 +558,42 @@ class ClothWorld:
         self.depth_renderer.update_scene(self.data, camera="cam")
         depth = self.depth_renderer.render().astype(np.float64)
         if rng is not None:
-            noise = self.scene["physics"]["depth_noise"]
-            depth = depth + rng.normal(0.0, noise, depth.shape)
-            rgb = np.clip(rgb.astype(np.int16) + rng.integers(-3, 4, rgb.shape), 0, 255).astype(np.uint8)
+            look = self.scene["camera_look"]
+            gain = look["exposure"] * np.asarray(look["white_balance"], dtype=np.float64)
+            noise = rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(1.5)
+            colour = rgb.astype(np.float32) * gain.astype(np.float32) + noise
+            rgb = np.clip(np.rint(colour), 0, 255).astype(np.uint8)
+            depth = self._depth_holes(depth)
+            valid = depth > 0
+            depth = np.where(valid, depth + rng.standard_normal(depth.shape) * self.depth_rms(depth), 0.0)
         mm = np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
         return rgb, mm
+
+    def depth_rms(self, z):
+        """RMS depth error (m) at distance z (m): z^2 * subpixel / (f * baseline)."""
+        ph = self.scene["physics"]
+        f = 0.5 * ph["depth_width_px"] / math.tan(math.radians(ph["depth_hfov_deg"]) / 2)
+        return z * z * ph["depth_subpixel"] / (f * ph["depth_baseline_m"])
+
+    def _depth_holes(self, depth):
+        """Depth with the pixels a stereo camera misses set to 0: surfaces steeper than the
+        limit, and the occlusion band on the side of a step away from the second imager."""
+        ph = self.scene["physics"]
+        fx = self.scene["intrinsics"]["fx"]
+        z = np.maximum(depth, 1e-6).astype(np.float32)
+        # Metric slope: depth change per metre across the surface.
+        gy, gx = np.gradient(z)
+        slope = np.hypot(gx, gy) / (z / fx)
+        holes = slope > math.tan(math.radians(ph["depth_max_slope_deg"]))
+        # Occlusion band: beside a step from near to far, f * B * (1/z_near - 1/z_far) pixels
+        # of the far surface (at the depth stream's focal length) lie hidden from one imager.
+        f_depth = 0.5 * ph["depth_width_px"] / math.tan(math.radians(ph["depth_hfov_deg"]) / 2)
+        scale = fx / f_depth
+        step = z[:, :-1] - z[:, 1:]  # > 0: the right neighbour is nearer
+        band = f_depth * ph["depth_baseline_m"] * np.abs(1.0 / z[:, 1:] - 1.0 / z[:, :-1]) * scale
+        # The far surface left of a nearer one is what the right imager cannot see.
+        rows, cols = np.nonzero((step > 0.01) & (band >= 0.5))
+        for r, c in zip(rows, cols):
+            n = int(round(band[r, c]))
+            holes[r, max(0, c - n + 1): c + 1] = True
+        return np.where(holes, 0.0, depth)

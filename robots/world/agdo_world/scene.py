@@ -3,9 +3,12 @@
 the cloth as a MuJoCo flex (`flexcomp` of type `direct`: the scene's vertices and triangles,
 texture coordinates, mass, thickness as contact radius, friction, self-collision, edge
 equality constraints for an inextensible cloth with damping), the rail and the tissue box as
-static geoms, one light, the camera with the calibration's intrinsics, and per arm a kinematic
-Franka Hand (mocap bodies: the hand and its two fingers, which do not collide) with inactive
-`connect` slots that hold cloth vertices while the gripper is closed on them."""
+static geoms, the distractors on the table (mugs and boxes, which the cloth collides with),
+the room's key light (casting shadows, placed per seed) and a dim fill, the camera with the
+calibration's intrinsics, and per arm a kinematic Franka Hand (mocap bodies: the hand and its
+two fingers with the fingertip pads' real extent; see `physics.py` for how they meet the table
+and the cloth) with inactive `connect` slots that hold cloth vertices while the gripper is
+closed on them."""
 
 from __future__ import annotations
 
@@ -89,6 +92,21 @@ def build_xml(scene: dict) -> str:
             f'<geom name="tissue_box" type="box" size="{_f(box["half_size"])}" pos="{_f(box["centre"])}" '
             f'euler="0 0 {box["yaw"]}" rgba="{_f(box["rgba"])}" friction="{mat["friction"]}"/>'
         )
+    for i, dis in enumerate(scene.get("distractors", [])):
+        hs = dis["half_size"]
+        size = _f(hs) if dis["shape"] == "box" else _f([hs[0], hs[2]])
+        fixtures.append(
+            f'<geom name="distractor_{i}" type="{dis["shape"]}" size="{size}" pos="{_f(dis["centre"])}" '
+            f'euler="0 0 {dis["yaw"]}" rgba="{_f(dis["rgba"])}" friction="{mat["friction"]}"/>'
+        )
+    look = scene["camera_look"]
+    lx, ly, lz = look["light_position"]
+    ldir = [tcx - lx, tcy - ly, tz - lz]
+    hand = scene["gripper"]
+    # A finger: the pad's width across, the finger's thickness, from the fingertips' lower
+    # edge up 54 mm (the finger's length), in the finger body's frame at the TCP.
+    finger_half_len = 0.027
+    finger_z = -hand["tip_below_tcp"] + finger_half_len
     hands = []
     for arm in ARMS:
         hands.append(
@@ -100,7 +118,8 @@ def build_xml(scene: dict) -> str:
         for k in range(2):
             hands.append(
                 f'<body name="{arm}_finger_{k}" mocap="true" pos="0 0 0.6">'
-                f'<geom type="box" size="0.01 0.004 0.025" pos="0 0 -0.02" rgba="0.25 0.25 0.27 1" contype="0" conaffinity="0"/>'
+                f'<geom type="box" size="{hand["pad_half_width"]} {hand["finger_half_thickness"]} {finger_half_len}" '
+                f'pos="0 0 {-finger_z}" rgba="0.25 0.25 0.27 1" contype="0" conaffinity="0"/>'
                 f"</body>"
             )
     slots = []
@@ -115,7 +134,7 @@ def build_xml(scene: dict) -> str:
   <size memory="256M"/>
   <visual>
     <global offwidth="{w}" offheight="{h}"/>
-    <quality shadowsize="0"/>
+    <quality shadowsize="2048"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.35 0.35 0.35" specular="0 0 0"/>
     <map znear="0.05" zfar="5"/>
   </visual>
@@ -126,7 +145,8 @@ def build_xml(scene: dict) -> str:
     <material name="cloth_mat" texture="cloth_tex" specular="0" shininess="0"/>
   </asset>
   <worldbody>
-    <light pos="{_f([tcx, tcy, tz + 2.0])}" dir="0 0 -1" diffuse="0.55 0.55 0.55" specular="0 0 0" castshadow="false"/>
+    <light pos="{_f([lx, ly, lz])}" dir="{_f(ldir)}" diffuse="{_f([look['light_diffuse']] * 3)}" specular="0 0 0" castshadow="true"/>
+    <light pos="{_f([tcx, tcy, tz + 2.5])}" dir="0 0 -1" diffuse="0.15 0.15 0.15" specular="0 0 0" castshadow="false"/>
     <geom name="table" type="plane" size="{tsx / 2} {tsy / 2} 0.05" pos="{_f([tcx, tcy, tz])}" material="table_mat" friction="{mat['friction']}"/>
     {''.join(fixtures)}
     <camera name="cam" mode="fixed" pos="{_f(scene['camera_position'])}" quat="{_f(cam_q)}"

@@ -159,19 +159,20 @@ class WorldNode:
                     **self.scene_state(),
                     "steps": w.steps, "physics_wall_s": round(w.wall_in_physics, 3),
                     "frames": self.stats["frames"], "render_s": round(self.stats["render_s"], 3),
+                    "slips": w.slips,
                 })
                 continue
             g = w.grippers[arm]
             if not g.still() and time.monotonic() - since < 60.0:
                 keep.append((kind, arm, query, since))
                 continue
-            opening = None
+            opening, force = None, None
             try:
                 payload = json.loads(query.payload.to_bytes()) if query.payload is not None else {}
-                opening = payload.get("opening")
+                opening, force = payload.get("opening"), payload.get("force")
             except ValueError:
                 pass
-            answer = w.catch(arm, opening)
+            answer = w.catch(arm, opening, force)
             log.info("%s grasp: %s", arm, answer)
             self._reply(query, answer)
         with self.lock:
@@ -184,16 +185,30 @@ class WorldNode:
         t_ms = int(p["t_ms"])
         for arm, a in p.get("arms", {}).items():
             w.grippers[arm].report(a["position"], a["orientation"], float(a["width"]), bool(a["moving"]))
-        for arm, opening in p.get("catch", {}).items():
-            self.catches[arm] = opening
+        for arm, req in p.get("catch", {}).items():
+            if arm not in w.grippers:
+                raise ValueError(f"no hand `{arm}` in this world (it has {', '.join(w.grippers)})")
+            self.catches[arm] = req if isinstance(req, dict) else {"opening": req}
         w.advance_to((t_ms - self.lockstep_start_ms) / 1000.0)
         caught = {}
         for arm in sorted(self.catches):
             if w.error or w.grippers[arm].still():
-                caught[arm] = w.catch(arm, self.catches.pop(arm))
+                req = self.catches.pop(arm)
+                caught[arm] = w.catch(arm, req.get("opening"), req.get("force"))
                 log.info("%s grasp at t = %d ms: %s", arm, t_ms, caught[arm])
+        # What lies under each hand's fingertips, and what slipped from a grip, in each arm's
+        # base frame and width.
+        surface, held = {}, {}
+        for arm, g in w.grippers.items():
+            z = w.surface_under(arm)
+            if z is not None:
+                surface[arm] = round(z - float(g.base[2]), 6)
+            if g.changed:
+                g.changed = False
+                held[arm] = round(g.caught_width, 6)
+                log.info("%s grip slipped at t = %d ms: %d vertices held", arm, t_ms, len(g.held))
         frame = self._maybe_frame(stamp=t_ms)
-        return {"t_ms": t_ms, "caught": caught, "frame": frame, "error": w.error}
+        return {"t_ms": t_ms, "caught": caught, "surface": surface, "held": held, "frame": frame, "error": w.error}
 
     def _maybe_frame(self, stamp=None):
         """A frame at the camera rate while anything moves, on every change of the scene's

@@ -3,6 +3,7 @@
 //! the PyTorch reference); `task` organizes randomised scenes in the closed-loop world and
 //! scores every run.
 
+pub mod goals;
 pub mod ground;
 pub mod task;
 
@@ -16,11 +17,14 @@ pub enum BenchCmd {
     Ground(Box<ground::GroundBenchArgs>),
     /// Organize randomised scenes in the closed-loop world; success per category.
     Task(Box<task::TaskBenchArgs>),
+    /// Score every plan's goal on untouched and trivially handled scenes: both must fail.
+    Goals(goals::GoalsBenchArgs),
 }
 
 pub fn run(cmd: BenchCmd) -> Result<ExitCode> {
     match cmd {
         BenchCmd::Ground(a) => ground::run(*a),
         BenchCmd::Task(a) => task::run(*a),
+        BenchCmd::Goals(a) => goals::run(a),
     }
 }
