@@ -30,6 +30,12 @@ fn executed<'a>(events: &'a [Value], step: &str) -> Vec<&'a Value> {
     events.iter().filter(|e| e["event"] == "step_executed" && e["step"] == step).collect()
 }
 
+/// The execution of a step that got done (after any missed grasps it retried).
+fn done<'a>(events: &'a [Value], step: &str) -> &'a Value {
+    let runs = executed(events, step);
+    runs.iter().rev().find(|e| e["outcome"] == "done").copied().unwrap_or_else(|| panic!("{step} never done: {runs:?}"))
+}
+
 fn grasp_points(e: &Value) -> Vec<[f64; 3]> {
     let g = e["detail"]["grasps"].as_object().unwrap();
     g.values().map(|v| serde_json::from_value(v["point_world"].clone()).unwrap()).collect()
@@ -58,8 +64,9 @@ fn a_towel_is_folded_in_quarters_in_the_closed_loop() {
     assert_eq!(events.iter().find(|e| e["event"] == "run_finished").unwrap()["outcome"], "succeeded", "{log}");
     assert_grounded_at_rest(&events);
     // The second fold grasps elsewhere than the first: the frames follow the folds.
-    let first = grasp_points(executed(&events, "pick_right")[0]);
-    let second = grasp_points(executed(&events, "pick_top")[0]);
+    // A grasp may miss (the fingertips beside a fold's raised edge) and be retried.
+    let first = grasp_points(done(&events, "pick_right"));
+    let second = grasp_points(done(&events, "pick_top"));
     let nearest = |p: [f64; 3], set: &[[f64; 3]]| {
         set.iter().map(|q| (p[0] - q[0]).hypot(p[1] - q[1])).fold(f64::INFINITY, f64::min)
     };
@@ -77,7 +84,7 @@ fn a_towel_is_folded_in_quarters_in_the_closed_loop() {
     assert!(m["height_max"].as_f64().unwrap() > 3.0 * 0.003, "four layers of 3 mm stand higher: {m}");
     // Each step shows the frame it grounded on and the one after it.
     for step in ["pick_right", "place_left", "pick_top", "place_bottom"] {
-        let f = &executed(&events, step)[0]["detail"]["frames"];
+        let f = &done(&events, step)["detail"]["frames"];
         for which in ["before", "after"] {
             let id = f[which].as_u64().unwrap_or_else(|| panic!("{step}: no {which} frame"));
             assert!(dir.path().join(format!("run/frames/{id}/rgb.png")).exists());
