@@ -67,3 +67,34 @@ fn bench_ground_reports_every_case_against_the_reference() {
     let bf16 = r["parity"]["bf16"]["sim_min"].as_f64().unwrap();
     assert!(bf16 > 0.98, "bf16 SIM against the reference {bf16}");
 }
+
+#[test]
+fn bench_task_runs_the_seed_range_it_is_given() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = agdo(&[
+        "bench",
+        "task",
+        "--categories",
+        "tie",
+        "--seeds",
+        "1",
+        "--first-seed",
+        "101",
+        "--out",
+        dir.path().to_str().unwrap(),
+    ]);
+    let (stdout, stderr) = text(&out);
+    assert!(out.status.success(), "agdo bench task failed:\n{stdout}\n{stderr}");
+    let s: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("summary.json")).unwrap()).unwrap();
+    assert_eq!((s["first_seed"].as_u64(), s["runs"].as_u64()), (Some(101), Some(1)));
+    let seeds = &s["categories"]["tie"]["seeds"];
+    assert_eq!(seeds[0]["seed"], 101, "{seeds}");
+    // The run is the seed's: its record names seed 101, and no seed 1 ran.
+    assert!(dir.path().join("runs/tie-101/record.jsonl").exists());
+    assert!(!dir.path().join("runs/tie-1").exists());
+    let record = std::fs::read_to_string(dir.path().join("runs/tie-101/record.jsonl")).unwrap();
+    assert!(record.contains("\"seed\":101"), "the record names its seed");
+    let zero = agdo(&["bench", "task", "--first-seed", "0", "--out", dir.path().to_str().unwrap()]);
+    assert!(!zero.status.success() && text(&zero).1.contains("--first-seed"), "{:?}", text(&zero));
+}

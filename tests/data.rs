@@ -250,7 +250,7 @@ fn synth_writes_the_layout_frames_and_annotations() {
         let present: Vec<&str> =
             AGDDO15_AFFORDANCES.iter().zip(&ex.heatmaps).filter(|(_, m)| m.max() > 0.5).map(|(a, _)| *a).collect();
         let frame = dir.path().join("frames").join(e.category.as_str()).join(format!("{}_000", e.category));
-        let ann = agdo_core::readers::read_annotations(&frame).unwrap();
+        let ann = agdo_core::inputs::read_annotations(&frame).unwrap();
         let mut annotated: Vec<&str> = ann.points.keys().map(String::as_str).collect();
         annotated.sort();
         assert_eq!(present, annotated, "{}", e.category);
@@ -260,7 +260,7 @@ fn synth_writes_the_layout_frames_and_annotations() {
     for t in &ds.test {
         let s = t.load().unwrap();
         let frame_dir = dir.path().join("frames").join(t.category.as_str()).join(&t.name);
-        let ann = agdo_core::readers::read_annotations(&frame_dir).unwrap();
+        let ann = agdo_core::inputs::read_annotations(&frame_dir).unwrap();
         for p in &ann.points[t.affordance.as_str()] {
             let v = s.gt.get_pixel(p[0].round() as u32, p[1].round() as u32).0[0];
             assert!(v > 230, "{}/{}: gt {v} at {p:?}", t.category, t.name);

@@ -1,6 +1,6 @@
 //! The readers of outside input under random and mutated input, in the normal suite: every
 //! crash the fuzzers found (`fuzz/regressions/<target>/`) is fed again to the same entry point
-//! (`agdo_core::readers::targets`, `agdo_robots::readers::targets`); property tests give each
+//! (`agdo_core::inputs::targets`, `agdo_robots::readers::targets`); property tests give each
 //! reader random bytes and mutations of its seeds and must see an error or a value, never a
 //! panic; the fuzz seeds (`fuzz/seeds/`) are made by the project's own encoders and must read
 //! back (`AGDO_BLESS=1` rewrites them); and the fuzz crate names exactly these targets.
@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 type Target = fn(&[u8]);
 
 fn all_targets() -> Vec<(&'static str, Target)> {
-    agdo_core::readers::targets::TARGETS.iter().chain(agdo_robots::readers::targets::TARGETS).copied().collect()
+    agdo_core::inputs::targets::TARGETS.iter().chain(agdo_robots::readers::targets::TARGETS).copied().collect()
 }
 
 fn files(dir: &Path) -> Vec<PathBuf> {
@@ -311,11 +311,11 @@ fn fuzz_seeds_come_from_the_encoders_and_read_back() {
     for (target, name, bytes) in made_seeds() {
         let ok = match target {
             "frame_rgb" => agdo_core::readers::decode_rgb(&bytes).is_ok(),
-            "frame_depth" => agdo_core::readers::decode_depth_mm(&bytes).is_ok(),
-            "safetensors" => agdo_core::readers::index_safetensors(&bytes).is_ok(),
-            "dataset" if name == "stack_u8.npy" => agdo_core::readers::decode_heatmap_stack(&bytes).is_ok(),
+            "frame_depth" => agdo_core::inputs::decode_depth_mm(&bytes).is_ok(),
+            "safetensors" => agdo_core::inputs::index_safetensors(&bytes).is_ok(),
+            "dataset" if name == "stack_u8.npy" => agdo_core::inputs::decode_heatmap_stack(&bytes).is_ok(),
             "dataset" if name.ends_with(".npy") => agdo_core::Heatmap::from_npy_bytes(&bytes).is_ok(),
-            "dataset" => agdo_core::readers::parse_annotations(&core(&bytes)).is_ok(),
+            "dataset" => agdo_core::inputs::parse_annotations(&core(&bytes)).is_ok(),
             "plane" => name.ends_with(".txt") || serde_json::from_slice::<serde_json::Value>(&bytes).is_ok(),
             "remote_wire" => match name {
                 "request.bin" => agdo_robots::readers::decode_request(&bytes).is_ok(),

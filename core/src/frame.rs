@@ -164,8 +164,8 @@ impl Frame {
         let depth = if depth_path.exists() {
             let bytes = std::fs::read(&depth_path)
                 .map_err(|e| FrameReadError::Bad { path: show(&depth_path), reason: e.to_string() })?;
-            let d = crate::readers::decode_depth_mm(&bytes)
-                .map_err(|reason| FrameReadError::Bad { path: show(&depth_path), reason })?;
+            let d =
+                decode_depth_mm(&bytes).map_err(|reason| FrameReadError::Bad { path: show(&depth_path), reason })?;
             if (d.width, d.height) != rgb.dimensions() {
                 return Err(FrameReadError::Bad {
                     path: show(&depth_path),
@@ -188,10 +188,7 @@ impl Frame {
         let intrinsics = if intr_path.exists() {
             let text = std::fs::read_to_string(&intr_path)
                 .map_err(|e| FrameReadError::Bad { path: show(&intr_path), reason: e.to_string() })?;
-            Some(
-                crate::readers::parse_intrinsics(&text)
-                    .map_err(|reason| FrameReadError::Bad { path: show(&intr_path), reason })?,
-            )
+            Some(parse_intrinsics(&text).map_err(|reason| FrameReadError::Bad { path: show(&intr_path), reason })?)
         } else if require_depth {
             return Err(FrameReadError::MissingIntrinsics { dir: show(dir), file: INTRINSICS_FILE });
         } else {
@@ -214,4 +211,41 @@ impl Frame {
         }
         Ok(())
     }
+}
+
+/// Decode a 16-bit single-channel PNG depth image in millimetres (0 = no data) to metres.
+pub fn decode_depth_mm(bytes: &[u8]) -> Result<DepthImage, String> {
+    let img = crate::readers::decode_image(bytes).map_err(|e| e.replace("readable image", "readable depth image"))?;
+    let img = match img {
+        image::DynamicImage::ImageLuma16(i) => i,
+        other => return Err(format!("depth must be 16-bit grey (millimetres), got {:?}", other.color())),
+    };
+    let (w, h) = img.dimensions();
+    DepthImage::from_millimetres(w, h, img.as_raw()).ok_or_else(|| "depth buffer size mismatch".into())
+}
+
+/// Parse colour intrinsics JSON and check them.
+pub fn parse_intrinsics(text: &str) -> Result<Intrinsics, String> {
+    crate::readers::check_text_len("intrinsics", text.len())?;
+    let i: Intrinsics = serde_json::from_str(text).map_err(|e| format!("bad intrinsics: {e}"))?;
+    check_intrinsics(&i)?;
+    Ok(i)
+}
+
+/// Positive, finite focal lengths, a finite principal point and a size within
+/// [`crate::readers::MAX_IMAGE_SIDE`].
+pub fn check_intrinsics(i: &Intrinsics) -> Result<(), String> {
+    let finite = [i.fx, i.fy, i.ppx, i.ppy].iter().all(|v| v.is_finite());
+    if !finite || i.fx <= 0.0 || i.fy <= 0.0 || i.width == 0 || i.height == 0 {
+        return Err(format!("bad intrinsics: need positive focal lengths and size, got {i:?}"));
+    }
+    if i.width > crate::readers::MAX_IMAGE_SIDE || i.height > crate::readers::MAX_IMAGE_SIDE {
+        return Err(format!(
+            "bad intrinsics: image size {}x{} above {} a side",
+            i.width,
+            i.height,
+            crate::readers::MAX_IMAGE_SIDE
+        ));
+    }
+    Ok(())
 }

@@ -17,7 +17,7 @@
 //!   left:  {T_world_base: {x: 0.0, y: 0.3, z: 0.0, qx: 0.0, qy: 0.0, qz: 0.0, qw: 1.0}}
 //!   right: {T_world_base: {x: 0.0, y: -0.3, z: 0.0, qx: 0.0, qy: 0.0, qz: 0.0, qw: 1.0}}
 //! "#;
-//! let calibration = agdo_core::readers::parse_calibration(yaml, "inline").unwrap();
+//! let calibration = agdo_core::inputs::parse_calibration(yaml, "inline").unwrap();
 //! let p = calibration.camera_to_world(nalgebra::Point3::new(0.0, 0.0, 0.9));
 //! assert!((p.z - 0.0).abs() < 1e-6);
 //! ```
@@ -269,7 +269,7 @@ pub fn parse_calibration(text: &str, file: &str) -> Result<Calibration, Calibrat
 
 /// Positive, finite focal lengths and a non-empty image.
 fn check_intrinsics(i: &Intrinsics) -> Result<(), String> {
-    crate::readers::check_intrinsics(i).map_err(|e| e.replace("bad intrinsics: ", ""))
+    crate::frame::check_intrinsics(i).map_err(|e| e.replace("bad intrinsics: ", ""))
 }
 
 /// An easy_handeye transform as an isometry, checking finiteness and the quaternion norm.

@@ -15,6 +15,7 @@ pub mod grasp;
 pub mod grounding;
 pub mod heatmap;
 pub mod ids;
+pub mod inputs;
 pub mod metrics;
 pub mod overlay;
 pub mod planner;

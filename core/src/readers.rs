@@ -1,17 +1,9 @@
-//! Every reader of outside input, in one place: each takes bytes or text and returns a typed
-//! error (or a reason) instead of panicking, and every length it reads is checked against a
-//! limit before anything is allocated. [`targets`] names one entry point per reader; the
-//! cargo-fuzz targets under `fuzz/`, the property tests and the crash regressions of the
-//! normal suite all call those same functions.
-
-use crate::{DepthImage, Intrinsics};
-
-pub use crate::dataset::{Dataset, decode_heatmap_stack};
-pub use crate::record::{parse_jsonl as parse_run_record, read_jsonl as read_run_record};
-pub use crate::strategy::parse as parse_strategy;
-pub use crate::synth::{parse_annotations, read_annotations};
-pub use crate::weights::{WeightIndex, index_safetensors};
-pub use crate::{geometry::parse_calibration, grasp::parse_problem as parse_assign_problem};
+//! The low-level checks every reader of outside input uses: text and `.npy` lengths against
+//! their limits, and image decoding (depth images and intrinsics are read in
+//! [`crate::frame`]). Each returns a reason instead of panicking, and every length it reads is
+//! checked against a limit before anything is allocated. The readers themselves, one per kind
+//! of input, are listed in [`crate::inputs`], which also holds the fuzz entry points; this
+//! module depends on nothing above it.
 
 /// Largest text file read as YAML or JSON (strategies, calibrations, problems, scripts,
 /// annotations, intrinsics): 4 MiB, a thousand times the largest the project writes.
@@ -58,38 +50,6 @@ pub fn decode_rgb(bytes: &[u8]) -> Result<image::RgbImage, String> {
 /// Decode a grey mask (8-bit, or converted to it) such as a ground-truth PNG.
 pub fn decode_grey(bytes: &[u8]) -> Result<image::GrayImage, String> {
     Ok(decode_image(bytes)?.to_luma8())
-}
-
-/// Decode a 16-bit single-channel PNG depth image in millimetres (0 = no data) to metres.
-pub fn decode_depth_mm(bytes: &[u8]) -> Result<DepthImage, String> {
-    let img = decode_image(bytes).map_err(|e| e.replace("readable image", "readable depth image"))?;
-    let img = match img {
-        image::DynamicImage::ImageLuma16(i) => i,
-        other => return Err(format!("depth must be 16-bit grey (millimetres), got {:?}", other.color())),
-    };
-    let (w, h) = img.dimensions();
-    DepthImage::from_millimetres(w, h, img.as_raw()).ok_or_else(|| "depth buffer size mismatch".into())
-}
-
-/// Parse colour intrinsics JSON and check them.
-pub fn parse_intrinsics(text: &str) -> Result<Intrinsics, String> {
-    check_text_len("intrinsics", text.len())?;
-    let i: Intrinsics = serde_json::from_str(text).map_err(|e| format!("bad intrinsics: {e}"))?;
-    check_intrinsics(&i)?;
-    Ok(i)
-}
-
-/// Positive, finite focal lengths, a finite principal point and a size within
-/// [`MAX_IMAGE_SIDE`].
-pub fn check_intrinsics(i: &Intrinsics) -> Result<(), String> {
-    let finite = [i.fx, i.fy, i.ppx, i.ppy].iter().all(|v| v.is_finite());
-    if !finite || i.fx <= 0.0 || i.fy <= 0.0 || i.width == 0 || i.height == 0 {
-        return Err(format!("bad intrinsics: need positive focal lengths and size, got {i:?}"));
-    }
-    if i.width > MAX_IMAGE_SIDE || i.height > MAX_IMAGE_SIDE {
-        return Err(format!("bad intrinsics: image size {}x{} above {MAX_IMAGE_SIDE} a side", i.width, i.height));
-    }
-    Ok(())
 }
 
 /// Open an `.npy` array after checking that the elements its header announces fit in the
@@ -150,113 +110,4 @@ fn header_shape(header: &[u8]) -> Option<Option<Vec<u64>>> {
         .map(|d| d.parse::<u64>().ok())
         .collect::<Option<Vec<u64>>>();
     Some(dims)
-}
-
-/// One entry point per reader, taking raw bytes and ignoring the answer: what the fuzz
-/// targets, the property tests and the crash regressions call. Each must return, never panic.
-pub mod targets {
-    use std::path::Path;
-
-    /// A reader entry point.
-    pub type Target = fn(&[u8]);
-
-    /// Every reader of this crate, by fuzz target name.
-    pub const TARGETS: &[(&str, Target)] = &[
-        ("strategy", strategy),
-        ("calibration", calibration),
-        ("intrinsics", intrinsics),
-        ("frame_rgb", frame_rgb),
-        ("frame_depth", frame_depth),
-        ("safetensors", safetensors),
-        ("assign_problem", assign_problem),
-        ("run_record", run_record),
-        ("scripted", scripted),
-        ("dataset", dataset),
-    ];
-
-    fn text(data: &[u8]) -> Option<&str> {
-        std::str::from_utf8(data).ok()
-    }
-
-    /// Strategy YAML through validation.
-    pub fn strategy(data: &[u8]) {
-        if let Some(t) = text(data) {
-            let _ = super::parse_strategy(t, Path::new("fuzz.yaml"));
-        }
-    }
-
-    /// Calibration YAML through validation.
-    pub fn calibration(data: &[u8]) {
-        if let Some(t) = text(data) {
-            let _ = super::parse_calibration(t, "fuzz.yaml");
-        }
-    }
-
-    /// Intrinsics JSON.
-    pub fn intrinsics(data: &[u8]) {
-        if let Some(t) = text(data) {
-            let _ = super::parse_intrinsics(t);
-        }
-    }
-
-    /// Colour frame images (PNG or JPEG), and grey masks.
-    pub fn frame_rgb(data: &[u8]) {
-        let _ = super::decode_rgb(data);
-        let _ = super::decode_grey(data);
-    }
-
-    /// 16-bit depth PNGs.
-    pub fn frame_depth(data: &[u8]) {
-        let _ = super::decode_depth_mm(data);
-    }
-
-    /// Safetensors header and metadata, up to where tensors would be created.
-    pub fn safetensors(data: &[u8]) {
-        if let Ok(index) = super::index_safetensors(data) {
-            let _ = index.affordances();
-            for name in index.tensors.keys() {
-                let _ = index.tensor_bytes(data, name);
-            }
-        }
-    }
-
-    /// The `agdo assign` problem JSON, solved when it parses.
-    pub fn assign_problem(data: &[u8]) {
-        if let Some(t) = text(data)
-            && let Ok(problem) = super::parse_assign_problem(t)
-        {
-            let _ = crate::grasp::solve(&problem);
-        }
-    }
-
-    /// A run record as `agdo replay` reads it: events, decisions and the files it names.
-    pub fn run_record(data: &[u8]) {
-        if let Some(t) = text(data)
-            && let Ok(events) = super::parse_run_record(t, Path::new("record.jsonl"))
-        {
-            let _ = crate::record::decisions(&events);
-            let _ = crate::record::recorded_files(&events);
-        }
-    }
-
-    /// The scripted plugin's script, grounded once per prompt when it loads.
-    pub fn scripted(data: &[u8]) {
-        use crate::GroundingPlugin;
-        let Some(t) = text(data) else { return };
-        let empty = std::env::temp_dir().join("agdo-fuzz-scripted-empty");
-        if let Ok(plugin) = crate::scripted::ScriptedPlugin::from_text(t, Path::new("fuzz.yaml"), &empty) {
-            let frame = crate::Frame::rgb_only(0, image::RgbImage::new(2, 2));
-            let prompts = plugin.vocabulary().to_vec();
-            let _ = plugin.ground(&frame, &prompts);
-        }
-    }
-
-    /// Data set files: one-shot heatmap stacks, heatmap `.npy` files and annotations.
-    pub fn dataset(data: &[u8]) {
-        let _ = super::decode_heatmap_stack(data);
-        let _ = crate::Heatmap::from_npy_bytes(data);
-        if let Some(t) = text(data) {
-            let _ = super::parse_annotations(t);
-        }
-    }
 }

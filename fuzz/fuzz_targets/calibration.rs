@@ -1,4 +1,4 @@
 #![no_main]
-//! Fuzz target `calibration`: `agdo_core::readers::targets::calibration`.
+//! Fuzz target `calibration`: `agdo_core::inputs::targets::calibration`.
 
-libfuzzer_sys::fuzz_target!(|data: &[u8]| agdo_core::readers::targets::calibration(data));
+libfuzzer_sys::fuzz_target!(|data: &[u8]| agdo_core::inputs::targets::calibration(data));

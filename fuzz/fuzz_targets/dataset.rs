@@ -1,4 +1,4 @@
 #![no_main]
-//! Fuzz target `dataset`: `agdo_core::readers::targets::dataset`.
+//! Fuzz target `dataset`: `agdo_core::inputs::targets::dataset`.
 
-libfuzzer_sys::fuzz_target!(|data: &[u8]| agdo_core::readers::targets::dataset(data));
+libfuzzer_sys::fuzz_target!(|data: &[u8]| agdo_core::inputs::targets::dataset(data));

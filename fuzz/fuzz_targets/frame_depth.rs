@@ -1,4 +1,4 @@
 #![no_main]
-//! Fuzz target `frame_depth`: `agdo_core::readers::targets::frame_depth`.
+//! Fuzz target `frame_depth`: `agdo_core::inputs::targets::frame_depth`.
 
-libfuzzer_sys::fuzz_target!(|data: &[u8]| agdo_core::readers::targets::frame_depth(data));
+libfuzzer_sys::fuzz_target!(|data: &[u8]| agdo_core::inputs::targets::frame_depth(data));

@@ -1,4 +1,4 @@
 #![no_main]
-//! Fuzz target `intrinsics`: `agdo_core::readers::targets::intrinsics`.
+//! Fuzz target `intrinsics`: `agdo_core::inputs::targets::intrinsics`.
 
-libfuzzer_sys::fuzz_target!(|data: &[u8]| agdo_core::readers::targets::intrinsics(data));
+libfuzzer_sys::fuzz_target!(|data: &[u8]| agdo_core::inputs::targets::intrinsics(data));

@@ -1,4 +1,4 @@
 #![no_main]
-//! Fuzz target `safetensors`: `agdo_core::readers::targets::safetensors`.
+//! Fuzz target `safetensors`: `agdo_core::inputs::targets::safetensors`.
 
-libfuzzer_sys::fuzz_target!(|data: &[u8]| agdo_core::readers::targets::safetensors(data));
+libfuzzer_sys::fuzz_target!(|data: &[u8]| agdo_core::inputs::targets::safetensors(data));

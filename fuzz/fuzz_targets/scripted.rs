@@ -1,4 +1,4 @@
 #![no_main]
-//! Fuzz target `scripted`: `agdo_core::readers::targets::scripted`.
+//! Fuzz target `scripted`: `agdo_core::inputs::targets::scripted`.
 
-libfuzzer_sys::fuzz_target!(|data: &[u8]| agdo_core::readers::targets::scripted(data));
+libfuzzer_sys::fuzz_target!(|data: &[u8]| agdo_core::inputs::targets::scripted(data));

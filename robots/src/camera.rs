@@ -167,7 +167,7 @@ pub fn decode_frame(bytes: &[u8], id: u64) -> Result<(RgbdHeader, Frame), Camera
         )));
     }
     let intr_text = serde_json::to_string(&header.intrinsics).map_err(|e| bad(e.to_string()))?;
-    agdo_core::readers::parse_intrinsics(&intr_text).map_err(bad)?;
+    agdo_core::inputs::parse_intrinsics(&intr_text).map_err(bad)?;
     if !(header.depth_unit_m.is_finite() && header.depth_unit_m > 0.0 && header.depth_unit_m < 1.0) {
         return Err(bad(format!("depth unit {} m is not plausible", header.depth_unit_m)));
     }

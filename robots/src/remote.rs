@@ -185,8 +185,10 @@ impl GroundingServer {
                     while !stop.load(Ordering::Relaxed) {
                         match requests.recv_timeout(Duration::from_millis(100)) {
                             Ok(query) => {
-                                answer(plugin.as_ref(), &query);
+                                // Counted before the reply leaves, so that whoever got an
+                                // answer sees it counted.
                                 served.fetch_add(1, Ordering::Relaxed);
+                                answer(plugin.as_ref(), &query);
                             }
                             Err(mpsc::RecvTimeoutError::Timeout) => continue,
                             Err(mpsc::RecvTimeoutError::Disconnected) => break,

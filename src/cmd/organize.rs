@@ -216,6 +216,24 @@ pub fn make_plugin(
     Ok((plugin, fallback))
 }
 
+/// What the console's header shows of an organize run.
+fn run_info(args: &OrganizeArgs, category: &str, plugin: &str) -> RunInfo {
+    let source = match (&args.frame, &args.camera) {
+        (Some(dir), _) => format!("frame directory {}", dir.display()),
+        (None, Some(key)) => format!("camera key {key}"),
+        (None, None) => "recorded frames".to_owned(),
+    };
+    let robot = if args.dry_run { "dry run".to_owned() } else { format!("{:?}", args.robot).to_lowercase() };
+    RunInfo {
+        category: category.to_owned(),
+        plugin: plugin.to_owned(),
+        robot,
+        source,
+        confirm: args.confirm,
+        dry_run: args.dry_run,
+    }
+}
+
 fn file_ref(path: &Path) -> serde_json::Value {
     use sha2::Digest;
     let hash = std::fs::read(path).map(|b| format!("sha256:{:x}", sha2::Sha256::digest(&b))).ok();
@@ -440,7 +458,7 @@ pub fn organize(
     };
     let mut record = RunRecorder::to_file(&run_dir.join("record.jsonl"))?;
     if let Some(c) = console {
-        let info = RunInfo::of(args, category, plugin.name());
+        let info = run_info(args, category, plugin.name());
         c.attach(info, &strategy.plans, &run_dir, &mut record, link.as_ref().map(RobotLink::handle));
     }
     record.emit(

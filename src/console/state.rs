@@ -17,7 +17,8 @@ pub const RETRIED: &str = "retried";
 pub const SKIPPED: &str = "skipped";
 pub const FAILED: &str = "failed";
 
-/// How the run was started, for the page's header.
+/// How the run was started, for the page's header (the command that runs it fills it in:
+/// the console knows nothing of the commands).
 #[derive(Debug, Clone, Default)]
 pub struct RunInfo {
     pub category: String,
@@ -27,26 +28,6 @@ pub struct RunInfo {
     pub source: String,
     pub confirm: bool,
     pub dry_run: bool,
-}
-
-impl RunInfo {
-    /// What the header shows of an organize run.
-    pub fn of(args: &crate::cmd::organize::OrganizeArgs, category: &str, plugin: &str) -> RunInfo {
-        let source = match (&args.frame, &args.camera) {
-            (Some(dir), _) => format!("frame directory {}", dir.display()),
-            (None, Some(key)) => format!("camera key {key}"),
-            (None, None) => "recorded frames".to_owned(),
-        };
-        let robot = if args.dry_run { "dry run".to_owned() } else { format!("{:?}", args.robot).to_lowercase() };
-        RunInfo {
-            category: category.to_owned(),
-            plugin: plugin.to_owned(),
-            robot,
-            source,
-            confirm: args.confirm,
-            dry_run: args.dry_run,
-        }
-    }
 }
 
 /// One step of the view.

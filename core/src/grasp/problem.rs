@@ -11,7 +11,7 @@
 //!   "candidates": [{"point": [0.5, -0.2, 0.02], "score": 0.9, "radius": 0.02}],
 //!   "table_z": 0.0, "workspace": {"min": [0.1, -0.7, 0.0], "max": [0.9, 0.7, 0.5]},
 //!   "min_separation": 0.15}"#;
-//! let problem = agdo_core::readers::parse_assign_problem(text).unwrap();
+//! let problem = agdo_core::inputs::parse_assign_problem(text).unwrap();
 //! assert_eq!(problem.candidates.len(), 1);
 //! ```
 

@@ -109,7 +109,7 @@ impl CellLayout {
 
     /// The validated calibration of this cell.
     pub fn calibration(&self) -> Result<Calibration, crate::geometry::CalibrationError> {
-        crate::readers::parse_calibration(&self.calibration_yaml(), "simulated cell")
+        crate::geometry::parse_calibration(&self.calibration_yaml(), "simulated cell")
     }
 
     /// The cell block of the calibration.

@@ -305,7 +305,7 @@ pub fn decode_request(bytes: &[u8]) -> Result<GroundRequest, WireError> {
     let depth: Option<DepthImage> = if depth_bytes.is_empty() {
         None
     } else {
-        let d = agdo_core::readers::decode_depth_mm(depth_bytes).map_err(|e| bad(format!("depth image: {e}")))?;
+        let d = agdo_core::inputs::decode_depth_mm(depth_bytes).map_err(|e| bad(format!("depth image: {e}")))?;
         if (d.width, d.height) != (w, h) {
             return Err(bad(format!("depth is {}x{} but colour is {w}x{h}", d.width, d.height)));
         }
@@ -313,7 +313,7 @@ pub fn decode_request(bytes: &[u8]) -> Result<GroundRequest, WireError> {
     };
     if let Some(i) = &header.intrinsics {
         let text = serde_json::to_string(i).map_err(|e| bad(e.to_string()))?;
-        agdo_core::readers::parse_intrinsics(&text).map_err(&bad)?;
+        agdo_core::inputs::parse_intrinsics(&text).map_err(&bad)?;
         if (i.width, i.height) != (w, h) {
             return Err(bad(format!("intrinsics are for {}x{} but the image is {w}x{h}", i.width, i.height)));
         }

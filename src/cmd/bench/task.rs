@@ -30,9 +30,12 @@ pub struct TaskBenchArgs {
     /// `all` or a comma-separated list of categories.
     #[arg(long, default_value = "all")]
     pub categories: String,
-    /// Seeded runs per category (seeds 1 to N).
+    /// Seeded runs per category (seeds K to K + N - 1, K from `--first-seed`).
     #[arg(long, default_value_t = 5)]
     pub seeds: u64,
+    /// The first seed: check on a range never tuned on (e.g. `--first-seed 101`).
+    #[arg(long, default_value_t = 1)]
+    pub first_seed: u64,
     /// Runs at once, each in its own process with its own world.
     #[arg(long, default_value_t = 1)]
     pub jobs: usize,
@@ -217,6 +220,7 @@ fn summarize(args: &TaskBenchArgs, all_runs: &[RunOutcome]) -> Value {
         "plugin": args.plugin,
         "weights": args.weights,
         "seeds": args.seeds,
+        "first_seed": args.first_seed,
         "repeat": args.repeat,
         "runs": runs.len(),
         "success_rate": round3(runs.iter().filter(|r| r.success).count() as f64 / total),
@@ -288,14 +292,15 @@ pub fn run(args: TaskBenchArgs) -> Result<ExitCode> {
             bail!("unknown category `{c}`; known: {}", AGDDO15_CATEGORIES.join(", "));
         }
     }
-    if args.seeds == 0 || args.jobs == 0 || args.repeat == 0 {
-        bail!("--seeds, --jobs and --repeat must be at least 1");
+    if args.seeds == 0 || args.jobs == 0 || args.repeat == 0 || args.first_seed == 0 {
+        bail!("--seeds, --first-seed, --jobs and --repeat must be at least 1");
     }
+    let (first, end) = (args.first_seed, args.first_seed.saturating_add(args.seeds));
     let runs_dir = args.out.join("runs");
     std::fs::create_dir_all(&runs_dir).with_context(|| format!("creating {}", runs_dir.display()))?;
     let exe = std::env::current_exe().context("finding the agdo binary")?;
     let jobs: Vec<(String, u64, u32)> = (1..=args.repeat)
-        .flat_map(|k| categories.iter().flat_map(move |c| (1..=args.seeds).map(move |s| (c.clone(), s, k))))
+        .flat_map(|k| categories.iter().flat_map(move |c| (first..end).map(move |s| (c.clone(), s, k))))
         .collect();
     let bar = indicatif::ProgressBar::new(jobs.len() as u64);
     bar.set_style(
