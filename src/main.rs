@@ -80,6 +80,7 @@ fn main() -> ExitCode {
         Command::Compare(a) => cmd::compare::run(a),
         Command::Bench(c) => cmd::bench::run(c),
     };
+    stop::yield_to_panic();
     match result {
         Ok(code) => code,
         // Output into a pipe that closed (`agdo ... | head -1`): a quiet end, like SIGPIPE.

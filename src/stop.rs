@@ -7,7 +7,7 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
 type Hook = Box<dyn Fn() + Send + Sync>;
@@ -15,6 +15,8 @@ type Hook = Box<dyn Fn() + Send + Sync>;
 static HOOKS: Mutex<Vec<(u64, Hook)>> = Mutex::new(Vec::new());
 static NEXT: AtomicU64 = AtomicU64::new(1);
 static RUN_DIR: Mutex<Option<PathBuf>> = Mutex::new(None);
+/// Set when the panic hook starts and will end the process with [`PANIC_STATUS`].
+static PANICKING: AtomicBool = AtomicBool::new(false);
 
 /// Exit status of a process whose output pipe closed (128 + SIGPIPE).
 pub const CLOSED_PIPE_STATUS: i32 = 141;
@@ -83,10 +85,27 @@ fn message(info: &std::panic::PanicHookInfo<'_>) -> String {
         .unwrap_or_else(|| "(no message)".into())
 }
 
+/// Before `main` returns: if another thread panicked, let its hook finish stopping the arms
+/// and end the process with [`PANIC_STATUS`], instead of racing it with an ordinary exit (the
+/// run fails too, once the hook's stop cancels its motions).
+pub fn yield_to_panic() {
+    if !PANICKING.load(Ordering::SeqCst) {
+        return;
+    }
+    std::thread::sleep(STOP_WAIT + Duration::from_secs(1));
+    std::process::exit(PANIC_STATUS);
+}
+
 /// Install the panic hook: stop the arms, then one line on standard error, then exit.
 /// `println!` to a closed pipe panics with "failed printing to stdout"; that is a quiet exit.
 pub fn install_panic_hook() {
     std::panic::set_hook(Box::new(|info| {
+        // The process ends here when arms are linked or a run is under way (see below): from
+        // now on `main` must not end it first with an ordinary status.
+        let linked = HOOKS.lock().map(|h| !h.is_empty()).unwrap_or(true);
+        if linked || RUN_DIR.lock().map(|d| d.is_some()).unwrap_or(true) {
+            PANICKING.store(true, Ordering::SeqCst);
+        }
         let msg = message(info);
         let closed_pipe = msg.starts_with("failed printing to std") && msg.contains("Broken pipe");
         let stopped = run_hooks();

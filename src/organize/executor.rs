@@ -332,21 +332,31 @@ impl<'a> OrganizeExecutor<'a> {
         plan.candidates.get(g.candidate).and_then(|c| c.point_world).map(|p| p[2]).unwrap_or(g.point_world[2])
     }
 
-    /// The middle of the object seen in the frame: where the depth rises above the table.
+    /// The middle of the object seen in the frame: the centroid of what the heuristic
+    /// segmentation takes for the object (colour against the table, and depth above it where
+    /// that stands out of the camera's noise, which a flat cloth 2 mm thick does not at a D435's
+    /// 5 mm), laid on the table plane. Depth alone, thresholded at a few millimetres, would take
+    /// the noise of the bare table for cloth.
     fn object_centre(&self, frame: &Frame) -> Option<[f64; 2]> {
-        let (depth, intrinsics) = (frame.depth.as_ref()?, frame.intrinsics.as_ref()?);
+        let intrinsics = frame.intrinsics.as_ref()?;
+        let seg = agdo_plugins::heuristic::segment::segment(frame).ok().flatten()?;
         let table = self.calibration.cell.table_z;
         let (mut sx, mut sy, mut n) = (0.0, 0.0, 0usize);
-        for v in (0..depth.height).step_by(4) {
-            for u in (0..depth.width).step_by(4) {
-                let Some(z) = depth.at(u, v) else { continue };
-                let p = self.calibration.deproject_to_world(intrinsics, f64::from(u), f64::from(v), f64::from(z));
-                if p.z > table + 0.003 && p.z < table + 0.2 {
-                    sx += p.x;
-                    sy += p.y;
-                    n += 1;
-                }
+        for (i, &m) in seg.mask.iter().enumerate() {
+            if m == 0 || i % 3 != 0 {
+                continue;
             }
+            let (u, v) = ((i % seg.width) as f64, (i / seg.width) as f64);
+            // The ray of the pixel, met with the table plane (the object lies on it).
+            let near = self.calibration.deproject_to_world(intrinsics, u, v, 1.0);
+            let far = self.calibration.deproject_to_world(intrinsics, u, v, 2.0);
+            let t = (table - near.z) / (far.z - near.z);
+            if !t.is_finite() {
+                continue;
+            }
+            sx += near.x + t * (far.x - near.x);
+            sy += near.y + t * (far.y - near.y);
+            n += 1;
         }
         (n > 0).then(|| [sx / n as f64, sy / n as f64])
     }
