@@ -12,7 +12,6 @@
 
 use agdo_core::score::{self, Goal};
 use agdo_core::strategy::StrategySource;
-use agdo_core::vocab::AGDDO15_CATEGORIES;
 use agdo_core::world::{CellLayout, SceneOptions, WorldKeys, scene};
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -133,16 +132,7 @@ fn cell(result: &Value, thresholds: &[(String, String, f64)]) -> String {
 }
 
 pub fn run(args: GoalsBenchArgs) -> Result<ExitCode> {
-    let categories: Vec<String> = if args.categories == "all" {
-        AGDDO15_CATEGORIES.iter().map(|c| (*c).to_owned()).collect()
-    } else {
-        args.categories.split(',').map(|c| c.trim().to_owned()).filter(|c| !c.is_empty()).collect()
-    };
-    for c in &categories {
-        if !AGDDO15_CATEGORIES.contains(&c.as_str()) {
-            bail!("unknown category `{c}`; known: {}", AGDDO15_CATEGORIES.join(", "));
-        }
-    }
+    let categories = super::categories(&args.categories)?;
     if args.seeds == 0 || args.jobs == 0 {
         bail!("--seeds and --jobs must be at least 1");
     }

@@ -21,6 +21,23 @@ pub enum BenchCmd {
     Goals(goals::GoalsBenchArgs),
 }
 
+/// The categories a `--categories` option names: `all`, or a comma-separated list of known ones.
+fn categories(arg: &str) -> Result<Vec<String>> {
+    use agdo_core::vocab::AGDDO15_CATEGORIES;
+    let categories: Vec<String> = if arg == "all" {
+        AGDDO15_CATEGORIES.iter().map(|c| (*c).to_owned()).collect()
+    } else {
+        arg.split(',').map(|c| c.trim().to_owned()).filter(|c| !c.is_empty()).collect()
+    };
+    if let Some(c) = categories.iter().find(|c| !AGDDO15_CATEGORIES.contains(&c.as_str())) {
+        anyhow::bail!("unknown category `{c}`; known: {}", AGDDO15_CATEGORIES.join(", "));
+    }
+    if categories.is_empty() {
+        anyhow::bail!("--categories names no category");
+    }
+    Ok(categories)
+}
+
 pub fn run(cmd: BenchCmd) -> Result<ExitCode> {
     match cmd {
         BenchCmd::Ground(a) => ground::run(*a),

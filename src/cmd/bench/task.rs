@@ -11,7 +11,6 @@
 //! grasp point, command, outcome and the score. Success figures count the first run only.
 
 use agdo_core::record;
-use agdo_core::vocab::AGDDO15_CATEGORIES;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use serde_json::{Value, json};
@@ -282,16 +281,7 @@ fn html(summary: &Value) -> String {
 }
 
 pub fn run(args: TaskBenchArgs) -> Result<ExitCode> {
-    let categories: Vec<String> = if args.categories == "all" {
-        AGDDO15_CATEGORIES.iter().map(|c| (*c).to_owned()).collect()
-    } else {
-        args.categories.split(',').map(|c| c.trim().to_owned()).filter(|c| !c.is_empty()).collect()
-    };
-    for c in &categories {
-        if !AGDDO15_CATEGORIES.contains(&c.as_str()) {
-            bail!("unknown category `{c}`; known: {}", AGDDO15_CATEGORIES.join(", "));
-        }
-    }
+    let categories = super::categories(&args.categories)?;
     if args.seeds == 0 || args.jobs == 0 || args.repeat == 0 || args.first_seed == 0 {
         bail!("--seeds, --first-seed, --jobs and --repeat must be at least 1");
     }
