@@ -128,7 +128,28 @@ impl Goal {
     }
 }
 
+/// One threshold of a goal: the measure it bounds, from which side, and the limit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Bound {
+    pub threshold: &'static str,
+    pub measure: &'static str,
+    /// The measure must stay at or below the limit (`_max`), else at or above it (`_min`).
+    pub is_max: bool,
+    pub limit: f64,
+}
+
 impl Thresholds {
+    /// The thresholds the goal names, as bounds on measures.
+    pub fn bounds(&self) -> Vec<Bound> {
+        self.named()
+            .into_iter()
+            .map(|(threshold, limit)| {
+                let (measure, side) = threshold.rsplit_once('_').unwrap_or((threshold, "min"));
+                Bound { threshold, measure, is_max: side == "max", limit }
+            })
+            .collect()
+    }
+
     fn named(&self) -> Vec<(&'static str, f64)> {
         [
             ("coverage_max", self.coverage_max),
@@ -289,24 +310,21 @@ pub fn score(goal: &Goal, t: &PlacedTemplate<'_>, start: &[[f64; 3]], end: &[[f6
             .count();
         m.insert("off_box".to_owned(), 1.0 - on_box as f64 / end.len().max(1) as f64);
     }
-    let mut checks = Vec::new();
-    for (name, limit) in goal.success.named() {
-        let (measure, is_max) = match name.rsplit_once('_') {
-            Some((measure, "max")) => (measure, true),
-            Some((measure, _)) => (measure, false),
-            None => (name, false),
-        };
-        let value = m.get(measure).copied().unwrap_or(f64::NAN);
-        let passed = if is_max { value <= limit } else { value >= limit };
-        checks.push(Check { threshold: name.to_owned(), limit, value: round4(value), passed });
-    }
-    let failure = checks.iter().find(|c| !c.passed).map(|c| {
-        let (measure, is_max) =
-            c.threshold.rsplit_once('_').map(|(a, b)| (a, b == "max")).unwrap_or((&c.threshold, false));
+    let bounds = goal.success.bounds();
+    let checks: Vec<Check> = bounds
+        .iter()
+        .map(|b| {
+            let value = m.get(b.measure).copied().unwrap_or(f64::NAN);
+            let passed = if b.is_max { value <= b.limit } else { value >= b.limit };
+            Check { threshold: b.threshold.to_owned(), limit: b.limit, value: round4(value), passed }
+        })
+        .collect();
+    let failure = bounds.iter().zip(&checks).find(|(_, c)| !c.passed).map(|(b, c)| {
         format!(
-            "{measure} {:.3} {} {:.3}",
+            "{} {:.3} {} {:.3}",
+            b.measure,
             c.value,
-            if is_max { "above the maximum" } else { "below the minimum" },
+            if b.is_max { "above the maximum" } else { "below the minimum" },
             c.limit
         )
     });

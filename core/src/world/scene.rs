@@ -239,12 +239,6 @@ pub struct CameraLook {
     pub light_diffuse: f64,
 }
 
-impl Default for CameraLook {
-    fn default() -> Self {
-        Self { exposure: 1.0, white_balance: [1.0; 3], light_position: [0.8, 0.3, 2.2], light_diffuse: 0.55 }
-    }
-}
-
 /// A rigid object on the table that is not the one to organize (a mug, a box).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Distractor {
@@ -691,7 +685,8 @@ fn place_distractors(
         }
         let shape = if rng.random_bool(0.5) { DistractorShape::Box } else { DistractorShape::Cylinder };
         let r = rng.random_range(0.03..0.045);
-        let half_z = rng.random_range(0.045f64..0.06).max(TALLER_THAN_CLOTH_M / 2.0 + 0.001);
+        // 9 to 12 cm tall: above `TALLER_THAN_CLOTH_M` (the scene test checks it).
+        let half_z = rng.random_range(0.045..0.06);
         let p =
             [rng.random_range(cx - half_x + r..cx + half_x - r), rng.random_range(cy - half_y + r..cy + half_y - r)];
         let reach = r * std::f64::consts::SQRT_2 + DISTRACTOR_CLEARANCE;

@@ -94,7 +94,6 @@ class Gripper:
         self.narrowest = 0.08  # narrowest reported width since the catch
         self.force = 0.0  # grasp force of the catch (N)
         self.pull = None  # averaged pull on each held vertex (N)
-        self.slipped = 0  # vertices that slipped out since the catch
         self.changed = False  # what it holds changed since last asked (a slip)
         self.last_change = 0.0  # when the reported pose last changed
         self.last_sample = 0.0
@@ -384,8 +383,7 @@ class ClothWorld:
         # The vertices nearest the closing line are pinched first.
         order = ids[np.argsort(np.abs(along_x[ids]) + 0.25 * np.abs(along_y[ids]))]
         chosen = [int(i) for i in order[: len(self.slots[arm])]]
-        zs = np.sort(verts[chosen, 2])
-        layers = 1 + int(np.sum(np.diff(zs) > 0.6 * thickness))
+        layers = self._layers(verts[chosen, 2])
         m, d = self.model, self.data
         for slot, v in zip(self.slots[arm], chosen):
             m.eq_obj2id[slot] = self.vbody[v]
@@ -399,7 +397,6 @@ class ClothWorld:
         g.held = chosen
         g.force = float(min(gs["force_continuous_n"], force if force is not None else gs["grasp_force_n"]))
         g.pull = np.zeros(len(chosen))
-        g.slipped = 0
         g.caught_width = self._held_width(g)
         g.narrowest = g.width
         self.frozen = False
@@ -408,14 +405,17 @@ class ClothWorld:
             self.tuck_origin = g.pos.copy()
         return {"width": g.caught_width, "vertices": len(chosen), "layers": layers, "force": g.force}
 
+    def _layers(self, zs) -> int:
+        """Cloth layers among vertices at heights `zs`: distinct heights a layer apart."""
+        thickness = self.scene["cloth"]["material"]["thickness"]
+        return 1 + int(np.sum(np.diff(np.sort(zs)) > 0.6 * thickness))
+
     def _held_width(self, g: Gripper) -> float:
         """Width of the layers a gripper holds (distinct heights of its held vertices)."""
         if not g.held:
             return 0.0
-        thickness = self.scene["cloth"]["material"]["thickness"]
-        zs = np.sort(self.data.xpos[self.vbody[g.held], 2])
-        layers = 1 + int(np.sum(np.diff(zs) > 0.6 * thickness))
-        return min(layers * thickness, self.scene["gripper"]["max_width"])
+        layers = self._layers(self.data.xpos[self.vbody[g.held], 2])
+        return min(layers * self.scene["cloth"]["material"]["thickness"], self.scene["gripper"]["max_width"])
 
     def grip_capacity(self, g: Gripper) -> float:
         """The pull (N) the grip's friction holds on each held vertex: two pad faces, each
@@ -442,7 +442,6 @@ class ClothWorld:
             if not slipping.any():
                 continue
             keep = [v for v, s in zip(g.held, slipping) if not s]
-            g.slipped += int(slipping.sum())
             log_pull = float(g.pull.max())
             self._rehold(g, keep)
             g.changed = True

@@ -104,21 +104,15 @@ fn probe_one(job: &Job, out: &std::path::Path) -> Result<Value> {
     }))
 }
 
-/// The goal's thresholds as `measure >= x` / `measure <= x`.
+/// The goal's thresholds as `measure >= x` / `measure <= x`, by measure.
 fn thresholds(goal: &Goal) -> Vec<(String, String, f64)> {
-    let v = serde_json::to_value(&goal.success).unwrap_or(Value::Null);
-    let mut out = Vec::new();
-    if let Some(map) = v.as_object() {
-        for (name, limit) in map {
-            let Some(limit) = limit.as_f64() else { continue };
-            let (measure, op) = match name.rsplit_once('_') {
-                Some((m, "max")) => (m.to_owned(), "<="),
-                Some((m, _)) => (m.to_owned(), ">="),
-                None => (name.clone(), ">="),
-            };
-            out.push((measure, op.to_owned(), limit));
-        }
-    }
+    let mut out: Vec<(String, String, f64)> = goal
+        .success
+        .bounds()
+        .into_iter()
+        .map(|b| (b.measure.to_owned(), if b.is_max { "<=" } else { ">=" }.to_owned(), b.limit))
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
     out
 }
 
