@@ -29,6 +29,13 @@ pub const FLANGE_D: f64 = 0.107;
 pub const HAND_TCP_D: f64 = 0.1034;
 /// Franka Hand mounting rotation about the flange z axis.
 pub const HAND_YAW: f64 = -FRAC_PI_4;
+/// Seeds spread over the joint ranges that the inverse kinematics tries after the fixed ones.
+const RESTARTS: usize = 32;
+/// Iterations of one attempt of the inverse kinematics ...
+const ITERATIONS: usize = 300;
+/// ... and of following on the closest one, when it misses by less than this (m).
+const POLISH_ITERATIONS: usize = 1000;
+const POLISH_WITHIN: f64 = 0.002;
 /// Flange reach from the shoulder point.
 pub const REACH: f64 = 0.855;
 /// Height of the shoulder point (J2 axis) above the base.
@@ -92,6 +99,11 @@ impl JointLimits {
         }
     }
 
+    /// The position a fraction `u` (0 to 1) of the way through joint `i`'s range.
+    fn at(&self, i: usize, u: f64) -> f64 {
+        self.q_min[i] + u * (self.q_max[i] - self.q_min[i])
+    }
+
     fn middle(&self) -> Joints {
         std::array::from_fn(|i| 0.5 * (self.q_min[i] + self.q_max[i]))
     }
@@ -147,6 +159,12 @@ fn dh_transform(a: f64, d: f64, alpha: f64, theta: f64) -> Isometry3<f64> {
         * Isometry3::translation(a, 0.0, 0.0)
         * Isometry3::from_parts(Translation3::identity(), UnitQuaternion::from_axis_angle(&Vector3::z_axis(), theta))
         * Isometry3::translation(0.0, 0.0, d)
+}
+
+/// The next number of a fixed pseudo-random sequence, uniform in [0, 1).
+fn lcg(state: &mut u64) -> f64 {
+    *state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+    (*state >> 11) as f64 / (1u64 << 53) as f64
 }
 
 fn hand_offset() -> Isometry3<f64> {
@@ -211,23 +229,40 @@ impl Fr3Kinematics {
     }
 
     /// Joint positions within the limits that put the TCP at `target`, starting from `seed`
-    /// (usually the current joints) and, failing that, from a few fixed seeds.
+    /// (usually the current joints) and, failing that, from a few fixed seeds, from seeds
+    /// spread over the joint ranges, and last by following on the closest attempt.
     pub fn inverse(&self, target: &Isometry3<f64>, seed: &Joints) -> Result<Joints, IkError> {
         self.check_reach(target)?;
-        let mut best: Option<(f64, f64)> = None;
+        let mut best: Option<(Joints, f64, f64)> = None;
         let middle = self.limits.middle();
         let seeds =
             [*seed, START_POSE, middle, [0.5, -0.3, -0.5, -2.0, 0.3, 1.9, 0.4], [-0.5, 0.3, 0.5, -1.6, -0.3, 1.5, 1.2]];
-        for start in seeds {
-            let (q, pos_err, rot_err) = self.solve_from(target, start);
-            if pos_err <= self.position_tolerance && rot_err <= self.orientation_tolerance {
+        // Then seeds spread over the joint ranges by a fixed sequence, so that whether a target
+        // near the edge of the workspace is found does not depend on where the arm stands.
+        let mut state: u64 = 0x9E37_79B9_7F4A_7C15;
+        let spread = (0..RESTARTS).map(|_| std::array::from_fn(|i| self.limits.at(i, lcg(&mut state))));
+        let within = |p: f64, r: f64| p <= self.position_tolerance && r <= self.orientation_tolerance;
+        for start in seeds.into_iter().chain(spread) {
+            let (q, pos_err, rot_err) = self.solve_from(target, start, ITERATIONS);
+            if within(pos_err, rot_err) {
                 return Ok(q);
             }
-            if best.is_none_or(|(p, r)| pos_err + 0.1 * rot_err < p + 0.1 * r) {
-                best = Some((pos_err, rot_err));
+            if best.is_none_or(|(_, p, r)| pos_err + 0.1 * rot_err < p + 0.1 * r) {
+                best = Some((q, pos_err, rot_err));
             }
         }
-        let (position_error, orientation_error) = best.unwrap_or((f64::INFINITY, f64::INFINITY));
+        // The closest attempt, when it is close, may only have converged slowly: follow it on.
+        let (mut position_error, mut orientation_error) = (f64::INFINITY, f64::INFINITY);
+        if let Some((q, p, r)) = best {
+            (position_error, orientation_error) = (p, r);
+            if p < POLISH_WITHIN {
+                let (q, p, r) = self.solve_from(target, q, POLISH_ITERATIONS);
+                if within(p, r) {
+                    return Ok(q);
+                }
+                (position_error, orientation_error) = (p.min(position_error), r.min(orientation_error));
+            }
+        }
         Err(IkError::NoSolution { position_error, orientation_error })
     }
 
@@ -238,7 +273,7 @@ impl Fr3Kinematics {
         Matrix6x1::new(dp.x, dp.y, dp.z, dr.x, dr.y, dr.z)
     }
 
-    fn solve_from(&self, target: &Isometry3<f64>, start: Joints) -> (Joints, f64, f64) {
+    fn solve_from(&self, target: &Isometry3<f64>, start: Joints, iterations: usize) -> (Joints, f64, f64) {
         const LAMBDA: f64 = 0.05;
         const MAX_STEP: f64 = 0.3;
         const NULLSPACE_GAIN: f64 = 0.02;
@@ -246,7 +281,7 @@ impl Fr3Kinematics {
         let mut q = start;
         self.limits.clamp(&mut q, 1e-4);
         let mut err = self.pose_error(target, &q);
-        for _ in 0..300 {
+        for _ in 0..iterations {
             let pos_err = err.fixed_rows::<3>(0).norm();
             let rot_err = err.fixed_rows::<3>(3).norm();
             if pos_err <= self.position_tolerance && rot_err <= self.orientation_tolerance {
@@ -325,6 +360,31 @@ mod tests {
             assert!((got.translation.vector - target.translation.vector).norm() < 2e-4);
             assert!(got.rotation.angle_to(&target.rotation) < 2e-3);
         }
+    }
+
+    /// A pose the arm can take is found from wherever the arm stands, the edges of the
+    /// workspace included (the fixed seeds alone miss a few in a hundred there).
+    #[test]
+    fn reachable_poses_are_found_from_any_start() {
+        let kin = Fr3Kinematics::default();
+        let mut state = 17;
+        let (mut tried, mut missed) = (0, Vec::new());
+        while tried < 300 {
+            let q: Joints = std::array::from_fn(|i| kin.limits.at(i, 0.05 + 0.9 * lcg(&mut state)));
+            let target = kin.forward(&q);
+            let p = target.translation.vector;
+            // Hand pointing down within 30 degrees, over the table in front of the arm.
+            let down = (target.rotation * Vector3::z()).dot(&-Vector3::z());
+            if down < 0.87 || p.z < 0.0 || p.x < 0.15 {
+                continue;
+            }
+            tried += 1;
+            let start: Joints = std::array::from_fn(|i| kin.limits.at(i, lcg(&mut state)));
+            if let Err(e) = kin.inverse(&target, &start) {
+                missed.push(format!("{p:?} from {start:?}: {e}"));
+            }
+        }
+        assert!(missed.is_empty(), "{} of {tried} missed:\n{}", missed.len(), missed.join("\n"));
     }
 
     #[test]

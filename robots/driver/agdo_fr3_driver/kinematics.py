@@ -133,32 +133,71 @@ class IkError(ValueError):
     pass
 
 
+RESTARTS = 32
+ITERATIONS = 300
+POLISH_ITERATIONS = 1000
+POLISH_WITHIN = 0.002
+FIXED_SEEDS = ([0.5, -0.3, -0.5, -2.0, 0.3, 1.9, 0.4], [-0.5, 0.3, 0.5, -1.6, -0.3, 1.5, 1.2])
+
+
+def lcg(state: int) -> tuple[int, float]:
+    """The next state and number, uniform in [0, 1), of the fixed sequence agdo-robots uses."""
+    state = (state * 6364136223846793005 + 1442695040888963407) & 0xFFFF_FFFF_FFFF_FFFF
+    return state, (state >> 11) / float(1 << 53)
+
+
+def _solve_from(target, start, q_min, q_max, middle, iterations, pos_tol, rot_tol):
+    q = np.clip(np.array(start, dtype=float), q_min + 1e-4, q_max - 1e-4)
+    for _ in range(iterations + 1):
+        cur = forward(q)
+        err = np.concatenate([target[:3, 3] - cur[:3, 3], _rotation_error(target[:3, :3], cur[:3, :3])])
+        pe, re_ = float(np.linalg.norm(err[:3])), float(np.linalg.norm(err[3:]))
+        if (pe <= pos_tol and re_ <= rot_tol) or _ == iterations:
+            break
+        closeness = min(pe + 0.1 * re_, 0.05) / 0.05
+        lam = 0.05 * max(closeness, 0.02)
+        jac = jacobian(q)
+        pinv = jac.T @ np.linalg.inv(jac @ jac.T + lam * lam * np.eye(6))
+        step = pinv @ err + (np.eye(7) - pinv @ jac) @ (0.02 * closeness * (middle - q))
+        largest = np.max(np.abs(step))
+        if largest > 0.3:
+            step *= 0.3 / largest
+        q = np.clip(q + step, q_min + 1e-4, q_max - 1e-4)
+    return q, pe, re_
+
+
 def inverse(target: np.ndarray, seed, system: str = "v5_9_or_later", pos_tol=1e-4, rot_tol=1e-3):
-    """Joints within the limits reaching `target` (4x4), or IkError naming why not."""
+    """Joints within the limits reaching `target` (4x4), or IkError naming why not. Tries the
+    seed, fixed seeds, seeds spread over the joint ranges, then follows on the closest attempt
+    (as agdo-robots does, so that both sides agree on what is reachable)."""
     q_min, q_max = (np.array(v) for v in LIMITS[system])
     flange = target @ np.linalg.inv(HAND)
     distance = float(np.linalg.norm(flange[:3, 3] - np.array([0, 0, SHOULDER_Z])))
     if distance > REACH:
         raise IkError(f"target is out of reach: flange {distance:.3f} m from the shoulder, reach is {REACH} m")
     middle = (q_min + q_max) / 2
-    best = (math.inf, math.inf)
-    for start in (seed, START_POSE, middle, [0.5, -0.3, -0.5, -2.0, 0.3, 1.9, 0.4]):
-        q = np.clip(np.array(start, dtype=float), q_min + 1e-4, q_max - 1e-4)
-        for _ in range(300):
-            cur = forward(q)
-            err = np.concatenate([target[:3, 3] - cur[:3, 3], _rotation_error(target[:3, :3], cur[:3, :3])])
-            pe, re_ = np.linalg.norm(err[:3]), np.linalg.norm(err[3:])
-            if pe <= pos_tol and re_ <= rot_tol:
-                return q.tolist()
-            closeness = min(pe + 0.1 * re_, 0.05) / 0.05
-            lam = 0.05 * max(closeness, 0.02)
-            jac = jacobian(q)
-            pinv = jac.T @ np.linalg.inv(jac @ jac.T + lam * lam * np.eye(6))
-            step = pinv @ err + (np.eye(7) - pinv @ jac) @ (0.02 * closeness * (middle - q))
-            largest = np.max(np.abs(step))
-            if largest > 0.3:
-                step *= 0.3 / largest
-            q = np.clip(q + step, q_min + 1e-4, q_max - 1e-4)
-        if pe + 0.1 * re_ < best[0] + 0.1 * best[1]:
-            best = (pe, re_)
-    raise IkError(f"no joint solution within the limits: best attempt misses by {best[0]:.4f} m and {best[1]:.4f} rad")
+
+    def starts():
+        yield from (seed, START_POSE, middle, *FIXED_SEEDS)
+        state = 0x9E37_79B9_7F4A_7C15
+        for _ in range(RESTARTS):
+            q = []
+            for i in range(7):
+                state, u = lcg(state)
+                q.append(q_min[i] + u * (q_max[i] - q_min[i]))
+            yield q
+
+    best = None
+    for start in starts():
+        q, pe, re_ = _solve_from(target, start, q_min, q_max, middle, ITERATIONS, pos_tol, rot_tol)
+        if pe <= pos_tol and re_ <= rot_tol:
+            return q.tolist()
+        if best is None or pe + 0.1 * re_ < best[1] + 0.1 * best[2]:
+            best = (q, pe, re_)
+    _, pe_best, re_best = best
+    if pe_best < POLISH_WITHIN:
+        q, pe, re_ = _solve_from(target, best[0], q_min, q_max, middle, POLISH_ITERATIONS, pos_tol, rot_tol)
+        if pe <= pos_tol and re_ <= rot_tol:
+            return q.tolist()
+        pe_best, re_best = min(pe, pe_best), min(re_, re_best)
+    raise IkError(f"no joint solution within the limits: best attempt misses by {pe_best:.4f} m and {re_best:.4f} rad")

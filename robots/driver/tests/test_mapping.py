@@ -199,6 +199,30 @@ class EnvelopeTests(unittest.TestCase):
         q = kinematics.inverse(kinematics.forward([0.3, -0.2, -0.4, -2.2, 0.2, 2.1, 0.9]), self.q)
         np.testing.assert_allclose(kinematics.forward(q)[:3, 3], kinematics.forward([0.3, -0.2, -0.4, -2.2, 0.2, 2.1, 0.9])[:3, 3], atol=2e-4)
 
+    def test_reachable_poses_are_found_from_any_start(self):
+        # As agdo-robots' test: poses the arm can take, hand within 30 degrees of down, over
+        # the table, found from random starts (the fixed seeds alone miss some at the edges).
+        lo, hi = (np.array(v) for v in kinematics.LIMITS["v5_9_or_later"])
+        state, tried, missed = 17, 0, []
+        while tried < 40:
+            q = []
+            for i in range(7):
+                state, u = kinematics.lcg(state)
+                q.append(lo[i] + (0.05 + 0.9 * u) * (hi[i] - lo[i]))
+            target = kinematics.forward(q)
+            if -target[2, 2] < 0.87 or target[2, 3] < 0 or target[0, 3] < 0.15:
+                continue
+            tried += 1
+            start = []
+            for i in range(7):
+                state, u = kinematics.lcg(state)
+                start.append(lo[i] + u * (hi[i] - lo[i]))
+            try:
+                kinematics.inverse(target, start)
+            except kinematics.IkError as e:
+                missed.append(f"{target[:3, 3]}: {e}")
+        self.assertEqual(missed, [])
+
 
 class MappingTests(unittest.TestCase):
     def test_cartesian_motion_with_guards(self):
