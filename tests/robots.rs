@@ -225,6 +225,27 @@ fn stale_state_stream_fails_the_pending_command() {
     });
 }
 
+/// A driver whose state publisher goes on while its control loop hangs: samples keep coming
+/// with the sequence counting up, the stamp standing still. Judged by the driver's stamp, the
+/// stream is stale.
+#[test]
+fn a_state_stream_whose_stamps_stand_still_is_stale() {
+    run(Duration::from_secs(20), async {
+        let (_pair, rig, client) =
+            rig(SimOptions { speedup: 1.0, ..SimOptions::default() }, ClientOptions::default()).await;
+        let right = client.arm(Arm::Right);
+        let ticket = right.send(right.command(move_to([0.6, -0.3, 0.1], 0.05), Duration::from_secs(10))).await.unwrap();
+        let seq_before = right.state().unwrap().seq;
+        let started = Instant::now();
+        rig.inject(Arm::Right, Fault::StallStamps);
+        let err = right.outcome(&ticket).await.unwrap_err();
+        assert!(matches!(err, ClientError::StateStale { arm: Arm::Right, age_ms, .. } if age_ms >= 300), "{err}");
+        assert!(started.elapsed() < Duration::from_secs(2), "noticed after {:?}", started.elapsed());
+        assert!(right.state().unwrap().seq > seq_before + 10, "samples kept coming");
+        rig.shutdown().await;
+    });
+}
+
 #[test]
 fn retried_command_id_executes_once() {
     run(Duration::from_secs(20), async {

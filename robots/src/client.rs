@@ -6,6 +6,10 @@
 //! immediate accept or reject (resending the same command id when no reply comes, which the
 //! drivers execute once), then awaits the outcome from the status stream with a deadline. A
 //! stale state stream or a vanished driver token fails the pending command with a typed error.
+//! Staleness goes by the drivers' own stamps (a sample counts when its stamp moved on) and is
+//! judged only on checks that ran on time, so a busy planner machine does not stop the arms
+//! (see `Watchdog`). The subscribers' callbacks run on Zenoh's own threads, never on the
+//! planner's.
 
 use crate::plane::{
     self, Action, ArmState, Command, CommandId, CommandReply, Lifecycle, PlaneError, RigKeys, StatusEvent,
@@ -134,8 +138,39 @@ pub struct Ticket {
 
 #[derive(Default)]
 struct ArmShared {
+    /// The newest state sample, and when the last sample whose driver stamp moved on came.
     state: Mutex<Option<(ArmState, Instant)>>,
     terminal: Mutex<HashMap<CommandId, StatusEvent>>,
+}
+
+/// The state stream's watchdog of a pending command. The stream is fresh while samples come
+/// whose driver stamp moves on (a publisher repeating a hung control loop's stamp is not
+/// fresh); it is judged stale when no such sample came for `limit`, on a check that itself
+/// ran on time. A check that woke late (by more than half the limit) means this process was
+/// not scheduled, and the samples may be waiting to be read: that check judges nothing,
+/// unless the stream has been quiet for `STARVED_LIMIT_FACTOR` times the limit.
+#[derive(Debug, Clone)]
+struct Watchdog {
+    limit: Duration,
+    tick: Duration,
+    last_check: Option<Instant>,
+}
+
+/// A quiet stream this many times the limit is stale even when every check was late.
+const STARVED_LIMIT_FACTOR: u32 = 4;
+
+impl Watchdog {
+    fn new(limit: Duration) -> Self {
+        Self { limit, tick: (limit / 4).max(Duration::from_millis(5)), last_check: None }
+    }
+
+    /// The age to report when the stream is stale at `now`, given the age of its freshness.
+    fn stale(&mut self, now: Instant, age: Duration) -> Option<Duration> {
+        let late = self.last_check.is_some_and(|t| now.saturating_duration_since(t) > self.tick + self.limit / 2);
+        self.last_check = Some(now);
+        let stale = age > self.limit && (!late || age > self.limit * STARVED_LIMIT_FACTOR);
+        stale.then_some(age)
+    }
 }
 
 /// A command id prefix unique to one client: `p`, the start of the session id and random
@@ -201,10 +236,19 @@ impl ArmClient {
             .declare_subscriber(keys.state(arm))
             .callback(move |sample| match plane::decode::<ArmState>(sample.payload(), Some(sample.encoding())) {
                 Ok(state) => {
-                    if let Ok(mut slot) = state_shared.state.lock()
-                        && slot.as_ref().is_none_or(|(old, _)| state.seq > old.seq || state.seq == 0)
-                    {
-                        *slot = Some((state, Instant::now()));
+                    if let Ok(mut slot) = state_shared.state.lock() {
+                        match slot.as_mut() {
+                            // A restarted driver counts from 0 again.
+                            None => *slot = Some((state, Instant::now())),
+                            Some((old, _)) if state.seq == 0 => *old = state,
+                            Some((old, fresh_at)) if state.seq > old.seq => {
+                                if state.stamp_ms > old.stamp_ms {
+                                    *fresh_at = Instant::now();
+                                }
+                                *old = state;
+                            }
+                            Some(_) => {}
+                        }
                     }
                 }
                 Err(e) => tracing::warn!(error = %e, "unreadable arm state"),
@@ -306,7 +350,7 @@ impl ArmClient {
         self.shared.state.lock().ok().and_then(|s| s.as_ref().map(|(state, _)| state.clone()))
     }
 
-    /// Age of the newest state sample.
+    /// Time since the last state sample whose driver stamp moved on came.
     pub fn state_age(&self) -> Option<Duration> {
         self.shared.state.lock().ok().and_then(|s| s.as_ref().map(|(_, at)| at.elapsed()))
     }
@@ -407,7 +451,8 @@ impl ArmClient {
         let until = Instant::now() + remaining + self.options.deadline_grace;
         let mut events = self.events.clone();
         let mut alive = self.alive.clone();
-        let tick = (self.options.state_stale_after / 4).max(Duration::from_millis(5));
+        let mut watchdog = Watchdog::new(self.options.state_stale_after);
+        let tick = watchdog.tick;
         loop {
             events.borrow_and_update();
             let done = self.shared.terminal.lock().ok().and_then(|m| m.get(id).cloned());
@@ -427,7 +472,7 @@ impl ArmClient {
                 return Err(ClientError::DriverLost { arm: self.arm, id: id.clone() });
             }
             let age = self.state_age().unwrap_or(Duration::MAX);
-            if age > self.options.state_stale_after {
+            if let Some(age) = watchdog.stale(Instant::now(), age) {
                 let age_ms = age.as_millis().min(u128::from(u64::MAX)) as u64;
                 return Err(ClientError::StateStale { arm: self.arm, id: id.clone(), age_ms });
             }
@@ -518,5 +563,57 @@ impl RigClient {
         let timeout = Duration::from_secs(2);
         let (l, r) = tokio::join!(self.left.execute(Action::Stop, timeout), self.right.execute(Action::Stop, timeout));
         l.and(r).map(|_| ())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_quiet_stream_is_stale_on_a_check_that_ran_on_time() {
+        let limit = Duration::from_millis(300);
+        let mut dog = Watchdog::new(limit);
+        let t0 = Instant::now();
+        let at = |ms: u64| t0 + Duration::from_millis(ms);
+        assert_eq!(dog.stale(at(0), Duration::from_millis(10)), None);
+        assert_eq!(dog.stale(at(75), Duration::from_millis(85)), None);
+        // Checks every tick (75 ms): the stream quiet past 300 ms is stale at the next one.
+        let mut t = 75;
+        let mut age = 85;
+        let caught = loop {
+            t += 75;
+            age += 75;
+            if let Some(a) = dog.stale(at(t), Duration::from_millis(age)) {
+                break a;
+            }
+        };
+        assert!(caught > limit && caught <= limit + Duration::from_millis(75), "{caught:?}");
+    }
+
+    #[test]
+    fn a_late_check_defers_the_judgement_to_the_next_timely_one() {
+        let limit = Duration::from_millis(300);
+        let mut dog = Watchdog::new(limit);
+        let t0 = Instant::now();
+        let at = |ms: u64| t0 + Duration::from_millis(ms);
+        assert_eq!(dog.stale(at(0), Duration::from_millis(5)), None);
+        // The process was not scheduled for 600 ms: the samples of that time are unread.
+        assert_eq!(dog.stale(at(600), Duration::from_millis(605)), None);
+        // On time again, and the samples came in: fresh.
+        assert_eq!(dog.stale(at(675), Duration::from_millis(3)), None);
+        // On time and still nothing: stale.
+        assert_eq!(dog.stale(at(750), Duration::from_millis(750)), Some(Duration::from_millis(750)));
+    }
+
+    #[test]
+    fn a_stream_quiet_for_four_limits_is_stale_even_when_every_check_is_late() {
+        let limit = Duration::from_millis(300);
+        let mut dog = Watchdog::new(limit);
+        let t0 = Instant::now();
+        let at = |ms: u64| t0 + Duration::from_millis(ms);
+        assert_eq!(dog.stale(at(0), Duration::from_millis(5)), None);
+        assert_eq!(dog.stale(at(700), Duration::from_millis(705)), None);
+        assert_eq!(dog.stale(at(1400), Duration::from_millis(1405)), Some(Duration::from_millis(1405)));
     }
 }

@@ -103,6 +103,9 @@ pub enum Fault {
     ReorderNextStatus,
     /// Stop publishing state (the driver hangs but its token stays).
     FreezeState,
+    /// Keep publishing state samples (the sequence number goes on) whose stamp stands still:
+    /// a publisher alive in front of a control loop that hangs.
+    StallStamps,
     /// Halt and vanish: token, queryable and streams are undeclared.
     Die,
 }
@@ -199,6 +202,8 @@ struct FaultPlan {
     duplicate_next_reply: bool,
     reorder_next_status: bool,
     frozen: bool,
+    stall_stamps: bool,
+    stalled_stamp: Option<u64>,
 }
 
 type Faults = Arc<Mutex<FaultPlan>>;
@@ -262,6 +267,7 @@ impl SimRig {
                 Fault::DuplicateNextReply => plan.duplicate_next_reply = true,
                 Fault::ReorderNextStatus => plan.reorder_next_status = true,
                 Fault::FreezeState => plan.frozen = true,
+                Fault::StallStamps => plan.stall_stamps = true,
                 Fault::Die => {}
             }
         }
@@ -791,7 +797,13 @@ impl ArmTask {
             return;
         }
         self.seq += 1;
-        match plane::encode(&self.state()) {
+        let mut state = self.state();
+        if let Some(stamp) =
+            self.plan(|p| p.stall_stamps.then(|| *p.stalled_stamp.get_or_insert(state.stamp_ms))).flatten()
+        {
+            state.stamp_ms = stamp;
+        }
+        match plane::encode(&state) {
             Ok(payload) => {
                 let _ = self.state_pub.put(payload).await;
             }
