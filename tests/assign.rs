@@ -146,6 +146,7 @@ fn a_plan_from_a_frame_directory_replays_through_agdo_assign() {
         calibration: &calibration,
         tcp: PerArm { left: [0.4, 0.25, 0.3], right: [0.4, -0.25, 0.3] },
         params: &params,
+        motion_check: None,
     };
     let plan = grasp::plan_step(&request).unwrap();
     assert_eq!(plan.status, AssignStatus::Solved, "{:#?}", plan.solution);

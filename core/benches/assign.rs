@@ -92,6 +92,7 @@ fn main() {
         calibration: &calibration,
         tcp: PerArm { left: [0.4, 0.25, 0.3], right: [0.4, -0.25, 0.3] },
         params: &params,
+        motion_check: None,
     };
     let status = grasp::plan_step(&request).map(|p| p.status);
     println!("plan_step on a 224x224 heatmap and 640x480 depth: {status:?}");

@@ -39,6 +39,13 @@ pub enum Confirmation {
 /// Asks the operator about a planned step: (step id, overlay path, summary) -> choice.
 pub type ConfirmFn = Box<dyn FnMut(&str, &std::path::Path, &str) -> Confirmation>;
 
+/// The margin a drag towards the arms adds to how far the object lay out of reach, and the
+/// longest drag (m).
+const DRAG_MARGIN: f64 = 0.06;
+const MAX_DRAG: f64 = 0.15;
+/// Drags towards the arms one run may make.
+const MAX_DRAGS: u32 = 2;
+
 /// How long one command may take.
 const COMMAND_TIMEOUT: Duration = Duration::from_secs(90);
 
@@ -47,6 +54,24 @@ const COMMAND_TIMEOUT: Duration = Duration::from_secs(90);
 struct Held {
     grasped_world: [f64; 3],
     yaw: f64,
+}
+
+/// Where one arm takes (or puts) cloth in a step: the grasp point and the measured surface
+/// under it (world), and the yaw it closes at (base frame).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Grip {
+    point_world: [f64; 3],
+    surface: f64,
+    yaw: f64,
+}
+
+/// What a step's stages depend on besides the grips.
+struct StepSetting<'s> {
+    ctx: &'s StepContext<'s>,
+    held: Option<&'s BTreeMap<Arm, Held>>,
+    keeps_holding: bool,
+    /// The object's centre in the frame (for a pull or a roll).
+    centre: Option<[f64; 2]>,
 }
 
 /// The executor of `agdo organize`.
@@ -71,6 +96,8 @@ pub struct OrganizeExecutor<'a> {
     first_motion_ms: Option<u64>,
     /// Commands planned (and, unless dry, sent) so far.
     pub commands_planned: u64,
+    /// Recovery drags towards the arms made so far.
+    drags: u32,
 }
 
 /// One planned command with its phase name.
@@ -122,6 +149,7 @@ impl<'a> OrganizeExecutor<'a> {
             motion_ended_ms: None,
             first_motion_ms: None,
             commands_planned: 0,
+            drags: 0,
         }
     }
 
@@ -212,17 +240,7 @@ impl<'a> OrganizeExecutor<'a> {
                     action: p.action,
                     planner: None,
                 };
-                // Relative motions are checked by the drivers against the live state.
-                if !matches!(
-                    &cmd.action,
-                    agdo_robots::Action::MoveCartesian { reference: agdo_robots::Reference::Relative, .. }
-                ) && let Err(refusal) = self.envelope.check(&cmd)
-                {
-                    return Err(format!(
-                        "{} arm, {} motion: refused by the safety envelope: {refusal}",
-                        p.arm, p.phase
-                    ));
-                }
+                check_command(&self.envelope, &cmd, p.phase)?;
                 records.push(json!({
                     "command_id": id.to_string(), "arm": p.arm, "phase": p.phase, "kind": cmd.action.name(),
                     "action": cmd.action, "outcome": "not_sent",
@@ -338,56 +356,127 @@ impl<'a> OrganizeExecutor<'a> {
     /// 5 mm), laid on the table plane. Depth alone, thresholded at a few millimetres, would take
     /// the noise of the bare table for cloth.
     fn object_centre(&self, frame: &Frame) -> Option<[f64; 2]> {
+        let pts = self.object_on_table(frame)?;
+        let n = pts.len() as f64;
+        Some([pts.iter().map(|p| p[0]).sum::<f64>() / n, pts.iter().map(|p| p[1]).sum::<f64>() / n])
+    }
+
+    /// Every third pixel the heuristic segmentation takes for the object, its ray met with the
+    /// table plane (world x, y); `None` when nothing stands out.
+    fn object_on_table(&self, frame: &Frame) -> Option<Vec<[f64; 2]>> {
         let intrinsics = frame.intrinsics.as_ref()?;
         let seg = agdo_plugins::heuristic::segment::segment(frame).ok().flatten()?;
         let table = self.calibration.cell.table_z;
-        let (mut sx, mut sy, mut n) = (0.0, 0.0, 0usize);
+        let mut out = Vec::new();
         for (i, &m) in seg.mask.iter().enumerate() {
             if m == 0 || i % 3 != 0 {
                 continue;
             }
             let (u, v) = ((i % seg.width) as f64, (i / seg.width) as f64);
-            // The ray of the pixel, met with the table plane (the object lies on it).
             let near = self.calibration.deproject_to_world(intrinsics, u, v, 1.0);
             let far = self.calibration.deproject_to_world(intrinsics, u, v, 2.0);
             let t = (table - near.z) / (far.z - near.z);
-            if !t.is_finite() {
-                continue;
+            if t.is_finite() {
+                out.push([near.x + t * (far.x - near.x), near.y + t * (far.y - near.y)]);
             }
-            sx += near.x + t * (far.x - near.x);
-            sy += near.y + t * (far.y - near.y);
-            n += 1;
         }
-        (n > 0).then(|| [sx / n as f64, sy / n as f64])
+        (!out.is_empty()).then_some(out)
     }
 
-    /// The stages of a step's action.
-    #[allow(clippy::too_many_arguments)]
-    fn stages(
-        &self,
-        ctx: &StepContext<'_>,
-        plan: &GraspPlan,
-        held: Option<&BTreeMap<Arm, Held>>,
-        keeps_holding: bool,
-        yaws: &BTreeMap<Arm, f64>,
-    ) -> Result<Vec<Stage>, String> {
+    /// Recovery when nothing on the object is within the arms' motions: both arms take the
+    /// object's edge nearest to them, each at its own side, and drag it towards their bases by
+    /// how far the step's candidates lay out of reach (plus a margin, at most `MAX_DRAG`),
+    /// then let go. `None` when no drag is possible either (the record keeps the reason).
+    fn drag_closer(&mut self, ctx: &StepContext<'_>, plan: &GraspPlan) -> Option<Result<String, ExecError>> {
+        let pts = self.object_on_table(ctx.frame)?;
+        let (min_x, max_x) =
+            pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p[0]), b.max(p[0])));
+        // How far beyond the reachable the candidates lie, from the closest assignment.
+        let beyond = plan.solution.violations.iter().map(|v| v.amount).filter(|a| *a < 1.0).fold(0.0, f64::max);
+        let distance = (beyond + DRAG_MARGIN).clamp(DRAG_MARGIN, MAX_DRAG);
+        let table = self.calibration.cell.table_z;
+        let mid = pts.iter().map(|p| p[1]).sum::<f64>() / pts.len() as f64;
+        // The near edge: points within 3 cm of the nearest, split at the object's middle.
+        let near: Vec<[f64; 2]> = pts.iter().copied().filter(|p| p[0] < min_x + 0.03).collect();
+        let pick = |left: bool| {
+            let side: Vec<&[f64; 2]> = near.iter().filter(|p| (p[1] >= mid) == left).collect();
+            let n = side.len().max(1) as f64;
+            let y = side.iter().map(|p| p[1]).sum::<f64>() / n;
+            // 2 cm in from the edge, so that the fingers close on cloth.
+            (!side.is_empty()).then_some([min_x + 0.02, y, table])
+        };
+        let grips: BTreeMap<Arm, [f64; 3]> = [(Arm::Left, pick(true)), (Arm::Right, pick(false))]
+            .into_iter()
+            .filter_map(|(a, p)| Some((a, p?)))
+            .collect();
+        if grips.is_empty() || max_x - min_x < 0.05 {
+            return None;
+        }
         let f = Frames { calibration: self.calibration };
-        let m = &self.motion;
-        let yaw = |a: &Arm, g: &ArmGrasp| yaws.get(a).copied().unwrap_or(g.pose.yaw);
-        let arms: Vec<(Arm, f64)> = plan.grasps.iter().map(|(a, g)| (*a, yaw(a, g))).collect();
+        let m = self.motion.clone();
+        let takes: Vec<(Arm, [f64; 3], f64, f64)> = grips.iter().map(|(a, p)| (*a, *p, table + 0.002, 0.0)).collect();
+        let mut stages = m.take(&f, &takes);
+        let ends: Vec<(Arm, f64, [f64; 3])> =
+            grips.iter().map(|(a, p)| (*a, 0.0, [p[0] - distance, p[1], table + m.lift])).collect();
+        stages.push(Stage::Motion(super::motions::Phase {
+            name: "drag",
+            moves: ends.iter().map(|&(a, y, p)| (a, m.to(&f, a, p, y))).collect(),
+        }));
+        stages.extend(m.let_go(&f, &ends));
+        if let Err(e) = check_stages(&self.envelope, stages.clone()) {
+            tracing::info!(reason = %e, "no drag towards the arms is possible either");
+            return None;
+        }
+        let id = StepId::new(&format!("{}_drag", ctx.step.id)).ok()?;
+        let (records, batches) = match self.build(&id, stages, None) {
+            Ok(b) => b,
+            Err(e) => return Some(Err(ExecError::new(e))),
+        };
+        let checked: BTreeMap<Arm, ()> = grips.keys().map(|a| (*a, ())).collect();
+        let arms = grips.keys().map(|a| a.as_str()).collect::<Vec<_>>().join(" and ");
+        let note = match self.run_batches(&id, records, batches, &checked) {
+            Ok(_) => format!(
+                "recovery: nothing on the object was within the arms' motions; dragged it {distance:.2} m towards \
+                 the arms by its near edge ({arms})"
+            ),
+            Err(e) if e.detail.get("grasp_check").is_some() => {
+                // The drag's grasp missed: open, lift and park, and look again.
+                self.refresh_tcp(plan);
+                let now: Vec<(Arm, f64, [f64; 3])> = grips.keys().map(|a| (*a, 0.0, *self.tcp.get(*a))).collect();
+                let stages = self.motion.let_go(&f, &now);
+                let done = self
+                    .build(&id, stages, None)
+                    .map_err(ExecError::new)
+                    .and_then(|(r, b)| self.run_batches(&id, r, b, &BTreeMap::new()));
+                if let Err(e) = done {
+                    return Some(Err(e));
+                }
+                format!("recovery: a drag towards the arms missed its grasp ({})", e.reason)
+            }
+            Err(e) => return Some(Err(e)),
+        };
+        self.refresh_tcp(plan);
+        Some(Ok(note))
+    }
+
+    /// The stages of a step's action, for the arms of `grips`.
+    fn stages(&self, s: &StepSetting<'_>, m: &MotionParams, grips: &BTreeMap<Arm, Grip>) -> Result<Vec<Stage>, String> {
+        let f = Frames { calibration: self.calibration };
+        let (ctx, held) = (s.ctx, s.held);
+        let arms: Vec<(Arm, f64)> = grips.iter().map(|(a, g)| (*a, g.yaw)).collect();
         let takes: Vec<(Arm, [f64; 3], f64, f64)> =
-            plan.grasps.iter().map(|(a, g)| (*a, g.point_world, Self::surface(plan, g), yaw(a, g))).collect();
+            grips.iter().map(|(a, g)| (*a, g.point_world, g.surface, g.yaw)).collect();
         let held_yaw = |a: Arm, fallback: f64| held.and_then(|h| h.get(&a)).map(|h| h.yaw).unwrap_or(fallback);
+        let centre = || s.centre.unwrap_or([self.tcp.left[0], 0.0]);
         let mut out = Vec::new();
         match (ctx.step.action, held) {
             (StepAction::Grasp, _) => out.extend(m.take(&f, &takes)),
             (StepAction::Place, Some(held)) => {
-                let folds: Vec<_> = plan
-                    .grasps
+                let folds: Vec<_> = grips
                     .iter()
                     .filter_map(|(a, g)| {
                         let h = held.get(a)?;
-                        let target = [g.point_world[0], g.point_world[1], Self::surface(plan, g)];
+                        let target = [g.point_world[0], g.point_world[1], g.surface];
                         Some((*a, *self.tcp.get(*a), h.grasped_world, target, h.yaw))
                     })
                     .collect();
@@ -407,13 +496,13 @@ impl<'a> OrganizeExecutor<'a> {
                 out.extend(m.let_go(&f, &ends));
             }
             (StepAction::Pull, _) => {
-                let centre = self.object_centre(ctx.frame).unwrap_or([self.tcp.left[0], 0.0]);
+                let centre = centre();
                 out.extend(m.take(&f, &takes));
                 let pulls: Vec<_> =
                     takes.iter().map(|&(a, p, s, y)| (a, [p[0], p[1], s + m.lift], centre, y)).collect();
-                let (stages, ends) = m.pull(&f, &pulls, if keeps_holding { 0.08 } else { 0.0 });
+                let (stages, ends) = m.pull(&f, &pulls, if s.keeps_holding { 0.08 } else { 0.0 });
                 out.extend(stages);
-                if !keeps_holding {
+                if !s.keeps_holding {
                     out.extend(m.let_go(&f, &ends));
                 }
             }
@@ -421,7 +510,7 @@ impl<'a> OrganizeExecutor<'a> {
                 // A roll is approximated by folding the tip over onto the body, past its middle:
                 // the tip travels 1.2 times its distance to the middle (a fold at 0.3 of the
                 // length from the tip).
-                let centre = self.object_centre(ctx.frame).unwrap_or([self.tcp.left[0], 0.0]);
+                let centre = centre();
                 out.extend(m.take(&f, &takes));
                 let folds: Vec<_> = takes
                     .iter()
@@ -469,12 +558,44 @@ impl StepExecutor for OrganizeExecutor<'_> {
             &self.params,
         );
         request.arms = arms;
+        let held = ctx.step.continues.as_ref().and_then(|c| self.held.get(c)).cloned();
+        let keeps_holding = ctx.plan.steps.iter().any(|s| s.continues.as_ref() == Some(&ctx.step.id));
+        let centre = matches!(ctx.step.action, StepAction::Pull | StepAction::Roll)
+            .then(|| self.object_centre(ctx.frame))
+            .flatten();
+        let setting = StepSetting { ctx, held: held.as_ref(), keeps_holding, centre };
+        // Each candidate's whole motion per arm is checked before the solver picks.
+        let check = StepMotionCheck { exec: self, setting: &setting };
+        request.motion_check = Some(&check);
         let plan = grasp::plan_step(&request).map_err(|e| ExecError::new(e.to_string()))?;
         let plan_ms = sha_ms(t_plan);
         let overlay = self.overlay(ctx, &plan);
         let candidates = serde_json::to_value(&plan.candidates).unwrap_or(Value::Null);
         if !plan.solution.is_solved() {
             let reason = format!("{:?}: {}", plan.status, plan.solution.explanation());
+            // Out of reach, empty-handed: drag the object closer, then ground again.
+            let out_of_reach = !plan.solution.violations.is_empty()
+                && plan
+                    .solution
+                    .violations
+                    .iter()
+                    .all(|v| matches!(v.constraint.as_str(), "reach" | "workspace" | "motion"));
+            if out_of_reach
+                && held.is_none()
+                && self.link.is_some()
+                && self.drags < MAX_DRAGS
+                && matches!(ctx.step.action, StepAction::Grasp | StepAction::Pull | StepAction::Roll)
+                && let Some(dragged) = self.drag_closer(ctx, &plan)
+            {
+                self.drags += 1;
+                return match dragged {
+                    Ok(note) => {
+                        tracing::info!(step = %ctx.step.id, %note, "recovered");
+                        Ok(StepOutcome::Reground { reason: note })
+                    }
+                    Err(e) => Err(e),
+                };
+            }
             return Ok(StepOutcome::Infeasible {
                 reason,
                 detail: json!({"overlay": overlay, "candidates": candidates, "solution": plan.solution,
@@ -523,7 +644,6 @@ impl StepExecutor for OrganizeExecutor<'_> {
             }
         }
         // Cloth this step carries on must still be in the fingers.
-        let held = ctx.step.continues.as_ref().and_then(|c| self.held.get(c)).cloned();
         if let Some(h) = &held
             && self.link.is_some()
         {
@@ -539,7 +659,6 @@ impl StepExecutor for OrganizeExecutor<'_> {
                 ));
             }
         }
-        let keeps_holding = ctx.plan.steps.iter().any(|s| s.continues.as_ref() == Some(&ctx.step.id));
         let calibration_ref = self.calibration_ref.clone();
         let provenance = |arm: Arm| {
             let g = &grasps_json[arm.as_str()];
@@ -556,30 +675,32 @@ impl StepExecutor for OrganizeExecutor<'_> {
         // the first one is sent: a step the arms cannot do is infeasible, not half done.
         // The fingers are symmetric: a grasp may turn the hand by half a turn when the wrist
         // cannot reach the target otherwise (held cloth keeps the turn it was taken with).
-        let takes_cloth = matches!(ctx.step.action, StepAction::Grasp | StepAction::Pull | StepAction::Roll);
+        let (takes_cloth, arcs) = variants(ctx.step.action);
         let grasp_arms: Vec<Arm> = plan.grasps.keys().copied().collect();
         let flips: Vec<Vec<Arm>> = if takes_cloth {
             vec![vec![], vec![Arm::Left], vec![Arm::Right], grasp_arms.clone()]
         } else {
             vec![vec![]]
         };
-        // A fold the wrist cannot follow over a full half circle may over a flatter arc.
-        let folds = matches!(ctx.step.action, StepAction::Place | StepAction::Roll);
-        let arcs: &[f64] = if folds { &[1.0, 0.75, 0.55] } else { &[1.0] };
         let tries: Vec<(Vec<Arm>, f64)> =
             arcs.iter().flat_map(|&a| flips.iter().map(move |f| (f.clone(), a))).collect();
         let mut built = Err(String::new());
         let mut used_yaws = BTreeMap::new();
         let mut used_arc = 1.0;
         for (flip, arc) in tries {
-            self.motion.arc_height = arc;
+            let m = MotionParams { arc_height: arc, ..self.motion.clone() };
             let yaws: BTreeMap<Arm, f64> = plan
                 .grasps
                 .iter()
                 .map(|(a, g)| (*a, if flip.contains(a) { flip_half_turn(g.pose.yaw) } else { g.pose.yaw }))
                 .collect();
+            let grips: BTreeMap<Arm, Grip> = plan
+                .grasps
+                .iter()
+                .map(|(a, g)| (*a, Grip { point_world: g.point_world, surface: Self::surface(&plan, g), yaw: yaws[a] }))
+                .collect();
             let attempt = self
-                .stages(ctx, &plan, held.as_ref(), keeps_holding, &yaws)
+                .stages(&setting, &m, &grips)
                 .and_then(|stages| self.build(&ctx.step.id, stages, Some(&provenance)));
             let first = built.as_ref().err().is_some_and(|e: &String| e.is_empty());
             match attempt {
@@ -708,6 +829,73 @@ fn fold_ends(m: &MotionParams, folds: &[crate::organize::motions::Fold]) -> Vec<
 fn flip_half_turn(yaw: f64) -> f64 {
     let y = yaw + std::f64::consts::PI;
     if y > std::f64::consts::PI { y - std::f64::consts::TAU } else { y }
+}
+
+/// Check one planned command against the safety envelope (its inverse kinematics included).
+/// Relative motions are checked by the drivers against the live state.
+fn check_command(envelope: &SafetyEnvelope, cmd: &Command, phase: &str) -> Result<(), String> {
+    if matches!(&cmd.action, agdo_robots::Action::MoveCartesian { reference: agdo_robots::Reference::Relative, .. }) {
+        return Ok(());
+    }
+    envelope
+        .check(cmd)
+        .map(|_| ())
+        .map_err(|refusal| format!("{} arm, {phase} motion: refused by the safety envelope: {refusal}", cmd.arm))
+}
+
+/// Every command of the stages against the envelope, nothing recorded or sent.
+fn check_stages(envelope: &SafetyEnvelope, stages: Vec<Stage>) -> Result<(), String> {
+    for stage in stages {
+        let Stage::Motion(phase) = stage else { continue };
+        for (arm, action) in phase.moves {
+            let cmd = Command {
+                command_id: CommandId::new("motion-check").map_err(|e| e.to_string())?,
+                arm,
+                issued_at_ms: 0,
+                deadline_ms: u64::MAX,
+                action,
+                planner: None,
+            };
+            check_command(envelope, &cmd, phase.name)?;
+        }
+    }
+    Ok(())
+}
+
+/// The wrist turns and fold heights a step may use: a grasp may turn the hand by half a turn
+/// (the fingers are symmetric; held cloth keeps the turn it was taken with), a fold the
+/// wrist cannot follow over a full half circle may over a flatter arc.
+fn variants(action: StepAction) -> (bool, &'static [f64]) {
+    let takes_cloth = matches!(action, StepAction::Grasp | StepAction::Pull | StepAction::Roll);
+    let folds = matches!(action, StepAction::Place | StepAction::Roll);
+    (takes_cloth, if folds { &[1.0, 0.75, 0.55] } else { &[1.0] })
+}
+
+/// The planner's check of each arm's whole motion from a candidate, before the assignment.
+struct StepMotionCheck<'x, 's> {
+    exec: &'x OrganizeExecutor<'x>,
+    setting: &'x StepSetting<'s>,
+}
+
+impl grasp::MotionCheck for StepMotionCheck<'_, '_> {
+    fn check(&self, arm: Arm, g: &ArmGrasp, surface_z: f64) -> Result<(), String> {
+        let (takes_cloth, arcs) = variants(self.setting.ctx.step.action);
+        let yaws: &[f64] = if takes_cloth { &[g.pose.yaw, flip_half_turn(g.pose.yaw)] } else { &[g.pose.yaw] };
+        let mut first = None;
+        for &arc in arcs {
+            let m = MotionParams { arc_height: arc, ..self.exec.motion.clone() };
+            for &yaw in yaws {
+                let grips = BTreeMap::from([(arm, Grip { point_world: g.point_world, surface: surface_z, yaw })]);
+                match self.exec.stages(self.setting, &m, &grips).and_then(|s| check_stages(&self.exec.envelope, s)) {
+                    Ok(()) => return Ok(()),
+                    Err(e) => {
+                        first.get_or_insert(e);
+                    }
+                }
+            }
+        }
+        Err(first.unwrap_or_default())
+    }
 }
 
 impl OrganizeExecutor<'_> {

@@ -131,6 +131,11 @@ impl MotionParams {
         }
     }
 
+    /// A move to a world point.
+    pub fn to(&self, f: &Frames<'_>, arm: Arm, p: [f64; 3], yaw: f64) -> Action {
+        self.mv(f.to_base(arm, p), yaw, Vec::new())
+    }
+
     pub fn open(&self) -> Action {
         Action::GripperMove { width: self.open_width, speed: self.gripper_speed }
     }

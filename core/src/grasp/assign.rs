@@ -2,7 +2,8 @@
 //! candidate `c`), solved by Clarabel. Each acting arm takes exactly one candidate (for
 //! `either`, exactly one arm acts), each contact region goes to at most one arm, and pairs
 //! whose candidate region lies beyond the arm's reach sphere or outside the workspace are
-//! excluded (`x = 0`). The cost is `travel * |tcp - point| - score * score + crossing * c` with
+//! excluded (`x = 0`), as are pairs whose whole motion the arm cannot make (the candidate's
+//! `unreachable`, filled in by the caller's motion check). The cost is `travel * |tcp - point| - score * score + crossing * c` with
 //! `c` how far the point lies past the cell's midline (halfway between the two reach centres)
 //! on the other arm's side. The constraint matrix is the incidence matrix of a bipartite graph
 //! (arms against regions), so optimal vertices are integral; a tiny cost offset by pair order
@@ -20,6 +21,9 @@ use crate::strategy::Arms;
 
 /// Price per metre of a pair's distance out of reach in the elastic program.
 const ELASTIC_PRICE: f64 = 1000.0;
+/// What a pair whose motion the arm cannot make is charged in the elastic program, as metres
+/// out of reach: more than any cell's distances, so it is chosen only when nothing else is.
+const UNREACHABLE_MOTION: f64 = 10.0;
 /// Cost offset per position in pair order, to break ties (left arm and lower index first).
 const TIE_BREAK: f64 = 1e-5;
 /// How far from 0 or 1 a value may be and still count as integral.
@@ -34,6 +38,8 @@ pub(crate) struct Pair {
     pub cost: f64,
     /// Distance of the candidate's region beyond the arm's reach or the workspace, metres.
     pub excess: f64,
+    /// Why the arm cannot make the step's motion from this candidate, when it cannot.
+    pub unreachable: Option<String>,
 }
 
 /// The outcome of the assignment program.
@@ -94,7 +100,8 @@ pub(crate) fn pairs(problem: &AssignProblem) -> Vec<Pair> {
             let cost = k.travel * travel - k.score * cand.score + k.crossing * crossing;
             let reach_excess = (closest_distance(problem, arm, c) - spec.reach).max(0.0);
             let excess = reach_excess + workspace_excess(problem, c);
-            out.push(Pair { arm, candidate: c, cost, excess });
+            let unreachable = cand.unreachable.get(&arm).cloned();
+            out.push(Pair { arm, candidate: c, cost, excess, unreachable });
         }
     }
     out
@@ -106,7 +113,8 @@ pub(crate) fn solve_assignment(problem: &AssignProblem, elastic: bool) -> (LpOut
     let n = pairs.len();
     let mut program = ConeProgram::new(n);
     for (j, pair) in pairs.iter().enumerate() {
-        let penalty = if elastic { ELASTIC_PRICE * pair.excess } else { 0.0 };
+        let motion = if pair.unreachable.is_some() { UNREACHABLE_MOTION } else { 0.0 };
+        let penalty = if elastic { ELASTIC_PRICE * (pair.excess + motion) } else { 0.0 };
         program.add_objective(j, 0.0, pair.cost + penalty + TIE_BREAK * j as f64);
     }
     let sum_over = |keep: &dyn Fn(&Pair) -> bool| -> Row {
@@ -117,8 +125,13 @@ pub(crate) fn solve_assignment(problem: &AssignProblem, elastic: bool) -> (LpOut
         Arms::Left | Arms::Right | Arms::Either => vec![sum_over(&|_| true)],
     };
     if !elastic {
-        equalities
-            .extend(pairs.iter().enumerate().filter(|(_, p)| p.excess > 1e-9).map(|(j, _)| (vec![(j, 1.0)], 0.0)));
+        equalities.extend(
+            pairs
+                .iter()
+                .enumerate()
+                .filter(|(_, p)| p.excess > 1e-9 || p.unreachable.is_some())
+                .map(|(j, _)| (vec![(j, 1.0)], 0.0)),
+        );
     }
     program.equal(equalities);
     let mut regions: Vec<u64> = (0..problem.candidates.len()).map(|c| problem.region_of(c)).collect();

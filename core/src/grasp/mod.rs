@@ -29,7 +29,9 @@ mod tests;
 
 pub use candidates::{Peak, PeakParams, find_peaks};
 pub use lift::{ArmGrasp, TopDownPose, YawSource};
-pub use plan::{CandidateRecord, GraspError, GraspParams, GraspPlan, GraspRequest, PlanTimings, plan_step};
+pub use plan::{
+    CandidateRecord, GraspError, GraspParams, GraspPlan, GraspRequest, MotionCheck, PlanTimings, plan_step,
+};
 pub use problem::{AssignProblem, ProblemError, json_schema, parse_problem};
 pub use solution::{ArmAssignment, AssignSolution, AssignStatus, SolverReport, Violation};
 pub use solve::solve;

@@ -8,7 +8,7 @@
 use super::candidates::{PeakParams, find_peaks};
 use super::lift::{ArmGrasp, DepthSample, edge_direction_world, heatmap_to_depth_pixel, robust_depth, top_down_grasp};
 use super::problem::{
-    ArmSpec, AssignProblem, BoxSpec, CandidateSpec, CostWeights, ProblemArms, ProblemError, StepSpec,
+    ArmSpec, AssignProblem, BoxSpec, CandidateSpec, CostWeights, ProblemArms, ProblemError, StepSpec, acting_arms,
 };
 use super::solution::{AssignSolution, AssignStatus, round6};
 use super::solve::solve;
@@ -88,6 +88,23 @@ pub struct GraspRequest<'a> {
     /// Each arm's current TCP, world frame.
     pub tcp: PerArm<[f64; 3]>,
     pub params: &'a GraspParams,
+    /// Checks each arm's whole motion from each candidate before the assignment; absent, only
+    /// the reach sphere and the workspace box rule pairs out.
+    pub motion_check: Option<&'a dyn MotionCheck>,
+}
+
+/// Whether an arm can make a step's whole motion (approach, descent, grasp, lift, carry,
+/// place, the wrist turn it needs) from a candidate grasp: the caller knows the action and
+/// the robot's kinematics, the planner asks per candidate and arm.
+pub trait MotionCheck {
+    /// `Err` names the first command of the motion the arm cannot make, and why.
+    fn check(&self, arm: Arm, grasp: &ArmGrasp, surface_z: f64) -> Result<(), String>;
+}
+
+impl std::fmt::Debug for dyn MotionCheck + '_ {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("MotionCheck")
+    }
 }
 
 impl<'a> GraspRequest<'a> {
@@ -110,6 +127,7 @@ impl<'a> GraspRequest<'a> {
             calibration,
             tcp,
             params,
+            motion_check: None,
         }
     }
 }
@@ -150,6 +168,9 @@ pub struct CandidateRecord {
     pub problem_index: Option<usize>,
     /// Why it was dropped.
     pub dropped: Option<String>,
+    /// Arms that cannot make the step's motion from it, and why.
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub unreachable: BTreeMap<Arm, String>,
 }
 
 /// Milliseconds per phase of a plan.
@@ -285,6 +306,7 @@ pub fn plan_step(request: &GraspRequest) -> Result<GraspPlan, GraspError> {
             radius: None,
             problem_index: None,
             dropped: None,
+            unreachable: BTreeMap::new(),
         };
         match robust_depth(depth, uv[0], uv[1], params.depth_window) {
             Err(reason) => record.dropped = Some(reason),
@@ -308,10 +330,36 @@ pub fn plan_step(request: &GraspRequest) -> Result<GraspPlan, GraspError> {
                     score: round6(peak.score + side_bonus),
                     radius: round6(radius),
                     region: Some(peak.region),
+                    unreachable: BTreeMap::new(),
                 });
             }
         }
         records.push(record);
+    }
+    // Each acting arm's whole motion from each candidate, before the solver picks.
+    if let Some(check) = request.motion_check {
+        for (c, cand) in candidates.iter_mut().enumerate() {
+            let Some(record_index) = records.iter().position(|r| r.problem_index == Some(c)) else { continue };
+            let surface = records[record_index].point_world.map(|p| p[2]).unwrap_or(cand.point[2]);
+            for &arm in acting_arms(request.arms) {
+                let point = Point3::new(cand.point[0], cand.point[1], cand.point[2]);
+                let edge = edges.get(c).copied().flatten();
+                let grasp = top_down_grasp(
+                    request.calibration,
+                    arm,
+                    record_index,
+                    point,
+                    edge,
+                    params.approach_height,
+                    params.retreat_height,
+                );
+                if let Err(reason) = check.check(arm, &grasp, surface) {
+                    tracing::debug!(candidate = c, %arm, %reason, "candidate out of the arm's motion");
+                    cand.unreachable.insert(arm, reason.clone());
+                    records[record_index].unreachable.insert(arm, reason);
+                }
+            }
+        }
     }
     let lift_ms = ms(t);
 

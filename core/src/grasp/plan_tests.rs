@@ -56,6 +56,7 @@ fn request<'a>(
         calibration,
         tcp: TCP,
         params,
+        motion_check: None,
     }
 }
 
@@ -195,4 +196,52 @@ fn the_side_hint_tips_the_choice_between_equal_candidates() {
     let v = 40.5 * 480.0 / 224.0 - 0.5;
     assert!((bonus - 0.2 * (1.0 - v / 480.0)).abs() < 1e-6, "{bonus}");
     assert_eq!(chosen(Some(crate::strategy::Side::Bottom)).0, [168, 184]);
+}
+
+/// A motion check that refuses one arm every candidate on one side of the cell.
+struct RefuseSide {
+    arm: Arm,
+    /// Candidates with world y above this are refused to `arm`.
+    y_above: f64,
+}
+
+impl super::MotionCheck for RefuseSide {
+    fn check(&self, arm: Arm, grasp: &super::ArmGrasp, _surface_z: f64) -> Result<(), String> {
+        if arm == self.arm && grasp.point_world[1] > self.y_above {
+            return Err(format!("fold waypoint 5 out of reach at y {:.3}", grasp.point_world[1]));
+        }
+        Ok(())
+    }
+}
+
+#[test]
+fn a_candidate_whose_motion_an_arm_cannot_make_goes_to_the_other_arm_or_none() {
+    let calibration = parse_calibration(CALIBRATION, "test").unwrap();
+    let params = GraspParams::default();
+    let (heat, frame) = (two_blobs(), frame(|_, _| 0.88));
+    // Either arm: the stronger blob (image left, +y) would go to the left arm, which cannot
+    // make that motion; the right arm takes it instead.
+    let refuse = RefuseSide { arm: Arm::Left, y_above: 0.0 };
+    let req =
+        GraspRequest { motion_check: Some(&refuse), ..request(Arms::Either, &heat, &frame, &calibration, &params) };
+    let free = plan_step(&GraspRequest { motion_check: None, ..req }).unwrap();
+    assert_eq!(free.grasps.keys().copied().collect::<Vec<_>>(), vec![Arm::Left], "{:#?}", free.solution);
+    let plan = plan_step(&req).unwrap();
+    assert_eq!(plan.status, AssignStatus::Solved, "{:#?}", plan.solution);
+    assert!(!plan.grasps.contains_key(&Arm::Left), "{:?}", plan.grasps);
+    assert!(plan.candidates[0].unreachable[&Arm::Left].contains("waypoint 5"), "{:?}", plan.candidates[0]);
+    assert_eq!(plan.problem.candidates[0].unreachable.len(), 1, "the problem carries the exclusion");
+    // Both arms, and the left may take nothing on its own side: no assignment, and the
+    // explanation names the motion.
+    let none = RefuseSide { arm: Arm::Left, y_above: -1.0 };
+    let plan = plan_step(&GraspRequest {
+        motion_check: Some(&none),
+        ..request(Arms::Both, &heat, &frame, &calibration, &params)
+    })
+    .unwrap();
+    assert_eq!(plan.status, AssignStatus::Infeasible);
+    assert!(plan.grasps.is_empty());
+    let motion: Vec<_> = plan.solution.violations.iter().filter(|v| v.constraint == "motion").collect();
+    assert!(!motion.is_empty() && motion[0].arm == Some(Arm::Left), "{:#?}", plan.solution.violations);
+    assert!(plan.solution.explanation().contains("cannot make the step's motion"), "{}", plan.solution.explanation());
 }

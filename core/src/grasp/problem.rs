@@ -20,6 +20,7 @@ use crate::geometry::FR3_REACH;
 use crate::strategy::{Arms, Side};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 
 /// Most candidates one problem may hold (the planner keeps at most a few dozen peaks).
 pub const MAX_CANDIDATES: usize = 256;
@@ -103,6 +104,11 @@ pub struct CandidateSpec {
     /// Contact region label; two arms never share a region. Absent: a region of its own.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub region: Option<u32>,
+    /// Arms that cannot make the step's whole motion from this candidate (the inverse
+    /// kinematics or the safety envelope refuses one of its commands), each with the reason.
+    /// Such a pair is never assigned.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub unreachable: BTreeMap<Arm, String>,
 }
 
 /// An axis-aligned box.

@@ -33,12 +33,13 @@ pub struct ArmAssignment {
 /// A constraint of the program that no assignment can meet.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Violation {
-    /// `reach`, `table`, `workspace`, `separation`, `left_of_right`, `regions` or `candidates`.
+    /// `reach`, `table`, `workspace`, `separation`, `left_of_right`, `regions`, `candidates`
+    /// or `motion` (the arm cannot make the step's motion from the candidate it was given).
     pub constraint: String,
     /// The arm it concerns, absent for constraints between the arms or on the whole step.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub arm: Option<Arm>,
-    /// By how much it is violated (metres, or a count for `regions` and `candidates`).
+    /// By how much it is violated (metres, or a count for `regions`, `candidates` and `motion`).
     pub amount: f64,
     /// For people, e.g. "right arm: target 0.93 m from its base, reach 0.855 m".
     pub message: String,

@@ -128,6 +128,19 @@ fn explain(problem: &AssignProblem, pairs: &[Pair], answer: &mut AssignSolution)
     answer.closest = assignment_of(problem, pairs, &points);
     answer.cost = total_cost(pairs);
     answer.violations = violations;
+    for pair in pairs {
+        if let Some(reason) = &pair.unreachable {
+            answer.violations.push(Violation {
+                constraint: "motion".into(),
+                arm: Some(pair.arm),
+                amount: 1.0,
+                message: format!(
+                    "the {} arm cannot make the step's motion from candidate {}: {reason}",
+                    pair.arm, pair.candidate
+                ),
+            });
+        }
+    }
     if answer.violations.is_empty() {
         // The strict programs found no solution yet the elastic one needs no slack: the
         // problem sits on the edge of feasibility. Say so rather than claim a violation.

@@ -14,7 +14,7 @@ const LEFT_BASE: [f64; 3] = [0.0, 0.3, 0.333];
 const RIGHT_BASE: [f64; 3] = [0.0, -0.3, 0.333];
 
 fn candidate(point: [f64; 3], score: f64, radius: f64) -> CandidateSpec {
-    CandidateSpec { point, score, radius, region: None }
+    CandidateSpec { point, score, radius, region: None, unreachable: Default::default() }
 }
 
 fn problem(arms: Arms, tcp_left: [f64; 3], tcp_right: [f64; 3], candidates: Vec<CandidateSpec>) -> AssignProblem {
