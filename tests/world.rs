@@ -274,6 +274,28 @@ fn shorts_are_folded_through_the_franky_sim_rig() {
     assert!(s["measures"]["coverage"].as_f64().unwrap() < 0.65, "{s}");
 }
 
+/// A long T-shirt, seeded scene 1: the sleeves fold in; the folded shirt is grounded against
+/// the template folded the same way (the flat one fits it at 0.26, under the step's 0.3); its
+/// shoulders then lie beyond the arms' motions, so both arms first drag it closer by its near
+/// edge and the step grounds again; then it is folded in half.
+#[test]
+fn a_long_t_shirt_is_grounded_folded_and_dragged_within_reach() {
+    let dir = tempfile::tempdir().unwrap();
+    let (events, log) = organize_world(dir.path(), "long_T-shirt", &["--randomise", "--seed", "1"]);
+    assert_eq!(events.iter().find(|e| e["event"] == "run_finished").unwrap()["outcome"], "succeeded", "{log}");
+    let shoulders = executed(&events, "grasp_shoulders");
+    assert_eq!(shoulders[0]["outcome"], "reground", "{log}");
+    let note = shoulders[0]["reason"].as_str().unwrap();
+    assert!(note.contains("dragged it") && note.contains("towards the arms"), "{note}");
+    // Grounded on the folded template: confident enough each time.
+    let grounded: Vec<&Value> =
+        events.iter().filter(|e| e["event"] == "step" && e["step"] == "grasp_shoulders").collect();
+    assert!(grounded.iter().all(|e| e["confidence"].as_f64().unwrap() >= 0.3), "{grounded:?}");
+    assert_eq!(done(&events, "shoulders_to_hem")["outcome"], "done");
+    let s = scored(&events);
+    assert_eq!(s["success"], true, "{s}");
+}
+
 /// Busy loops for as long as the guard lives: the machine loaded beside a run. They run at
 /// nice 5 (about a third of a core's share each against a normal process), so that the
 /// timing-sensitive tests running beside this one in the suite keep their margins.

@@ -146,6 +146,14 @@ pub struct Grounding {
 }
 
 /// A swappable grounding model. Object-safe; speaks only core types.
+/// What the planner expects the object to look like when it asks for a grounding.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct Expectation {
+    /// The folds the run's steps have made so far, in order, on the flat object (the goal
+    /// model's fold lines); empty for an object as laid out.
+    pub folds: Vec<crate::score::FoldSpec>,
+}
+
 pub trait GroundingPlugin: Send + Sync {
     /// Registry name, e.g. `os-agdo`.
     fn name(&self) -> &str;
@@ -155,6 +163,19 @@ pub trait GroundingPlugin: Send + Sync {
 
     /// Ground every prompt on `frame`; the answer has one entry per prompt, in order.
     fn ground(&self, frame: &Frame, prompts: &[Affordance]) -> Result<Vec<Grounding>, GroundingError>;
+
+    /// Ground every prompt on `frame`, knowing what the planner expects the object to look
+    /// like now (the folds its steps have made). A plugin that grounds from the image alone,
+    /// as the learned ones do, ignores the expectation.
+    fn ground_expecting(
+        &self,
+        frame: &Frame,
+        prompts: &[Affordance],
+        expected: &Expectation,
+    ) -> Result<Vec<Grounding>, GroundingError> {
+        let _ = expected;
+        self.ground(frame, prompts)
+    }
 
     /// A stable hash of the weights or script behind the answers, for provenance.
     fn weights_hash(&self) -> Option<String> {

@@ -31,7 +31,7 @@ pub mod world;
 
 pub use frame::{DepthImage, Frame, FrameReadError, Intrinsics};
 pub use grounding::{
-    Grounding, GroundingError, GroundingPlugin, PluginConfig, PluginRegistry, Precision, PrecisionChoice,
+    Expectation, Grounding, GroundingError, GroundingPlugin, PluginConfig, PluginRegistry, Precision, PrecisionChoice,
 };
 pub use heatmap::{Heatmap, HeatmapSummary};
 pub use ids::{Affordance, Arm, Category, IdError, StepId};

@@ -5,7 +5,7 @@
 
 use crate::record::{RecordError, RunRecorder};
 use crate::strategy::{Plan, Step, Strategy, StrategyError, arms_name};
-use crate::{Frame, Grounding, GroundingError, GroundingPlugin, HeatmapSummary, StepId};
+use crate::{Expectation, Frame, Grounding, GroundingError, GroundingPlugin, HeatmapSummary, StepId};
 use serde::Serialize;
 use serde_json::{Value, json};
 use std::path::PathBuf;
@@ -293,9 +293,12 @@ impl<'a> Planner<'a> {
             steps: Vec::new(),
         };
         let mut reasons = Vec::new();
+        // The folds the run's steps have made, whichever plan made them: what the object is
+        // expected to look like now (a plan taken over from an abandoned one starts from it).
+        let mut folds_done = Vec::new();
         for plan in &strategy.plans {
             record.emit("plan_started", json!({"plan": plan.id, "preference": plan.preference}))?;
-            match self.run_plan(strategy, plan, frames, executor, record, &mut summary)? {
+            match self.run_plan(strategy, plan, frames, executor, record, &mut summary, &mut folds_done)? {
                 PlanEnd::Completed => {
                     record.emit("plan_completed", json!({"plan": plan.id}))?;
                     summary.outcome = RunOutcome::Succeeded;
@@ -339,6 +342,7 @@ impl<'a> Planner<'a> {
         Ok(summary)
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn run_plan(
         &self,
         strategy: &Strategy,
@@ -347,8 +351,10 @@ impl<'a> Planner<'a> {
         executor: &mut dyn StepExecutor,
         record: &mut RunRecorder,
         summary: &mut RunSummary,
+        folds_done: &mut Vec<crate::score::FoldSpec>,
     ) -> Result<PlanEnd, PlannerError> {
         let mut skipped: Vec<&StepId> = Vec::new();
+        let plan_folds = plan.folds_by_step();
         // The frame that showed the previous step's result: the next step grounds on it.
         let mut carried: Option<(Frame, Option<Capture>)> = None;
         for step in &plan.steps {
@@ -397,7 +403,8 @@ impl<'a> Planner<'a> {
                 };
                 let frame_ms = ms(t_frame);
                 let t_ground = Instant::now();
-                let grounding = match self.ground_one(&frame, step) {
+                let expected = Expectation { folds: folds_done.clone() };
+                let grounding = match self.ground_one(&frame, step, &expected) {
                     Ok(g) => g,
                     Err(e) => return Ok(PlanEnd::Failed(format!("step `{}`: {e}", step.id))),
                 };
@@ -474,6 +481,7 @@ impl<'a> Planner<'a> {
                                        "timings_ms": {"execute": exec_ms}}),
                             )?;
                             summary.steps.push(report(plan, step, conf, "done", detail, ground_ms + exec_ms));
+                            folds_done.extend(plan_folds.get(&step.id).into_iter().flatten().cloned());
                             break;
                         }
                         Ok(StepOutcome::Infeasible { reason, detail }) => {
@@ -540,7 +548,7 @@ impl<'a> Planner<'a> {
         Ok(PlanEnd::Completed)
     }
 
-    fn ground_one(&self, frame: &Frame, step: &Step) -> Result<Grounding, GroundingError> {
+    fn ground_one(&self, frame: &Frame, step: &Step, expected: &Expectation) -> Result<Grounding, GroundingError> {
         let turned = turns_view(step);
         let view;
         let input = if turned {
@@ -550,7 +558,7 @@ impl<'a> Planner<'a> {
         } else {
             frame
         };
-        let mut out = self.plugin.ground(input, std::slice::from_ref(&step.prompt))?;
+        let mut out = self.plugin.ground_expecting(input, std::slice::from_ref(&step.prompt), expected)?;
         if out.len() != 1 {
             return Err(GroundingError::Backend {
                 plugin: self.plugin.name().to_owned(),

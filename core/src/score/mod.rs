@@ -206,18 +206,49 @@ pub struct Score {
     pub failure: Option<String>,
 }
 
-/// The flat template folded along the goal's lines, object coordinates.
-pub fn ideal_fold(goal: &Goal, t: &PlacedTemplate<'_>) -> Result<Vec<[f64; 2]>, ScoreError> {
-    let mut pts = t.rest.to_vec();
-    let b = t.bounds;
-    let centre = [0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3])];
-    for (index, f) in goal.ideal.iter().enumerate() {
-        let [a, c] = match (&f.line, f.vertical_at, f.horizontal_at) {
-            (Some(name), None, None) => *t.lines.get(name).ok_or_else(|| ScoreError::UnknownLine {
-                index,
-                name: name.clone(),
-                known: t.lines.keys().cloned().collect::<Vec<_>>().join(", "),
-            })?,
+/// One fold as a reflection: points on the moving side of the line go to their mirror image.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Reflection {
+    /// A point of the fold line.
+    pub origin: [f64; 2],
+    /// Unit normal of the line, pointing to the moving side.
+    pub normal: [f64; 2],
+}
+
+impl Reflection {
+    /// How far `p` lies on the moving side (negative: on the side that stays).
+    pub fn side(&self, p: [f64; 2]) -> f64 {
+        self.normal[0] * (p[0] - self.origin[0]) + self.normal[1] * (p[1] - self.origin[1])
+    }
+
+    /// Mirror `p` across the line.
+    pub fn mirror(&self, p: [f64; 2]) -> [f64; 2] {
+        let s = self.side(p);
+        [p[0] - 2.0 * s * self.normal[0], p[1] - 2.0 * s * self.normal[1]]
+    }
+
+    /// Where `p` lies after the fold: mirrored when on the moving side.
+    pub fn apply(&self, p: [f64; 2]) -> [f64; 2] {
+        if self.side(p) > 0.0 { self.mirror(p) } else { p }
+    }
+}
+
+impl FoldSpec {
+    /// This fold as a reflection of an object with these bounds and named lines (fold
+    /// `index` of its goal, for the error).
+    pub fn reflection(
+        &self,
+        index: usize,
+        bounds: [f64; 4],
+        named: impl Fn(&str) -> Option<[[f64; 2]; 2]>,
+        known: impl Fn() -> String,
+    ) -> Result<Reflection, ScoreError> {
+        let b = bounds;
+        let centre = [0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3])];
+        let [a, c] = match (&self.line, self.vertical_at, self.horizontal_at) {
+            (Some(name), None, None) => {
+                named(name).ok_or_else(|| ScoreError::UnknownLine { index, name: name.clone(), known: known() })?
+            }
             (None, Some(u), None) => {
                 let x = b[0] + u * (b[2] - b[0]);
                 [[x, b[1]], [x, b[3]]]
@@ -231,7 +262,7 @@ pub fn ideal_fold(goal: &Goal, t: &PlacedTemplate<'_>) -> Result<Vec<[f64; 2]>, 
         let d = [c[0] - a[0], c[1] - a[1]];
         let len = (d[0] * d[0] + d[1] * d[1]).sqrt().max(1e-12);
         let mut n = [-d[1] / len, d[0] / len];
-        let flip = match f.moving {
+        let flip = match self.moving {
             Moving::Right => n[0] < 0.0,
             Moving::Left => n[0] > 0.0,
             Moving::Top => n[1] > 0.0,
@@ -241,11 +272,22 @@ pub fn ideal_fold(goal: &Goal, t: &PlacedTemplate<'_>) -> Result<Vec<[f64; 2]>, 
         if flip {
             n = [-n[0], -n[1]];
         }
+        Ok(Reflection { origin: a, normal: n })
+    }
+}
+
+/// The flat template folded along the goal's lines, object coordinates.
+pub fn ideal_fold(goal: &Goal, t: &PlacedTemplate<'_>) -> Result<Vec<[f64; 2]>, ScoreError> {
+    let mut pts = t.rest.to_vec();
+    for (index, f) in goal.ideal.iter().enumerate() {
+        let r = f.reflection(
+            index,
+            t.bounds,
+            |name| t.lines.get(name).copied(),
+            || t.lines.keys().cloned().collect::<Vec<_>>().join(", "),
+        )?;
         for p in &mut pts {
-            let s = n[0] * (p[0] - a[0]) + n[1] * (p[1] - a[1]);
-            if s > 0.0 {
-                *p = [p[0] - 2.0 * s * n[0], p[1] - 2.0 * s * n[1]];
-            }
+            *p = r.apply(*p);
         }
     }
     Ok(pts)

@@ -107,6 +107,27 @@ pub struct Plan {
     pub goal: Option<crate::score::Goal>,
 }
 
+impl Plan {
+    /// The folds of the plan's goal (`ideal`) that each of its place and roll steps makes, in
+    /// order: one fold a step, two for a step of both arms when the next two folds both move
+    /// `outside` (a pair of sleeves folded in at once), none once the folds run out.
+    pub fn folds_by_step(&self) -> BTreeMap<StepId, Vec<crate::score::FoldSpec>> {
+        let ideal = self.goal.as_ref().map(|g| g.ideal.as_slice()).unwrap_or_default();
+        let mut next = 0;
+        let mut out = BTreeMap::new();
+        for step in self.steps.iter().filter(|s| matches!(s.action, Action::Place | Action::Roll)) {
+            let pair = step.arms == Arms::Both
+                && ideal
+                    .get(next..next + 2)
+                    .is_some_and(|f| f.iter().all(|f| f.moving == crate::score::Moving::Outside));
+            let take = if pair { 2 } else { 1 }.min(ideal.len() - next);
+            out.insert(step.id.clone(), ideal[next..next + take].to_vec());
+            next += take;
+        }
+        out
+    }
+}
+
 /// A validated strategy: plans sorted by preference, and the dependency graph of all steps.
 #[derive(Debug, Clone)]
 pub struct Strategy {
@@ -562,5 +583,31 @@ plans:
             let s = src.load(&c).unwrap();
             s.check_vocabulary("agddo15", &crate::vocab::agddo15_affordances()).unwrap();
         }
+    }
+
+    #[test]
+    fn each_place_step_makes_the_folds_of_its_turn() {
+        let src = StrategySource::Embedded;
+        let names = |s: &Strategy, plan: &str, step: &str| -> Vec<String> {
+            let p = s.plans.iter().find(|p| p.id == plan).unwrap();
+            let folds = p.folds_by_step();
+            folds[&StepId::new(step).unwrap()]
+                .iter()
+                .map(|f| format!("{}:{:?}", f.line.clone().unwrap_or_default(), f.moving))
+                .collect()
+        };
+        let shirt = src.load("long_T-shirt").unwrap();
+        // Both sleeves in one step, then the body in half.
+        assert_eq!(
+            names(&shirt, "sleeves_then_half", "sleeves_to_center"),
+            ["right_side:Outside", "left_side:Outside"]
+        );
+        assert_eq!(names(&shirt, "sleeves_then_half", "shoulders_to_hem"), ["horizontal_centre:Top"]);
+        // The fallback folds the body first; its optional sleeve step has no fold left.
+        assert_eq!(names(&shirt, "half_first", "shoulders_to_hem_b"), ["horizontal_centre:Top"]);
+        assert!(names(&shirt, "half_first", "sleeve_to_center_b").is_empty());
+        let towel = src.load("towel").unwrap();
+        assert_eq!(names(&towel, "quarter_fold", "place_left"), ["vertical_centre:Right"]);
+        assert_eq!(names(&towel, "quarter_fold", "place_bottom"), ["horizontal_centre:Top"]);
     }
 }

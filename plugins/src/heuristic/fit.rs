@@ -10,6 +10,7 @@
 //! straps) are snapped to the observed contour, keeping their distance from the edge.
 
 use super::segment::Segmentation;
+use agdo_core::score::{FoldSpec, Reflection};
 use agdo_core::synth::templates::{self, ObjectTemplate};
 
 /// Side of the occupancy grid the fit is scored on.
@@ -26,17 +27,32 @@ const LOCAL_SAMPLES: usize = 24;
 const MAX_SHIFT: f64 = 0.06;
 const SHIFT_STEPS: i32 = 6;
 
-/// A category's template prepared for fitting.
+/// A category's template prepared for fitting: flat, or folded along the lines of the goal
+/// model (`agdo_core::score`) as the planner expects the object after its steps.
 pub struct CategoryModel {
     pub category: &'static str,
+    /// The flat template.
     template: ObjectTemplate,
+    /// The folds made on it, as reflections in template coordinates.
+    folds: Vec<Reflection>,
+    /// Interaction points, where the folds put them.
+    points: Vec<(&'static str, [f64; 2])>,
     bounds: [f64; 4],
     grid: Vec<bool>,
     fine: Vec<bool>,
 }
 
-/// Occupancy of the template over an n x n grid of its bounds, holes filled.
-fn occupancy(t: &ObjectTemplate, b: [f64; 4], n: usize) -> Vec<bool> {
+/// Whether the template, folded along `folds` in order, covers `p`: a point on the side a
+/// fold keeps is covered when it was before the fold, or its mirror image was.
+pub(super) fn folded_covers(t: &ObjectTemplate, folds: &[Reflection], p: [f64; 2]) -> bool {
+    match folds.split_last() {
+        None => t.part_at(p).is_some(),
+        Some((r, before)) => r.side(p) <= 0.0 && (folded_covers(t, before, p) || folded_covers(t, before, r.mirror(p))),
+    }
+}
+
+/// Occupancy of a shape over an n x n grid of bounds `b`, holes filled.
+fn occupancy(covers: impl Fn([f64; 2]) -> bool, b: [f64; 4], n: usize) -> Vec<bool> {
     let mut occ = vec![false; n * n];
     for j in 0..n {
         for i in 0..n {
@@ -44,11 +60,30 @@ fn occupancy(t: &ObjectTemplate, b: [f64; 4], n: usize) -> Vec<bool> {
                 b[0] + (i as f64 + 0.5) / n as f64 * (b[2] - b[0]),
                 b[1] + (j as f64 + 0.5) / n as f64 * (b[3] - b[1]),
             ];
-            occ[j * n + i] = t.part_at(p).is_some();
+            occ[j * n + i] = covers(p);
         }
     }
     fill_holes(&mut occ, n);
     occ
+}
+
+/// Bounds of what a shape covers within `region`, sampled on an n x n grid.
+fn covered_bounds(covers: impl Fn([f64; 2]) -> bool, region: [f64; 4], n: usize) -> Option<[f64; 4]> {
+    let (dx, dy) = ((region[2] - region[0]) / n as f64, (region[3] - region[1]) / n as f64);
+    let mut b: Option<[f64; 4]> = None;
+    for j in 0..n {
+        for i in 0..n {
+            let p = [region[0] + (i as f64 + 0.5) * dx, region[1] + (j as f64 + 0.5) * dy];
+            if covers(p) {
+                let cell = [p[0] - dx / 2.0, p[1] - dy / 2.0, p[0] + dx / 2.0, p[1] + dy / 2.0];
+                b =
+                    Some(b.map_or(cell, |b| {
+                        [b[0].min(cell[0]), b[1].min(cell[1]), b[2].max(cell[2]), b[3].max(cell[3])]
+                    }));
+            }
+        }
+    }
+    b
 }
 
 /// Mark every empty cell not reachable from the border as occupied.
@@ -85,9 +120,43 @@ impl CategoryModel {
     pub fn new(category: &str) -> Option<Self> {
         let template = templates::nominal(category)?;
         let bounds = template.bounds();
-        let grid = occupancy(&template, bounds, GRID);
-        let fine = occupancy(&template, bounds, FINE);
-        Some(Self { category: template.category, template, bounds, grid, fine })
+        let grid = occupancy(|p| template.part_at(p).is_some(), bounds, GRID);
+        let fine = occupancy(|p| template.part_at(p).is_some(), bounds, FINE);
+        let points = template.points.clone();
+        Some(Self { category: template.category, template, folds: Vec::new(), points, bounds, grid, fine })
+    }
+
+    /// The model of the object after `folds`, in order, on its flat template (fold lines as
+    /// the goal model places them: on the flat bounds, or named by the template). `None` when
+    /// a fold names a line the template does not have, or nothing is left.
+    pub fn folded(&self, folds: &[FoldSpec]) -> Option<Self> {
+        let t = &self.template;
+        let flat = t.bounds();
+        let reflections = folds
+            .iter()
+            .enumerate()
+            .map(|(i, f)| f.reflection(i, flat, |name| t.fold_line(name), String::new).ok())
+            .collect::<Option<Vec<_>>>()?;
+        let covers = |p| folded_covers(t, &reflections, p);
+        // A fold off the middle may lay cloth beyond the flat bounds: look around them.
+        let (w, h) = (flat[2] - flat[0], flat[3] - flat[1]);
+        let region = [flat[0] - w / 2.0, flat[1] - h / 2.0, flat[2] + w / 2.0, flat[3] + h / 2.0];
+        let bounds = covered_bounds(covers, region, 2 * FINE)?;
+        let points = t.points.iter().map(|&(a, p)| (a, reflections.iter().fold(p, |p, r| r.apply(p)))).collect();
+        Some(Self {
+            category: self.category,
+            template: t.clone(),
+            grid: occupancy(covers, bounds, GRID),
+            fine: occupancy(covers, bounds, FINE),
+            folds: reflections,
+            points,
+            bounds,
+        })
+    }
+
+    /// How many folds the model has made.
+    pub fn fold_count(&self) -> usize {
+        self.folds.len()
     }
 
     fn aspect(&self) -> f64 {
@@ -108,7 +177,13 @@ impl CategoryModel {
 
     /// The affordances the category has points for.
     pub fn affordances(&self) -> Vec<&'static str> {
-        self.template.affordances()
+        let mut out: Vec<&'static str> = Vec::new();
+        for (a, _) in &self.points {
+            if !out.contains(a) {
+                out.push(a);
+            }
+        }
+        out
     }
 }
 
@@ -235,7 +310,6 @@ pub fn landmarks(seg: &Segmentation, fit: &Fit, model: &CategoryModel) -> Vec<(&
         })
         .collect();
     model
-        .template
         .points
         .iter()
         .map(|&(affordance, p)| {

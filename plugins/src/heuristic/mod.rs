@@ -8,14 +8,17 @@
 //! the object's size, the kernel the ground truth uses). As in the OEKFM of OS-AGDO (IROS
 //! 2025), ORB keypoints found along the object's edges raise the map up to 20 % around them
 //! (the map is then rescaled to peak 1). The confidence is how well the contour fits the
-//! category. Landmarks follow the strategies' side convention: `pick` on the right side of
+//! category. Where the planner expects the object folded (the folds its steps have made, on
+//! the goal model's lines), the folded template is fitted beside the flat one and the better
+//! fit grounds the step, so a step on folded cloth finds its parts. Landmarks follow the strategies' side convention: `pick` on the right side of
 //! the object, `place` on the left. Without a configured category, the best-fitting one is used.
 
 pub mod fit;
 pub mod segment;
 
+use agdo_core::score::FoldSpec;
 use agdo_core::vocab::{AGDDO15_CATEGORIES, agddo15_affordances};
-use agdo_core::{Affordance, Frame, Grounding, GroundingError, GroundingPlugin, Heatmap, PluginConfig};
+use agdo_core::{Affordance, Expectation, Frame, Grounding, GroundingError, GroundingPlugin, Heatmap, PluginConfig};
 use fit::{CategoryModel, Fit};
 
 /// Registry name.
@@ -83,8 +86,15 @@ impl HeuristicPlugin {
     }
 
     /// Segment, fit and locate the landmarks of one frame.
-    #[tracing::instrument(skip_all, fields(frame = frame.id))]
     pub fn analyse(&self, frame: &Frame) -> Result<Analysis, GroundingError> {
+        self.analyse_expecting(frame, &[])
+    }
+
+    /// The same, where the planner expects the object folded along `folds`: the folded
+    /// template is fitted beside the flat one, and the better fit is taken (a fold that did
+    /// not happen leaves the flat one better).
+    #[tracing::instrument(skip_all, fields(frame = frame.id, folds = folds.len()))]
+    pub fn analyse_expecting(&self, frame: &Frame, folds: &[FoldSpec]) -> Result<Analysis, GroundingError> {
         let (w, h) = frame.rgb.dimensions();
         if w < 16 || h < 16 {
             return Err(GroundingError::BadFrame {
@@ -101,9 +111,12 @@ impl HeuristicPlugin {
                 keypoint_map: Vec::new(),
             });
         };
+        let folded: Vec<CategoryModel> =
+            if folds.is_empty() { Vec::new() } else { self.models.iter().filter_map(|m| m.folded(folds)).collect() };
         let (model, fit) = self
             .models
             .iter()
+            .chain(&folded)
             .map(|m| (m, fit::fit(&seg, m)))
             .max_by(|a, b| a.1.confidence.total_cmp(&b.1.confidence))
             .ok_or_else(|| GroundingError::Backend { plugin: NAME.into(), reason: "no category model".into() })?;
@@ -112,6 +125,7 @@ impl HeuristicPlugin {
         let edge_keypoints = segment::edge_keypoints(frame, &seg, band).map_err(Self::backend)?;
         tracing::debug!(
             category = fit.category,
+            folds = model.fold_count(),
             iou = fit.iou,
             confidence = fit.confidence,
             angle_deg = fit.angle.to_degrees(),
@@ -159,8 +173,17 @@ impl GroundingPlugin for HeuristicPlugin {
     }
 
     fn ground(&self, frame: &Frame, prompts: &[Affordance]) -> Result<Vec<Grounding>, GroundingError> {
+        self.ground_expecting(frame, prompts, &Expectation::default())
+    }
+
+    fn ground_expecting(
+        &self,
+        frame: &Frame,
+        prompts: &[Affordance],
+        expected: &Expectation,
+    ) -> Result<Vec<Grounding>, GroundingError> {
         self.check_prompts(prompts)?;
-        let analysis = self.analyse(frame)?;
+        let analysis = self.analyse_expecting(frame, &expected.folds)?;
         let (w, h) = (frame.rgb.width() as usize, frame.rgb.height() as usize);
         Ok(prompts
             .iter()

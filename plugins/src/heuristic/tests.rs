@@ -2,6 +2,7 @@
 //! annotated interaction points.
 
 use super::*;
+use agdo_core::score::FoldSpec;
 use agdo_core::synth::{SynthConfig, generate_empty_view, generate_view};
 
 fn config() -> SynthConfig {
@@ -153,4 +154,84 @@ fn colour_only_frames_work_too() {
     let am = g[0].heatmap.argmax();
     let err = nearest([am[0] as f64, am[1] as f64], &v.annotations.points["grasp_sleeve"]);
     assert!(err <= TOLERANCE_SIGMAS * v.annotations.sigma_px, "{err} px");
+}
+
+/// A top view of a category's template after `folds` (the goal model's lines), drawn as
+/// cloth on a table: 320 x 240, the object's larger side 180 px, depth 5 mm above the table.
+/// Also returns the map from template coordinates to pixels.
+fn folded_view(category: &str, folds: &[FoldSpec]) -> (Frame, impl Fn([f64; 2]) -> [f64; 2]) {
+    let t = agdo_core::synth::templates::nominal(category).unwrap();
+    let b = t.bounds();
+    let rs: Vec<_> =
+        folds.iter().enumerate().map(|(i, f)| f.reflection(i, b, |n| t.fold_line(n), String::new).unwrap()).collect();
+    let (w, h) = (320u32, 240u32);
+    let s = 180.0 / (b[2] - b[0]).max(b[3] - b[1]);
+    let c = [0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3])];
+    let to_px = move |p: [f64; 2]| [f64::from(w) / 2.0 + (p[0] - c[0]) * s, f64::from(h) / 2.0 + (p[1] - c[1]) * s];
+    let mut rgb = image::RgbImage::from_pixel(w, h, image::Rgb([96, 104, 110]));
+    let mut depth = vec![0.9f32; (w * h) as usize];
+    for v in 0..h {
+        for u in 0..w {
+            let p = [c[0] + (f64::from(u) - f64::from(w) / 2.0) / s, c[1] + (f64::from(v) - f64::from(h) / 2.0) / s];
+            if fit::folded_covers(&t, &rs, p) {
+                rgb.put_pixel(u, v, image::Rgb([205, 70, 60]));
+                depth[(v * w + u) as usize] = 0.895;
+            }
+        }
+    }
+    let intrinsics = agdo_core::Intrinsics { width: w, height: h, fx: 300.0, fy: 300.0, ppx: 160.0, ppy: 120.0 };
+    let frame = Frame { id: 1, rgb, depth: agdo_core::DepthImage::new(w, h, depth), intrinsics: Some(intrinsics) };
+    (frame, to_px)
+}
+
+fn fold(line: &str, moving: agdo_core::score::Moving) -> FoldSpec {
+    FoldSpec { line: Some(line.into()), vertical_at: None, horizontal_at: None, moving }
+}
+
+#[test]
+fn a_shirt_with_its_sleeves_folded_in_grounds_its_shoulders_when_the_folds_are_expected() {
+    use agdo_core::score::Moving;
+    let folds = [fold("right_side", Moving::Outside), fold("left_side", Moving::Outside)];
+    let (frame, to_px) = folded_view("long_T-shirt", &folds);
+    let p = plugin(Some("long_T-shirt"));
+    let prompt = [Affordance::new("grasp_shoulder").unwrap()];
+    let flat = p.ground(&frame, &prompt).unwrap().remove(0);
+    let expected = Expectation { folds: folds.to_vec() };
+    let folded = p.ground_expecting(&frame, &prompt, &expected).unwrap().remove(0);
+    assert!(flat.confidence < 0.4, "the flat template fits the folded shirt at {}", flat.confidence);
+    assert!(folded.confidence > 0.7, "the folded template fits at {}", folded.confidence);
+    // The shoulders (they stay where they were) are where the peaks are.
+    let t = agdo_core::synth::templates::nominal("long_T-shirt").unwrap();
+    let truth: Vec<[f64; 2]> =
+        t.points.iter().filter(|(a, _)| *a == "grasp_shoulder").map(|(_, q)| to_px(*q)).collect();
+    let sigma = SIGMA_FRACTION * 180.0;
+    let found = peaks(&folded.heatmap, sigma.round() as usize);
+    for q in &truth {
+        let e = nearest(*q, &found);
+        assert!(e <= TOLERANCE_SIGMAS * sigma, "shoulder {q:?}: nearest peak {e:.1} px away ({found:?})");
+    }
+    // Expecting folds on a flat object changes nothing: the flat fit is the better one.
+    let v = generate_view("long_T-shirt", 1, &config()).unwrap();
+    let a = p.ground(&v.frame, &prompt).unwrap().remove(0);
+    let b = p.ground_expecting(&v.frame, &prompt, &expected).unwrap().remove(0);
+    assert_eq!(a.confidence, b.confidence);
+    assert_eq!(a.heatmap.argmax(), b.heatmap.argmax());
+}
+
+#[test]
+fn a_towel_folded_in_half_is_fitted_as_folded_and_its_corners_found() {
+    use agdo_core::score::Moving;
+    let folds = [fold("vertical_centre", Moving::Right)];
+    let (frame, _) = folded_view("towel", &folds);
+    let p = plugin(Some("towel"));
+    let analysis = p.analyse_expecting(&frame, &folds).unwrap();
+    let fit = analysis.fit.unwrap();
+    let flat = p.analyse(&frame).unwrap().fit.unwrap();
+    assert!(fit.confidence > 0.7 && fit.confidence > flat.confidence + 0.2, "folded {fit:?}, flat {flat:?}");
+    // The right half went onto the left: every landmark lies on the left half, where the
+    // folded cloth is.
+    let middle = f64::from(frame.rgb.width()) / 2.0 + 4.0;
+    for (a, q) in &analysis.landmarks {
+        assert!(q[0] <= middle, "{a} at {q:?} lies where the folded half is not");
+    }
 }
