@@ -43,6 +43,9 @@ pub type ConfirmFn = Box<dyn FnMut(&str, &std::path::Path, &str) -> Confirmation
 /// longest drag (m).
 const DRAG_MARGIN: f64 = 0.06;
 const MAX_DRAG: f64 = 0.15;
+/// How far past the object's trailing edge a pull draws it, and the longest pull (m).
+const PULL_MARGIN: f64 = 0.03;
+const MAX_PULL: f64 = 0.3;
 /// Drags towards the arms one run may make.
 const MAX_DRAGS: u32 = 2;
 
@@ -70,8 +73,10 @@ struct StepSetting<'s> {
     ctx: &'s StepContext<'s>,
     held: Option<&'s BTreeMap<Arm, Held>>,
     keeps_holding: bool,
-    /// The object's centre in the frame (for a pull or a roll).
+    /// The object's centre in the frame (for a pull or a roll) ...
     centre: Option<[f64; 2]>,
+    /// ... and where it lies on the table (for a pull).
+    outline: Option<Vec<[f64; 2]>>,
 }
 
 /// The executor of `agdo organize`.
@@ -350,19 +355,11 @@ impl<'a> OrganizeExecutor<'a> {
         plan.candidates.get(g.candidate).and_then(|c| c.point_world).map(|p| p[2]).unwrap_or(g.point_world[2])
     }
 
-    /// The middle of the object seen in the frame: the centroid of what the heuristic
-    /// segmentation takes for the object (colour against the table, and depth above it where
-    /// that stands out of the camera's noise, which a flat cloth 2 mm thick does not at a D435's
-    /// 5 mm), laid on the table plane. Depth alone, thresholded at a few millimetres, would take
-    /// the noise of the bare table for cloth.
-    fn object_centre(&self, frame: &Frame) -> Option<[f64; 2]> {
-        let pts = self.object_on_table(frame)?;
-        let n = pts.len() as f64;
-        Some([pts.iter().map(|p| p[0]).sum::<f64>() / n, pts.iter().map(|p| p[1]).sum::<f64>() / n])
-    }
-
-    /// Every third pixel the heuristic segmentation takes for the object, its ray met with the
-    /// table plane (world x, y); `None` when nothing stands out.
+    /// Every third pixel the heuristic segmentation takes for the object (colour against the
+    /// table, and depth above it where that stands out of the camera's noise, which a flat
+    /// cloth 2 mm thick does not at a D435's 5 mm), its ray met with the table plane (world x,
+    /// y); `None` when nothing stands out. Its mean is the object's centre: depth alone,
+    /// thresholded at a few millimetres, would take the noise of the bare table for cloth.
     fn object_on_table(&self, frame: &Frame) -> Option<Vec<[f64; 2]>> {
         let intrinsics = frame.intrinsics.as_ref()?;
         let seg = agdo_plugins::heuristic::segment::segment(frame).ok().flatten()?;
@@ -498,8 +495,16 @@ impl<'a> OrganizeExecutor<'a> {
             (StepAction::Pull, _) => {
                 let centre = centre();
                 out.extend(m.take(&f, &takes));
-                let pulls: Vec<_> =
-                    takes.iter().map(|&(a, p, s, y)| (a, [p[0], p[1], s + m.lift], centre, y)).collect();
+                // Far enough that the object's trailing edge passes where the hand took it (a
+                // sheet comes wholly out of its box), at least the nominal pull.
+                let pulls: Vec<_> = takes
+                    .iter()
+                    .map(|&(a, p, z, y)| {
+                        let far = s.outline.as_deref().map(|o| trailing_extent(o, [p[0], p[1]], centre)).unwrap_or(0.0);
+                        let distance = (far + PULL_MARGIN).clamp(m.pull_distance, MAX_PULL);
+                        (a, [p[0], p[1], z + m.lift], centre, y, distance)
+                    })
+                    .collect();
                 let (stages, ends) = m.pull(&f, &pulls, if s.keeps_holding { 0.08 } else { 0.0 });
                 out.extend(stages);
                 if !s.keeps_holding {
@@ -560,10 +565,14 @@ impl StepExecutor for OrganizeExecutor<'_> {
         request.arms = arms;
         let held = ctx.step.continues.as_ref().and_then(|c| self.held.get(c)).cloned();
         let keeps_holding = ctx.plan.steps.iter().any(|s| s.continues.as_ref() == Some(&ctx.step.id));
-        let centre = matches!(ctx.step.action, StepAction::Pull | StepAction::Roll)
-            .then(|| self.object_centre(ctx.frame))
+        let outline = matches!(ctx.step.action, StepAction::Pull | StepAction::Roll)
+            .then(|| self.object_on_table(ctx.frame))
             .flatten();
-        let setting = StepSetting { ctx, held: held.as_ref(), keeps_holding, centre };
+        let centre = outline.as_deref().map(|pts| {
+            let n = pts.len() as f64;
+            [pts.iter().map(|p| p[0]).sum::<f64>() / n, pts.iter().map(|p| p[1]).sum::<f64>() / n]
+        });
+        let setting = StepSetting { ctx, held: held.as_ref(), keeps_holding, centre, outline };
         // Each candidate's whole motion per arm is checked before the solver picks.
         let check = StepMotionCheck { exec: self, setting: &setting };
         request.motion_check = Some(&check);
@@ -823,6 +832,17 @@ impl StepExecutor for OrganizeExecutor<'_> {
 /// Where each arm lets go after a fold: above its target by the release height.
 fn fold_ends(m: &MotionParams, folds: &[crate::organize::motions::Fold]) -> Vec<(Arm, f64, [f64; 3])> {
     folds.iter().map(|&(a, _, _, t, y)| (a, y, [t[0], t[1], t[2] + m.release_height])).collect()
+}
+
+/// How far the object reaches behind `grasp`, seen from the direction a pull draws it (away
+/// from `centre`): the distance its trailing edge must travel to pass the grasp point.
+fn trailing_extent(outline: &[[f64; 2]], grasp: [f64; 2], centre: [f64; 2]) -> f64 {
+    let (dx, dy) = (grasp[0] - centre[0], grasp[1] - centre[1]);
+    let n = dx.hypot(dy);
+    if n < 1e-6 {
+        return 0.0;
+    }
+    outline.iter().map(|q| ((grasp[0] - q[0]) * dx + (grasp[1] - q[1]) * dy) / n).fold(0.0, f64::max)
 }
 
 /// The same top-down grasp with the hand turned by half a turn, in (-pi, pi].

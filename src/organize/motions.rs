@@ -10,8 +10,9 @@
 //!   lift-move-lower path drags the cloth;
 //! - hanging (`hang`, `clip`): up beside the nearest rail, over it, down its far side, so the
 //!   cloth drapes over the bar;
-//! - pulling (`pull`): the held point drawn `pull_distance` away from the object's centre
-//!   along the table (and up, when it stays held for a later step);
+//! - pulling (`pull`): the held point drawn away from the object's centre along the table,
+//!   far enough that the object's trailing edge passes where it was taken (at least
+//!   `pull_distance`; and up, when it stays held for a later step);
 //! - letting go: open, straight up, then to the arm's park pose out of the camera's view.
 
 use agdo_core::Arm;
@@ -235,21 +236,21 @@ impl MotionParams {
         (vec![Stage::Motion(Phase { name: "drape", moves: vec![(arm, self.path(&pts, yaw))] })], end)
     }
 
-    /// Draw held cloth away from `centre` along the table; `lift` raises it as it goes. Also
-    /// returns where each hand ends (arm, yaw, world position).
+    /// Draw held cloth away from `centre` along the table, each arm by its distance; `lift`
+    /// raises it as it goes. Also returns where each hand ends (arm, yaw, world position).
     #[allow(clippy::type_complexity)]
     pub fn pull(
         &self,
         f: &Frames<'_>,
-        pulls: &[(Arm, [f64; 3], [f64; 2], f64)],
+        pulls: &[(Arm, [f64; 3], [f64; 2], f64, f64)],
         lift: f64,
     ) -> (Vec<Stage>, Vec<(Arm, f64, [f64; 3])>) {
         let mut ends = Vec::new();
         let mut moves = Vec::new();
-        for &(a, now, centre, yaw) in pulls {
+        for &(a, now, centre, yaw, distance) in pulls {
             let (dx, dy) = (now[0] - centre[0], now[1] - centre[1]);
             let n = (dx * dx + dy * dy).sqrt().max(1e-6);
-            let p = [now[0] + dx / n * self.pull_distance, now[1] + dy / n * self.pull_distance, now[2] + lift];
+            let p = [now[0] + dx / n * distance, now[1] + dy / n * distance, now[2] + lift];
             ends.push((a, yaw, p));
             moves.push((a, self.mv(f.to_base(a, p), yaw, Vec::new())));
         }

@@ -65,6 +65,41 @@ struct RunOutcome {
     repetition: u32,
     /// The record without its timings, to compare repetitions.
     timeless: Vec<Value>,
+    /// The recoveries the run made, by kind.
+    recoveries: BTreeMap<String, usize>,
+}
+
+/// What a run did to recover, by kind, from its record: a drag of the object towards the
+/// arms, a missed grasp taken again on a new frame, a failed step grounded again, a plan
+/// taken over by the next one from the state the abandoned one left.
+fn recoveries(events: &[Value]) -> BTreeMap<String, usize> {
+    let mut out: BTreeMap<String, usize> = BTreeMap::new();
+    for e in events {
+        let reason = e["reason"].as_str().unwrap_or("");
+        let kind = match (e["event"].as_str(), e["outcome"].as_str()) {
+            (Some("step_executed"), Some("reground")) if reason.starts_with("recovery:") => "dragged within reach",
+            (Some("step_executed"), Some("infeasible")) if e["decision"] == "retry" => {
+                if reason.contains("grasp missed") { "grasp retried" } else { "step grounded again" }
+            }
+            (Some("plan_abandoned"), _) => "plan taken over",
+            _ => continue,
+        };
+        *out.entry(kind.to_owned()).or_default() += 1;
+    }
+    // The last plan abandoned hands over to nothing.
+    if events
+        .iter()
+        .rev()
+        .find(|e| e["event"] == "plan_abandoned" || e["event"] == "plan_started")
+        .is_some_and(|e| e["event"] == "plan_abandoned")
+        && let Some(n) = out.get_mut("plan taken over")
+    {
+        *n -= 1;
+        if *n == 0 {
+            out.remove("plan taken over");
+        }
+    }
+    out
 }
 
 /// A short class of why a run did not reach its goal, for counting.
@@ -107,6 +142,7 @@ fn read_run(dir: &Path, category: &str, seed: u64, seconds: f64) -> RunOutcome {
         repetition: 1,
         timeless: Vec::new(),
         robot_time_s: None,
+        recoveries: BTreeMap::new(),
     };
     let events = match record::read_jsonl(&dir.join("record.jsonl")) {
         Ok(e) => e,
@@ -116,6 +152,7 @@ fn read_run(dir: &Path, category: &str, seed: u64, seconds: f64) -> RunOutcome {
         }
     };
     out.timeless = record::timeless(&events, dir);
+    out.recoveries = recoveries(&events);
     out.robot_time_s =
         events.iter().rev().find(|e| e["event"] == "robot_time").and_then(|e| e["robot_time_s"].as_f64());
     out.steps = events.iter().filter(|e| e["event"] == "step_executed" && e["outcome"] == "done").count();
@@ -181,6 +218,10 @@ fn summarize(args: &TaskBenchArgs, all_runs: &[RunOutcome]) -> Value {
         for r in rs.iter().filter(|r| !r.success) {
             *failures.entry(failure_class(r.failure.as_deref().unwrap_or("other"))).or_default() += 1;
         }
+        let mut recovered: BTreeMap<&str, usize> = BTreeMap::new();
+        for (k, n) in rs.iter().flat_map(|r| &r.recoveries) {
+            *recovered.entry(k.as_str()).or_default() += n;
+        }
         let mut means = serde_json::Map::new();
         for key in ["coverage", "iou", "particle_distance", "layers_median", "area_change", "lifted", "moved"] {
             let v: Vec<f64> = rs.iter().filter_map(|r| r.measures.get(key).copied()).collect();
@@ -198,6 +239,7 @@ fn summarize(args: &TaskBenchArgs, all_runs: &[RunOutcome]) -> Value {
                 "mean_seconds": round3(rs.iter().map(|r| r.seconds).sum::<f64>() / n),
                 "mean_robot_time_s": mean_robot_time(rs),
                 "failures": failures,
+                "recoveries": recovered,
                 "measures": means,
                 "repeat_agreement": agree.get(c).map(|(same, n, diffs)| json!({"agree": same, "seeds": n, "differences": diffs})),
                 "seeds": rs.iter().map(|r| json!({"seed": r.seed, "success": r.success, "failure": r.failure})).collect::<Vec<_>>(),
@@ -228,6 +270,13 @@ fn summarize(args: &TaskBenchArgs, all_runs: &[RunOutcome]) -> Value {
     })
 }
 
+/// `kind (n), ...` of a map of counts.
+fn counts(v: &Value) -> String {
+    v.as_object()
+        .map(|f| f.iter().map(|(k, n)| format!("{k} ({n})")).collect::<Vec<_>>().join(", "))
+        .unwrap_or_default()
+}
+
 /// Mean robot time of the runs that give one.
 fn mean_robot_time(runs: &[&RunOutcome]) -> Option<f64> {
     let t: Vec<f64> = runs.iter().filter_map(|r| r.robot_time_s).collect();
@@ -245,10 +294,7 @@ fn html(summary: &Value) -> String {
     let cols = ["coverage", "iou", "particle_distance", "layers_median", "area_change", "lifted", "moved"];
     if let Some(cats) = summary["categories"].as_object() {
         for (c, v) in cats {
-            let failures = v["failures"]
-                .as_object()
-                .map(|f| f.iter().map(|(k, n)| format!("{k} ({n})")).collect::<Vec<_>>().join(", "))
-                .unwrap_or_default();
+            let failures = counts(&v["failures"]);
             let _ = write!(
                 rows,
                 "<tr><td>{}</td><td>{}/{}</td><td>{:.0} %</td><td>{}</td>",
@@ -265,14 +311,15 @@ fn html(summary: &Value) -> String {
                     v["measures"][k].as_f64().map(|x| format!("{x:.3}")).unwrap_or("-".into())
                 );
             }
-            let _ = write!(rows, "<td>{}</td></tr>", esc(&failures));
+            let recoveries = counts(&v["recoveries"]);
+            let _ = write!(rows, "<td>{}</td><td>{}</td></tr>", esc(&failures), esc(&recoveries));
         }
     }
     format!(
         "<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>agdo task benchmark</title>\
          <style>body{{font-family:sans-serif;margin:2em}}table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:.2em .6em}}</style>\
          </head><body><h1>Task benchmark: plugin {}</h1><p>{} runs, success rate {:.0} %</p>\
-         <table><tr><th>category</th><th>succeeded</th><th>rate</th><th>mean steps</th>{}<th>failures</th></tr>{rows}</table></body></html>\n",
+         <table><tr><th>category</th><th>succeeded</th><th>rate</th><th>mean steps</th>{}<th>failures</th><th>recoveries</th></tr>{rows}</table></body></html>\n",
         esc(summary["plugin"].as_str().unwrap_or("")),
         summary["runs"],
         summary["success_rate"].as_f64().unwrap_or(0.0) * 100.0,
@@ -373,11 +420,12 @@ pub fn run(args: TaskBenchArgs) -> Result<ExitCode> {
                 v["measures"]["coverage"].as_f64().map(|x| format!("{x:.2}")).unwrap_or("-".into()),
                 v["mean_robot_time_s"].as_f64().map(|x| format!("{x:.1}")).unwrap_or("-".into()),
                 if agree.is_null() { "-".to_owned() } else { format!("{}/{}", agree["agree"], agree["seeds"]) },
-                v["failures"]
-                    .as_object()
-                    .map(|f| f.iter().map(|(k, n)| format!("{k} ({n})")).collect::<Vec<_>>().join(", "))
-                    .unwrap_or_default()
+                counts(&v["failures"]),
             );
+            let recovered = counts(&v["recoveries"]);
+            if !recovered.is_empty() {
+                println!("{:<18} recovered: {recovered}", "");
+            }
         }
     }
     println!(
@@ -412,5 +460,25 @@ mod tests {
         assert_eq!(failure_class("step `pick`: infeasible: grasp missed: left arm closed at 0.0000 m"), "grasp missed");
         assert_eq!(failure_class("plan a: step `x`: confidence 0.2 below 0.3"), "low grounding confidence");
         assert_eq!(failure_class("goal: coverage 0.500 above the maximum 0.400"), "goal: coverage");
+    }
+
+    #[test]
+    fn recoveries_are_counted_by_kind_from_the_record() {
+        let events: Vec<Value> = [
+            json!({"event": "plan_started", "plan": "a"}),
+            json!({"event": "step_executed", "outcome": "infeasible", "decision": "retry", "reason": "grasp missed: x"}),
+            json!({"event": "step_executed", "outcome": "reground", "reason": "recovery: dragged it 0.06 m"}),
+            json!({"event": "step_executed", "outcome": "reground", "reason": "operator asked to re-ground"}),
+            json!({"event": "step_executed", "outcome": "infeasible", "decision": "abandon_plan", "reason": "Infeasible"}),
+            json!({"event": "plan_abandoned", "plan": "a"}),
+            json!({"event": "plan_started", "plan": "b"}),
+            json!({"event": "plan_abandoned", "plan": "b"}),
+        ]
+        .into();
+        let r = recoveries(&events);
+        assert_eq!(r.get("grasp retried"), Some(&1));
+        assert_eq!(r.get("dragged within reach"), Some(&1));
+        assert_eq!(r.get("plan taken over"), Some(&1), "the last abandoned plan hands over to none: {r:?}");
+        assert_eq!(r.len(), 3, "{r:?}");
     }
 }
