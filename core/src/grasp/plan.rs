@@ -336,30 +336,30 @@ pub fn plan_step(request: &GraspRequest) -> Result<GraspPlan, GraspError> {
         }
         records.push(record);
     }
+    // The grasp of an arm at a point of a problem candidate: (record index, grasp).
+    let grasp_at = |arm: Arm, c: usize, p: [f64; 3]| {
+        let record_index = records.iter().position(|r| r.problem_index == Some(c))?;
+        let edge = edges.get(c).copied().flatten();
+        let point = Point3::new(p[0], p[1], p[2]);
+        let (approach, retreat) = (params.approach_height, params.retreat_height);
+        Some((record_index, top_down_grasp(request.calibration, arm, record_index, point, edge, approach, retreat)))
+    };
     // Each acting arm's whole motion from each candidate, before the solver picks.
+    let mut excluded = Vec::new();
     if let Some(check) = request.motion_check {
-        for (c, cand) in candidates.iter_mut().enumerate() {
-            let Some(record_index) = records.iter().position(|r| r.problem_index == Some(c)) else { continue };
-            let surface = records[record_index].point_world.map(|p| p[2]).unwrap_or(cand.point[2]);
+        for (c, cand) in candidates.iter().enumerate() {
             for &arm in acting_arms(request.arms) {
-                let point = Point3::new(cand.point[0], cand.point[1], cand.point[2]);
-                let edge = edges.get(c).copied().flatten();
-                let grasp = top_down_grasp(
-                    request.calibration,
-                    arm,
-                    record_index,
-                    point,
-                    edge,
-                    params.approach_height,
-                    params.retreat_height,
-                );
+                let Some((record_index, grasp)) = grasp_at(arm, c, cand.point) else { continue };
+                let surface = records[record_index].point_world.map(|p| p[2]).unwrap_or(cand.point[2]);
                 if let Err(reason) = check.check(arm, &grasp, surface) {
                     tracing::debug!(candidate = c, %arm, %reason, "candidate out of the arm's motion");
-                    cand.unreachable.insert(arm, reason.clone());
-                    records[record_index].unreachable.insert(arm, reason);
+                    excluded.push((c, record_index, arm, reason));
                 }
             }
         }
+    }
+    for (c, _, arm, reason) in &excluded {
+        candidates[*c].unreachable.insert(*arm, reason.clone());
     }
     let lift_ms = ms(t);
 
@@ -396,19 +396,12 @@ pub fn plan_step(request: &GraspRequest) -> Result<GraspPlan, GraspError> {
     let t = Instant::now();
     let mut grasps = BTreeMap::new();
     for (&arm, a) in &solution.assignment {
-        let Some(record_index) = records.iter().position(|r| r.problem_index == Some(a.candidate)) else { continue };
-        let point = Point3::new(a.point[0], a.point[1], a.point[2]);
-        let edge = edges.get(a.candidate).copied().flatten();
-        let grasp = top_down_grasp(
-            request.calibration,
-            arm,
-            record_index,
-            point,
-            edge,
-            params.approach_height,
-            params.retreat_height,
-        );
-        grasps.insert(arm, grasp);
+        if let Some((_, grasp)) = grasp_at(arm, a.candidate, a.point) {
+            grasps.insert(arm, grasp);
+        }
+    }
+    for (_, record_index, arm, reason) in excluded {
+        records[record_index].unreachable.insert(arm, reason);
     }
     let poses_ms = ms(t);
     let timings_ms =
