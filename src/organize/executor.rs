@@ -589,7 +589,10 @@ impl StepExecutor for OrganizeExecutor<'_> {
                     .violations
                     .iter()
                     .all(|v| matches!(v.constraint.as_str(), "reach" | "workspace" | "motion"));
+            // Only once the planner's retries on new frames are spent: a new frame often
+            // grounds the step elsewhere, within reach, and leaves the object where it lies.
             if out_of_reach
+                && ctx.attempt >= ctx.step.retries
                 && held.is_none()
                 && self.link.is_some()
                 && self.drags < MAX_DRAGS

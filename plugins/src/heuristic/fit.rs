@@ -17,6 +17,9 @@ use agdo_core::synth::templates::{self, ObjectTemplate};
 const GRID: usize = 48;
 /// Side of the finer grid used to find the template's outline near a point.
 const FINE: usize = 128;
+/// How far a point next to a fold's crease moves in from it, as a fraction of the flat
+/// object's larger side.
+const CREASE_INSET: f64 = 0.06;
 /// Orientation search range (degrees either side of upright) and step.
 const MAX_ANGLE_DEG: i32 = 20;
 /// Half side of the window (normalised units) in which a point's part is matched locally.
@@ -142,7 +145,24 @@ impl CategoryModel {
         let (w, h) = (flat[2] - flat[0], flat[3] - flat[1]);
         let region = [flat[0] - w / 2.0, flat[1] - h / 2.0, flat[2] + w / 2.0, flat[3] + h / 2.0];
         let bounds = covered_bounds(covers, region, 2 * FINE)?;
-        let points = t.points.iter().map(|&(a, p)| (a, reflections.iter().fold(p, |p, r| r.apply(p)))).collect();
+        // A point the folds leave on or next to a crease (a shoulder once the sleeve is in)
+        // moves in from it, onto the layers: fingers closing on the crease itself close on
+        // the outline's edge.
+        let inset = CREASE_INSET * w.max(h);
+        let points = t
+            .points
+            .iter()
+            .map(|&(a, p)| {
+                let mut q = reflections.iter().fold(p, |p, r| r.apply(p));
+                for r in &reflections {
+                    let d = r.side(q);
+                    if d > -inset {
+                        q = [q[0] - (inset + d) * r.normal[0], q[1] - (inset + d) * r.normal[1]];
+                    }
+                }
+                (a, q)
+            })
+            .collect();
         Some(Self {
             category: self.category,
             template: t.clone(),
