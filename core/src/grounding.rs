@@ -152,6 +152,9 @@ pub struct Expectation {
     /// The folds the run's steps have made so far, in order, on the flat object (the goal
     /// model's fold lines); empty for an object as laid out.
     pub folds: Vec<crate::score::FoldSpec>,
+    /// The confidence the step needs to proceed: a plugin with a fallback (the heuristic's
+    /// folded template) may keep to its first answer when that is confident enough.
+    pub min_confidence: f32,
 }
 
 pub trait GroundingPlugin: Send + Sync {

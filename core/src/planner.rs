@@ -403,7 +403,7 @@ impl<'a> Planner<'a> {
                 };
                 let frame_ms = ms(t_frame);
                 let t_ground = Instant::now();
-                let expected = Expectation { folds: folds_done.clone() };
+                let expected = Expectation { folds: folds_done.clone(), min_confidence: step.min_confidence };
                 let grounding = match self.ground_one(&frame, step, &expected) {
                     Ok(g) => g,
                     Err(e) => return Ok(PlanEnd::Failed(format!("step `{}`: {e}", step.id))),

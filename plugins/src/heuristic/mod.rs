@@ -55,6 +55,14 @@ fn add_kernel(data: &mut [f32], width: usize, height: usize, centre: [f32; 2], s
     }
 }
 
+/// The best-fitting of `models` to the segmented object.
+fn best_fit<'m>(
+    seg: &segment::Segmentation,
+    models: impl Iterator<Item = &'m CategoryModel>,
+) -> Option<(&'m CategoryModel, Fit)> {
+    models.map(|m| (m, fit::fit(seg, m))).max_by(|a, b| a.1.confidence.total_cmp(&b.1.confidence))
+}
+
 /// The heuristic plugin.
 pub struct HeuristicPlugin {
     vocabulary: Vec<Affordance>,
@@ -87,14 +95,19 @@ impl HeuristicPlugin {
 
     /// Segment, fit and locate the landmarks of one frame.
     pub fn analyse(&self, frame: &Frame) -> Result<Analysis, GroundingError> {
-        self.analyse_expecting(frame, &[])
+        self.analyse_expecting(frame, &[], 1.0)
     }
 
-    /// The same, where the planner expects the object folded along `folds`: the folded
-    /// template is fitted beside the flat one, and the better fit is taken (a fold that did
-    /// not happen leaves the flat one better).
+    /// The same, where the planner expects the object folded along `folds`: when the flat
+    /// template fits below `enough` (the step's confidence), the folded template is fitted
+    /// too and the better fit is taken (a fold that did not happen leaves the flat one better).
     #[tracing::instrument(skip_all, fields(frame = frame.id, folds = folds.len()))]
-    pub fn analyse_expecting(&self, frame: &Frame, folds: &[FoldSpec]) -> Result<Analysis, GroundingError> {
+    pub fn analyse_expecting(
+        &self,
+        frame: &Frame,
+        folds: &[FoldSpec],
+        enough: f32,
+    ) -> Result<Analysis, GroundingError> {
         let (w, h) = frame.rgb.dimensions();
         if w < 16 || h < 16 {
             return Err(GroundingError::BadFrame {
@@ -111,15 +124,17 @@ impl HeuristicPlugin {
                 keypoint_map: Vec::new(),
             });
         };
-        let folded: Vec<CategoryModel> =
-            if folds.is_empty() { Vec::new() } else { self.models.iter().filter_map(|m| m.folded(folds)).collect() };
-        let (model, fit) = self
-            .models
-            .iter()
-            .chain(&folded)
-            .map(|m| (m, fit::fit(&seg, m)))
-            .max_by(|a, b| a.1.confidence.total_cmp(&b.1.confidence))
+        let flat = best_fit(&seg, self.models.iter())
             .ok_or_else(|| GroundingError::Backend { plugin: NAME.into(), reason: "no category model".into() })?;
+        let folded: Vec<CategoryModel> = if folds.is_empty() || flat.1.confidence >= enough {
+            Vec::new()
+        } else {
+            self.models.iter().filter_map(|m| m.folded(folds)).collect()
+        };
+        let (model, fit) = match best_fit(&seg, folded.iter()) {
+            Some(f) if f.1.confidence > flat.1.confidence => f,
+            _ => flat,
+        };
         let landmarks = fit::landmarks(&seg, &fit, model);
         let band = (0.03 * fit.size()).max(3.0) as f32;
         let edge_keypoints = segment::edge_keypoints(frame, &seg, band).map_err(Self::backend)?;
@@ -173,7 +188,7 @@ impl GroundingPlugin for HeuristicPlugin {
     }
 
     fn ground(&self, frame: &Frame, prompts: &[Affordance]) -> Result<Vec<Grounding>, GroundingError> {
-        self.ground_expecting(frame, prompts, &Expectation::default())
+        self.ground_expecting(frame, prompts, &Expectation { folds: Vec::new(), min_confidence: 1.0 })
     }
 
     fn ground_expecting(
@@ -183,7 +198,7 @@ impl GroundingPlugin for HeuristicPlugin {
         expected: &Expectation,
     ) -> Result<Vec<Grounding>, GroundingError> {
         self.check_prompts(prompts)?;
-        let analysis = self.analyse_expecting(frame, &expected.folds)?;
+        let analysis = self.analyse_expecting(frame, &expected.folds, expected.min_confidence)?;
         let (w, h) = (frame.rgb.width() as usize, frame.rgb.height() as usize);
         Ok(prompts
             .iter()

@@ -196,7 +196,7 @@ fn a_shirt_with_its_sleeves_folded_in_grounds_its_shoulders_when_the_folds_are_e
     let p = plugin(Some("long_T-shirt"));
     let prompt = [Affordance::new("grasp_shoulder").unwrap()];
     let flat = p.ground(&frame, &prompt).unwrap().remove(0);
-    let expected = Expectation { folds: folds.to_vec() };
+    let expected = Expectation { folds: folds.to_vec(), min_confidence: 0.3 };
     let folded = p.ground_expecting(&frame, &prompt, &expected).unwrap().remove(0);
     assert!(flat.confidence < 0.4, "the flat template fits the folded shirt at {}", flat.confidence);
     assert!(folded.confidence > 0.7, "the folded template fits at {}", folded.confidence);
@@ -210,6 +210,10 @@ fn a_shirt_with_its_sleeves_folded_in_grounds_its_shoulders_when_the_folds_are_e
         let e = nearest(*q, &found);
         assert!(e <= TOLERANCE_SIGMAS * sigma, "shoulder {q:?}: nearest peak {e:.1} px away ({found:?})");
     }
+    // The flat fit is kept when it is confident enough for the step.
+    let lenient = Expectation { folds: folds.to_vec(), min_confidence: flat.confidence * 0.9 };
+    let kept = p.ground_expecting(&frame, &prompt, &lenient).unwrap().remove(0);
+    assert_eq!(kept.confidence, flat.confidence);
     // Expecting folds on a flat object changes nothing: the flat fit is the better one.
     let v = generate_view("long_T-shirt", 1, &config()).unwrap();
     let a = p.ground(&v.frame, &prompt).unwrap().remove(0);
@@ -224,7 +228,8 @@ fn a_towel_folded_in_half_is_fitted_as_folded_and_its_corners_found() {
     let folds = [fold("vertical_centre", Moving::Right)];
     let (frame, _) = folded_view("towel", &folds);
     let p = plugin(Some("towel"));
-    let analysis = p.analyse_expecting(&frame, &folds).unwrap();
+    // The flat template fits the half at 0.5 (a towel of another aspect): a step asking 0.9 tries the folded one.
+    let analysis = p.analyse_expecting(&frame, &folds, 0.9).unwrap();
     let fit = analysis.fit.unwrap();
     let flat = p.analyse(&frame).unwrap().fit.unwrap();
     assert!(fit.confidence > 0.7 && fit.confidence > flat.confidence + 0.2, "folded {fit:?}, flat {flat:?}");
