@@ -9,8 +9,9 @@
 //! 2025), ORB keypoints found along the object's edges raise the map up to 20 % around them
 //! (the map is then rescaled to peak 1). The confidence is how well the contour fits the
 //! category. Where the planner expects the object folded (the folds its steps have made, on
-//! the goal model's lines), the folded template is fitted beside the flat one and the better
-//! fit grounds the step, so a step on folded cloth finds its parts. Landmarks follow the strategies' side convention: `pick` on the right side of
+//! the goal model's lines) and the flat template fits below the confidence the step needs, the
+//! folded template is fitted too and the better fit grounds the step, so a step on folded cloth
+//! finds its parts. Landmarks follow the strategies' side convention: `pick` on the right side of
 //! the object, `place` on the left. Without a configured category, the best-fitting one is used.
 
 pub mod fit;
