@@ -29,8 +29,6 @@ pub const FLANGE_D: f64 = 0.107;
 pub const HAND_TCP_D: f64 = 0.1034;
 /// Franka Hand mounting rotation about the flange z axis.
 pub const HAND_YAW: f64 = -FRAC_PI_4;
-/// Seeds spread over the joint ranges that the inverse kinematics tries after the fixed ones.
-const RESTARTS: usize = 32;
 /// Iterations of one attempt of the inverse kinematics ...
 const ITERATIONS: usize = 300;
 /// ... and of following on the closest one, when it misses by less than this (m).
@@ -100,6 +98,7 @@ impl JointLimits {
     }
 
     /// The position a fraction `u` (0 to 1) of the way through joint `i`'s range.
+    #[cfg(test)]
     fn at(&self, i: usize, u: f64) -> f64 {
         self.q_min[i] + u * (self.q_max[i] - self.q_min[i])
     }
@@ -162,6 +161,7 @@ fn dh_transform(a: f64, d: f64, alpha: f64, theta: f64) -> Isometry3<f64> {
 }
 
 /// The next number of a fixed pseudo-random sequence, uniform in [0, 1).
+#[cfg(test)]
 fn lcg(state: &mut u64) -> f64 {
     *state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
     (*state >> 11) as f64 / (1u64 << 53) as f64
@@ -229,20 +229,19 @@ impl Fr3Kinematics {
     }
 
     /// Joint positions within the limits that put the TCP at `target`, starting from `seed`
-    /// (usually the current joints) and, failing that, from a few fixed seeds, from seeds
-    /// spread over the joint ranges, and last by following on the closest attempt.
+    /// (usually the current joints) and, failing that, from a few fixed seeds, and last by
+    /// following the closest attempt on (near a joint limit the last millimetre converges
+    /// slowly). No seeds are scattered over the joint ranges: a solution on another branch
+    /// than the arm's would pass a Cartesian motion the arm, moving continuously from where it
+    /// stands, cannot make.
     pub fn inverse(&self, target: &Isometry3<f64>, seed: &Joints) -> Result<Joints, IkError> {
         self.check_reach(target)?;
         let mut best: Option<(Joints, f64, f64)> = None;
         let middle = self.limits.middle();
         let seeds =
             [*seed, START_POSE, middle, [0.5, -0.3, -0.5, -2.0, 0.3, 1.9, 0.4], [-0.5, 0.3, 0.5, -1.6, -0.3, 1.5, 1.2]];
-        // Then seeds spread over the joint ranges by a fixed sequence, so that whether a target
-        // near the edge of the workspace is found does not depend on where the arm stands.
-        let mut state: u64 = 0x9E37_79B9_7F4A_7C15;
-        let spread = (0..RESTARTS).map(|_| std::array::from_fn(|i| self.limits.at(i, lcg(&mut state))));
         let within = |p: f64, r: f64| p <= self.position_tolerance && r <= self.orientation_tolerance;
-        for start in seeds.into_iter().chain(spread) {
+        for start in seeds {
             let (q, pos_err, rot_err) = self.solve_from(target, start, ITERATIONS);
             if within(pos_err, rot_err) {
                 return Ok(q);
@@ -362,10 +361,11 @@ mod tests {
         }
     }
 
-    /// A pose the arm can take is found from wherever the arm stands, the edges of the
-    /// workspace included (the fixed seeds alone miss a few in a hundred there).
+    /// A pose the arm can take is found from joints near it (where a chain of waypoints starts
+    /// each one), the edges of the workspace and the joint limits included: near a limit the
+    /// last millimetre converges slowly, and the closest attempt is followed on.
     #[test]
-    fn reachable_poses_are_found_from_any_start() {
+    fn reachable_poses_are_found_from_nearby_joints() {
         let kin = Fr3Kinematics::default();
         let mut state = 17;
         let (mut tried, mut missed) = (0, Vec::new());
@@ -379,7 +379,7 @@ mod tests {
                 continue;
             }
             tried += 1;
-            let start: Joints = std::array::from_fn(|i| kin.limits.at(i, lcg(&mut state)));
+            let start: Joints = std::array::from_fn(|i| q[i] + 0.6 * (lcg(&mut state) - 0.5));
             if let Err(e) = kin.inverse(&target, &start) {
                 missed.push(format!("{p:?} from {start:?}: {e}"));
             }

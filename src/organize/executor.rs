@@ -24,6 +24,7 @@ use agdo_robots::{Command, CommandId, SafetyEnvelope};
 use nalgebra::Point3;
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
+use std::f64::consts::{FRAC_PI_2, PI};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -245,7 +246,8 @@ impl<'a> OrganizeExecutor<'a> {
                     action: p.action,
                     planner: None,
                 };
-                check_command(&self.envelope, &cmd, p.phase)?;
+                let state = self.link.and_then(|l| l.arm_state(p.arm));
+                check_command(&self.envelope, &cmd, p.phase, state.as_ref())?;
                 records.push(json!({
                     "command_id": id.to_string(), "arm": p.arm, "phase": p.phase, "kind": cmd.action.name(),
                     "action": cmd.action, "outcome": "not_sent",
@@ -411,19 +413,34 @@ impl<'a> OrganizeExecutor<'a> {
         }
         let f = Frames { calibration: self.calibration };
         let m = self.motion.clone();
-        let takes: Vec<(Arm, [f64; 3], f64, f64)> = grips.iter().map(|(a, p)| (*a, *p, table + 0.002, 0.0)).collect();
-        let mut stages = m.take(&f, &takes);
-        let ends: Vec<(Arm, f64, [f64; 3])> =
-            grips.iter().map(|(a, p)| (*a, 0.0, [p[0] - distance, p[1], table + m.lift])).collect();
-        stages.push(Stage::Motion(super::motions::Phase {
-            name: "drag",
-            moves: ends.iter().map(|&(a, y, p)| (a, m.to(&f, a, p, y))).collect(),
-        }));
-        stages.extend(m.let_go(&f, &ends));
-        if let Err(e) = check_stages(&self.envelope, stages.clone()) {
-            tracing::info!(reason = %e, "no drag towards the arms is possible either");
+        // The hand closes across the drag or along it, whichever the wrist reaches.
+        let drag = |yaw: f64| {
+            let takes: Vec<(Arm, [f64; 3], f64, f64)> =
+                grips.iter().map(|(a, p)| (*a, *p, table + 0.002, yaw)).collect();
+            let mut stages = m.take(&f, &takes);
+            let ends: Vec<(Arm, f64, [f64; 3])> =
+                grips.iter().map(|(a, p)| (*a, yaw, [p[0] - distance, p[1], table + m.lift])).collect();
+            stages.push(Stage::Motion(super::motions::Phase {
+                name: "drag",
+                moves: ends.iter().map(|&(a, y, p)| (a, m.to(&f, a, p, y))).collect(),
+            }));
+            stages.extend(m.let_go(&f, &ends));
+            stages
+        };
+        let mut refused = String::new();
+        let yaws = [0.0, FRAC_PI_2, -FRAC_PI_2, PI];
+        let Some(stages) =
+            yaws.into_iter().map(drag).find(|s| match check_stages(&self.envelope, s.clone(), self.link) {
+                Ok(()) => true,
+                Err(e) => {
+                    refused = e;
+                    false
+                }
+            })
+        else {
+            tracing::info!(reason = %refused, "no drag towards the arms is possible either");
             return None;
-        }
+        };
         let id = StepId::new(&format!("{}_drag", ctx.step.id)).ok()?;
         let (records, batches) = match self.build(&id, stages, None) {
             Ok(b) => b,
@@ -854,20 +871,26 @@ fn flip_half_turn(yaw: f64) -> f64 {
     if y > std::f64::consts::PI { y - std::f64::consts::TAU } else { y }
 }
 
-/// Check one planned command against the safety envelope (its inverse kinematics included).
-/// Relative motions are checked by the drivers against the live state.
-fn check_command(envelope: &SafetyEnvelope, cmd: &Command, phase: &str) -> Result<(), String> {
+/// Check one planned command against the safety envelope (its inverse kinematics included),
+/// seeded at the arm's joints as its state stream reports them, as the client and the driver
+/// will seed it. Relative motions are checked by the drivers against the live state.
+fn check_command(
+    envelope: &SafetyEnvelope,
+    cmd: &Command,
+    phase: &str,
+    state: Option<&agdo_robots::plane::ArmState>,
+) -> Result<(), String> {
     if matches!(&cmd.action, agdo_robots::Action::MoveCartesian { reference: agdo_robots::Reference::Relative, .. }) {
         return Ok(());
     }
     envelope
-        .check(cmd)
+        .check_at(cmd, state, agdo_robots::Clock::Wall.now_ms())
         .map(|_| ())
         .map_err(|refusal| format!("{} arm, {phase} motion: refused by the safety envelope: {refusal}", cmd.arm))
 }
 
 /// Every command of the stages against the envelope, nothing recorded or sent.
-fn check_stages(envelope: &SafetyEnvelope, stages: Vec<Stage>) -> Result<(), String> {
+fn check_stages(envelope: &SafetyEnvelope, stages: Vec<Stage>, link: Option<&RobotLink>) -> Result<(), String> {
     for stage in stages {
         let Stage::Motion(phase) = stage else { continue };
         for (arm, action) in phase.moves {
@@ -879,7 +902,8 @@ fn check_stages(envelope: &SafetyEnvelope, stages: Vec<Stage>) -> Result<(), Str
                 action,
                 planner: None,
             };
-            check_command(envelope, &cmd, phase.name)?;
+            let state = link.and_then(|l| l.arm_state(arm));
+            check_command(envelope, &cmd, phase.name, state.as_ref())?;
         }
     }
     Ok(())
@@ -909,7 +933,11 @@ impl grasp::MotionCheck for StepMotionCheck<'_, '_> {
             let m = MotionParams { arc_height: arc, ..self.exec.motion.clone() };
             for &yaw in yaws {
                 let grips = BTreeMap::from([(arm, Grip { point_world: g.point_world, surface: surface_z, yaw })]);
-                match self.exec.stages(self.setting, &m, &grips).and_then(|s| check_stages(&self.exec.envelope, s)) {
+                match self
+                    .exec
+                    .stages(self.setting, &m, &grips)
+                    .and_then(|s| check_stages(&self.exec.envelope, s, self.exec.link))
+                {
                     Ok(()) => return Ok(()),
                     Err(e) => {
                         first.get_or_insert(e);

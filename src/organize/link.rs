@@ -206,6 +206,11 @@ impl RobotLink {
         Some((2.0 * (x * y + z * w)).atan2(1.0 - 2.0 * (y * y + z * z)))
     }
 
+    /// An arm's state as its stream last reported it.
+    pub fn arm_state(&self, arm: Arm) -> Option<agdo_robots::plane::ArmState> {
+        self.client.as_ref()?.arm(arm).state()
+    }
+
     /// An arm's gripper as its state stream last reported it.
     pub fn gripper(&self, arm: Arm) -> Option<agdo_robots::plane::GripperState> {
         self.client.as_ref()?.arm(arm).state().map(|s| s.gripper)

@@ -133,7 +133,6 @@ class IkError(ValueError):
     pass
 
 
-RESTARTS = 32
 ITERATIONS = 300
 POLISH_ITERATIONS = 1000
 POLISH_WITHIN = 0.002
@@ -141,7 +140,7 @@ FIXED_SEEDS = ([0.5, -0.3, -0.5, -2.0, 0.3, 1.9, 0.4], [-0.5, 0.3, 0.5, -1.6, -0
 
 
 def lcg(state: int) -> tuple[int, float]:
-    """The next state and number, uniform in [0, 1), of the fixed sequence agdo-robots uses."""
+    """The next state and number, uniform in [0, 1), of the fixed sequence agdo-robots' tests use."""
     state = (state * 6364136223846793005 + 1442695040888963407) & 0xFFFF_FFFF_FFFF_FFFF
     return state, (state >> 11) / float(1 << 53)
 
@@ -168,8 +167,8 @@ def _solve_from(target, start, q_min, q_max, middle, iterations, pos_tol, rot_to
 
 def inverse(target: np.ndarray, seed, system: str = "v5_9_or_later", pos_tol=1e-4, rot_tol=1e-3):
     """Joints within the limits reaching `target` (4x4), or IkError naming why not. Tries the
-    seed, fixed seeds, seeds spread over the joint ranges, then follows on the closest attempt
-    (as agdo-robots does, so that both sides agree on what is reachable)."""
+    seed and fixed seeds, then follows the closest attempt on (as agdo-robots does, so that
+    both sides agree on what is reachable)."""
     q_min, q_max = (np.array(v) for v in LIMITS[system])
     flange = target @ np.linalg.inv(HAND)
     distance = float(np.linalg.norm(flange[:3, 3] - np.array([0, 0, SHOULDER_Z])))
@@ -177,18 +176,8 @@ def inverse(target: np.ndarray, seed, system: str = "v5_9_or_later", pos_tol=1e-
         raise IkError(f"target is out of reach: flange {distance:.3f} m from the shoulder, reach is {REACH} m")
     middle = (q_min + q_max) / 2
 
-    def starts():
-        yield from (seed, START_POSE, middle, *FIXED_SEEDS)
-        state = 0x9E37_79B9_7F4A_7C15
-        for _ in range(RESTARTS):
-            q = []
-            for i in range(7):
-                state, u = lcg(state)
-                q.append(q_min[i] + u * (q_max[i] - q_min[i]))
-            yield q
-
     best = None
-    for start in starts():
+    for start in (seed, START_POSE, middle, *FIXED_SEEDS):
         q, pe, re_ = _solve_from(target, start, q_min, q_max, middle, ITERATIONS, pos_tol, rot_tol)
         if pe <= pos_tol and re_ <= rot_tol:
             return q.tolist()
