@@ -97,12 +97,6 @@ impl JointLimits {
         }
     }
 
-    /// The position a fraction `u` (0 to 1) of the way through joint `i`'s range.
-    #[cfg(test)]
-    fn at(&self, i: usize, u: f64) -> f64 {
-        self.q_min[i] + u * (self.q_max[i] - self.q_min[i])
-    }
-
     fn middle(&self) -> Joints {
         std::array::from_fn(|i| 0.5 * (self.q_min[i] + self.q_max[i]))
     }
@@ -158,13 +152,6 @@ fn dh_transform(a: f64, d: f64, alpha: f64, theta: f64) -> Isometry3<f64> {
         * Isometry3::translation(a, 0.0, 0.0)
         * Isometry3::from_parts(Translation3::identity(), UnitQuaternion::from_axis_angle(&Vector3::z_axis(), theta))
         * Isometry3::translation(0.0, 0.0, d)
-}
-
-/// The next number of a fixed pseudo-random sequence, uniform in [0, 1).
-#[cfg(test)]
-fn lcg(state: &mut u64) -> f64 {
-    *state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
-    (*state >> 11) as f64 / (1u64 << 53) as f64
 }
 
 fn hand_offset() -> Isometry3<f64> {
@@ -316,6 +303,17 @@ impl Fr3Kinematics {
 mod tests {
     use super::*;
 
+    /// The next number of a fixed pseudo-random sequence, uniform in [0, 1).
+    fn lcg(state: &mut u64) -> f64 {
+        *state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+        (*state >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    /// The position a fraction `u` (0 to 1) of the way through joint `i`'s range.
+    fn at(limits: &JointLimits, i: usize, u: f64) -> f64 {
+        limits.q_min[i] + u * (limits.q_max[i] - limits.q_min[i])
+    }
+
     #[test]
     fn start_pose_points_down_above_the_table() {
         let kin = Fr3Kinematics::default();
@@ -370,7 +368,7 @@ mod tests {
         let mut state = 17;
         let (mut tried, mut missed) = (0, Vec::new());
         while tried < 300 {
-            let q: Joints = std::array::from_fn(|i| kin.limits.at(i, 0.05 + 0.9 * lcg(&mut state)));
+            let q: Joints = std::array::from_fn(|i| at(&kin.limits, i, 0.05 + 0.9 * lcg(&mut state)));
             let target = kin.forward(&q);
             let p = target.translation.vector;
             // Hand pointing down within 30 degrees, over the table in front of the arm.

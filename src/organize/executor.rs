@@ -74,10 +74,17 @@ struct StepSetting<'s> {
     ctx: &'s StepContext<'s>,
     held: Option<&'s BTreeMap<Arm, Held>>,
     keeps_holding: bool,
-    /// The object's centre in the frame (for a pull or a roll) ...
-    centre: Option<[f64; 2]>,
-    /// ... and where it lies on the table (for a pull).
+    /// Where the object lies on the table (for a pull or a roll).
     outline: Option<Vec<[f64; 2]>>,
+}
+
+impl StepSetting<'_> {
+    /// The object's centre: the mean of its outline.
+    fn centre(&self) -> Option<[f64; 2]> {
+        let pts = self.outline.as_deref()?;
+        let n = pts.len() as f64;
+        Some([pts.iter().map(|p| p[0]).sum::<f64>() / n, pts.iter().map(|p| p[1]).sum::<f64>() / n])
+    }
 }
 
 /// The executor of `agdo organize`.
@@ -481,7 +488,7 @@ impl<'a> OrganizeExecutor<'a> {
         let takes: Vec<(Arm, [f64; 3], f64, f64)> =
             grips.iter().map(|(a, g)| (*a, g.point_world, g.surface, g.yaw)).collect();
         let held_yaw = |a: Arm, fallback: f64| held.and_then(|h| h.get(&a)).map(|h| h.yaw).unwrap_or(fallback);
-        let centre = || s.centre.unwrap_or([self.tcp.left[0], 0.0]);
+        let centre = || s.centre().unwrap_or([self.tcp.left[0], 0.0]);
         let mut out = Vec::new();
         match (ctx.step.action, held) {
             (StepAction::Grasp, _) => out.extend(m.take(&f, &takes)),
@@ -585,11 +592,7 @@ impl StepExecutor for OrganizeExecutor<'_> {
         let outline = matches!(ctx.step.action, StepAction::Pull | StepAction::Roll)
             .then(|| self.object_on_table(ctx.frame))
             .flatten();
-        let centre = outline.as_deref().map(|pts| {
-            let n = pts.len() as f64;
-            [pts.iter().map(|p| p[0]).sum::<f64>() / n, pts.iter().map(|p| p[1]).sum::<f64>() / n]
-        });
-        let setting = StepSetting { ctx, held: held.as_ref(), keeps_holding, centre, outline };
+        let setting = StepSetting { ctx, held: held.as_ref(), keeps_holding, outline };
         // Each candidate's whole motion per arm is checked before the solver picks.
         let check = StepMotionCheck { exec: self, setting: &setting };
         request.motion_check = Some(&check);

@@ -139,12 +139,6 @@ POLISH_WITHIN = 0.002
 FIXED_SEEDS = ([0.5, -0.3, -0.5, -2.0, 0.3, 1.9, 0.4], [-0.5, 0.3, 0.5, -1.6, -0.3, 1.5, 1.2])
 
 
-def lcg(state: int) -> tuple[int, float]:
-    """The next state and number, uniform in [0, 1), of the fixed sequence agdo-robots' tests use."""
-    state = (state * 6364136223846793005 + 1442695040888963407) & 0xFFFF_FFFF_FFFF_FFFF
-    return state, (state >> 11) / float(1 << 53)
-
-
 def _solve_from(target, start, q_min, q_max, middle, iterations, pos_tol, rot_tol):
     q = np.clip(np.array(start, dtype=float), q_min + 1e-4, q_max - 1e-4)
     for _ in range(iterations + 1):

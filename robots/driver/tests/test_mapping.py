@@ -15,6 +15,12 @@ from agdo_fr3_driver.driver import ArmDriver
 from agdo_fr3_driver.safety import Envelope, Refusal
 
 
+
+def lcg(state: int) -> tuple[int, float]:
+    """The next state and number, uniform in [0, 1), of the sequence agdo-robots' tests use."""
+    state = (state * 6364136223846793005 + 1442695040888963407) & 0xFFFF_FFFF_FFFF_FFFF
+    return state, (state >> 11) / float(1 << 53)
+
 class Cond:
     def __init__(self, text):
         self.text = text
@@ -207,7 +213,7 @@ class EnvelopeTests(unittest.TestCase):
         while tried < 40:
             q = []
             for i in range(7):
-                state, u = kinematics.lcg(state)
+                state, u = lcg(state)
                 q.append(lo[i] + (0.05 + 0.9 * u) * (hi[i] - lo[i]))
             target = kinematics.forward(q)
             if -target[2, 2] < 0.87 or target[2, 3] < 0 or target[0, 3] < 0.15:
@@ -215,7 +221,7 @@ class EnvelopeTests(unittest.TestCase):
             tried += 1
             start = []
             for i in range(7):
-                state, u = kinematics.lcg(state)
+                state, u = lcg(state)
                 start.append(q[i] + 0.6 * (u - 0.5))
             try:
                 kinematics.inverse(target, start)
