@@ -42,6 +42,8 @@ enum Command {
     SimArms(cmd::sim_arms::SimArmsArgs),
     /// Serve a grounding plugin over Zenoh for planners on other machines (`remote` plugin).
     Serve(cmd::serve::ServeArgs),
+    /// Route a site of several cells and a grounding pool, enforcing every rig's roles.
+    Router(cmd::router::RouterArgs),
     /// Train OS-AGDO or OOAL on one-shot data (released recipe or `--recipe fixed`).
     Train(Box<cmd::train::TrainArgs>),
     /// Score a plugin on a data set's test split: KLD, SIM, NSS table, JSON and overlays.
@@ -75,6 +77,7 @@ fn main() -> ExitCode {
         Command::Assign(a) => cmd::assign::run(a),
         Command::SimArms(a) => cmd::sim_arms::run(a),
         Command::Serve(a) => cmd::serve::run(a),
+        Command::Router(a) => cmd::router::run(a),
         Command::Train(a) => cmd::train::run(*a),
         Command::Eval(a) => cmd::eval::run(a),
         Command::Compare(a) => cmd::compare::run(a),

@@ -98,3 +98,57 @@ fn bench_task_runs_the_seed_range_it_is_given() {
     let zero = agdo(&["bench", "task", "--first-seed", "0", "--out", dir.path().to_str().unwrap()]);
     assert!(!zero.status.success() && text(&zero).1.contains("--first-seed"), "{:?}", text(&zero));
 }
+
+#[test]
+fn bench_serve_batches_the_queries_of_several_planners_and_counts_every_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("serve.json");
+    let out = agdo(&[
+        "bench",
+        "serve",
+        "--size",
+        "tiny",
+        "--planners",
+        "4",
+        "--replicas",
+        "1,2",
+        "--batch",
+        "1,4",
+        "--queries",
+        "3",
+        "--wait-ms",
+        "50",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    let (stdout, stderr) = text(&out);
+    assert!(out.status.success(), "{stdout}{stderr}");
+    assert!(stdout.contains("x unbat.") && stdout.contains("% busy"), "{stdout}");
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(report["single"]["planners"], 1);
+    assert_eq!(report["single"]["batches"], serde_json::json!({"1": 3}));
+    let cases = report["cases"].as_array().unwrap();
+    assert_eq!(cases.len(), 4, "every replicas x batch combination");
+    assert_eq!(report["direct"].as_array().unwrap().len(), 2, "the model alone at batch 1 and 4");
+    for c in cases {
+        // Every query answered once, by the replicas of its case.
+        assert_eq!(c["queries"], 12, "{c}");
+        let answered: u64 = c["per_replica"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
+        assert_eq!(answered, 12, "{c}");
+        assert_eq!(c["per_replica"].as_object().unwrap().len(), c["replicas"].as_u64().unwrap() as usize, "{c}");
+        let frames: u64 = c["batches"]
+            .as_object()
+            .unwrap()
+            .iter()
+            .map(|(size, n)| size.parse::<u64>().unwrap() * n.as_u64().unwrap())
+            .sum();
+        assert_eq!(frames, 12, "{c}");
+        let largest = c["batches"].as_object().unwrap().keys().map(|k| k.parse::<u64>().unwrap()).max().unwrap();
+        assert!(largest <= c["max_batch"].as_u64().unwrap(), "{c}");
+        if c["replicas"] == 1 && c["max_batch"] == 4 {
+            // Four planners asking at once within a 50 ms wait share forward passes.
+            assert!(largest > 1, "no batch formed: {c}");
+        }
+        assert!(c["percent_of_peak_busy"].as_f64().unwrap() > 0.0, "{c}");
+    }
+}

@@ -44,3 +44,40 @@ pub fn step_outcomes(events: &[serde_json::Value]) -> Vec<(String, String)> {
         })
         .collect()
 }
+
+/// Kills the child process when the test ends, passing or failing.
+#[allow(dead_code)]
+pub struct ChildGuard(pub std::process::Child);
+
+impl Drop for ChildGuard {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Start `agdo` with `args`, its standard output piped, and wait until its first line
+/// contains `announce` (within 30 s); the line is returned with the guarded child.
+#[allow(dead_code)]
+pub fn spawn_announced(args: &[&str], announce: &str) -> (ChildGuard, String) {
+    use std::io::BufRead;
+    let mut child = ChildGuard(
+        Command::new(env!("CARGO_BIN_EXE_agdo"))
+            .args(args)
+            .current_dir(root())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .expect("start agdo"),
+    );
+    let stdout = child.0.stdout.take().expect("piped stdout");
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let mut line = String::new();
+        let _ = std::io::BufReader::new(stdout).read_line(&mut line);
+        let _ = tx.send(line);
+    });
+    let line = rx.recv_timeout(std::time::Duration::from_secs(30)).unwrap_or_default();
+    assert!(line.contains(announce), "agdo {args:?} should announce `{announce}`, said `{line}`");
+    (child, line)
+}

@@ -286,6 +286,18 @@ fn made_seeds() -> Vec<(&'static str, &'static str, Vec<u8>)> {
         ("plane", "planner-token.txt", b"agdo/cell/planner/alive/ws-1".to_vec()),
         ("remote_wire", "request.bin", wire::encode_request(7, &frame, &prompts).unwrap()),
         ("remote_wire", "reply.bin", wire::encode_reply(7, 3, "scripted", &groundings).unwrap()),
+        (
+            "remote_wire",
+            "reply_pool.bin",
+            wire::encode_reply_served(
+                7,
+                3,
+                "os-agdo",
+                &groundings,
+                Some(&wire::ServedBy { replica: "gpu-1".into(), batch: 4, forward_ms: 212.5 }),
+            )
+            .unwrap(),
+        ),
         ("remote_wire", "error.json", wire::encode_error(Some(7), error).unwrap()),
         ("remote_wire", "describe.json", wire::encode_describe("os-agdo", &prompts, Some("sha256:00".into())).unwrap()),
         ("camera_frame", "frame.bin", agdo_robots::camera::encode_frame(&frame, 9, 1_700_000_000_000).unwrap()),
@@ -319,7 +331,7 @@ fn fuzz_seeds_come_from_the_encoders_and_read_back() {
             "plane" => name.ends_with(".txt") || serde_json::from_slice::<serde_json::Value>(&bytes).is_ok(),
             "remote_wire" => match name {
                 "request.bin" => agdo_robots::readers::decode_request(&bytes).is_ok(),
-                "reply.bin" => agdo_robots::readers::decode_reply(&bytes).is_ok(),
+                "reply.bin" | "reply_pool.bin" => agdo_robots::readers::decode_reply(&bytes).is_ok(),
                 "error.json" => agdo_robots::readers::decode_error(&bytes).is_ok(),
                 _ => agdo_robots::readers::decode_describe(&bytes).is_ok(),
             },

@@ -11,7 +11,8 @@
 
 use crate::common::{agdo, python, repo, text};
 use agdo_core::{
-    Affordance, Frame, GroundingError, GroundingPlugin, Heatmap, PluginConfig, Precision, PrecisionChoice, metrics,
+    Affordance, BatchRequest, Frame, GroundingError, GroundingPlugin, Heatmap, PluginConfig, Precision,
+    PrecisionChoice, metrics,
 };
 use agdo_plugins::learned::LearnedPlugin;
 use agdo_plugins::models::model::TRAINABLE_PREFIXES;
@@ -184,6 +185,56 @@ fn bf16_stays_close_to_fp32() {
         let diff = a.iter().zip(&b).map(|(x, y)| max_abs_diff(&x.heatmap, &to_tensor(&y.heatmap))).fold(0.0, f64::max);
         println!("bf16 vs fp32 {}: SIM mean {mean:.4}, min {min:.4}, max abs diff {diff:.3e}", kind.name());
         assert!(min >= 0.99, "{}: bf16 SIM {min}", kind.name());
+    }
+}
+
+#[test]
+fn a_batch_of_frames_gives_each_frame_the_maps_it_gets_alone() {
+    let vocab = vocabulary();
+    let pick = |idx: &[usize]| idx.iter().map(|&i| vocab[i].clone()).collect::<Vec<_>>();
+    let mirrored = image::imageops::flip_horizontal(&image("image"));
+    let frames =
+        [Frame::rgb_only(10, image("image")), Frame::rgb_only(11, image("image_rect")), Frame::rgb_only(12, mirrored)];
+    let prompts = [pick(&[0, 4, 7]), pick(&[4]), pick(&[9, 2, 0, 13])];
+    let unknown = vec![Affordance::new("grasp_sleve").unwrap()];
+    for kind in KINDS {
+        for precision in [Precision::Fp32, Precision::Bf16] {
+            // ORB runs on each frame of the batch (no fixed keypoints): OEKFM refines every
+            // frame with its own.
+            let p = plugin(kind, precision, false);
+            let mut batch: Vec<BatchRequest<'_>> =
+                frames.iter().zip(&prompts).map(|(frame, prompts)| BatchRequest { frame, prompts }).collect();
+            batch.insert(1, BatchRequest { frame: &frames[0], prompts: &unknown });
+            let batched = p.ground_batch(&batch);
+            assert_eq!(batched.len(), 4);
+            assert!(
+                matches!(batched[1], Err(GroundingError::UnknownPrompt { .. })),
+                "the bad request gets its own error: {:?}",
+                batched[1].as_ref().err()
+            );
+            let answers: Vec<&Vec<agdo_core::Grounding>> =
+                [0, 2, 3].iter().map(|&i| batched[i].as_ref().unwrap()).collect();
+            let (mut worst_diff, mut worst_sim) = (0.0f64, 1.0f64);
+            for ((frame, prompts), answer) in frames.iter().zip(&prompts).zip(answers) {
+                let alone = p.ground(frame, prompts).unwrap();
+                assert_eq!(answer.len(), prompts.len());
+                for (a, b) in alone.iter().zip(answer) {
+                    assert_eq!(a.prompt, b.prompt);
+                    worst_diff = worst_diff.max(max_abs_diff(&a.heatmap, &to_tensor(&b.heatmap)));
+                    worst_sim = worst_sim.min(sim(&a.heatmap, &b.heatmap));
+                }
+            }
+            println!(
+                "{} {precision}: batch of 3 frames vs one at a time: max abs diff {worst_diff:.3e}, SIM min {worst_sim:.5}",
+                kind.name()
+            );
+            match precision {
+                Precision::Fp32 => {
+                    assert!(worst_diff < TOLERANCE, "{}: fp32 batch differs by {worst_diff:e}", kind.name())
+                }
+                Precision::Bf16 => assert!(worst_sim >= 0.99, "{}: bf16 batch SIM {worst_sim}", kind.name()),
+            }
+        }
     }
 }
 

@@ -7,14 +7,13 @@
 
 #![allow(clippy::unwrap_used)]
 
-use crate::common;
+use crate::common::{self, ChildGuard};
 use agdo_core::scripted::ScriptedPlugin;
 use agdo_core::{
     Affordance, DepthImage, Frame, Grounding, GroundingError, GroundingPlugin, Intrinsics, PluginConfig, PluginRegistry,
 };
 use agdo_robots::config::{self, Role};
 use agdo_robots::remote::{self, GroundingServer, RemoteError, RemoteOptions, RemotePlugin, wire};
-use std::io::BufRead;
 use std::time::{Duration, Instant};
 use zenoh::Wait;
 
@@ -285,38 +284,13 @@ fn remote_plugin_options_are_checked_before_connecting() {
     assert!(err.to_string().contains("may not contain `*`"), "{err}");
 }
 
-/// Kills the child process (by its id) when the test ends, passing or failing.
-struct ChildGuard(std::process::Child);
-
-impl Drop for ChildGuard {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
 #[test]
 fn agdo_serve_answers_the_registry_built_remote_plugin() {
     let port = config::free_loopback_port().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let script_path = common::repo("tests/scripts/short_T-shirt.yaml");
-    let mut child = ChildGuard(
-        std::process::Command::new(env!("CARGO_BIN_EXE_agdo"))
-            .args(["serve", "--plugin", "scripted", "--key", "agdo/test/cli", "--listen", &endpoint, "--script"])
-            .arg(&script_path)
-            .stdout(std::process::Stdio::piped())
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
-    let stdout = child.0.stdout.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        let mut line = String::new();
-        let _ = std::io::BufReader::new(stdout).read_line(&mut line);
-        let _ = tx.send(line);
-    });
-    let line = rx.recv_timeout(Duration::from_secs(20)).expect("agdo serve announces itself");
+    let args = ["serve", "--plugin", "scripted", "--key", "agdo/test/cli", "--listen", &endpoint, "--script"];
+    let (_child, line) = common::spawn_announced(&[&args[..], &[script_path.to_str().unwrap()]].concat(), "serving");
     assert!(line.starts_with("serving scripted (") && line.contains("agdo/test/cli/ground"), "{line}");
 
     let mut registry = PluginRegistry::with_core_plugins();
@@ -334,4 +308,118 @@ fn agdo_serve_answers_the_registry_built_remote_plugin() {
     let asked = prompts(&["grasp_sleeve", "put_center", "grasp_shoulder", "put_hem"]);
     let frame = Frame::rgb_only(7, rgbd_frame(7).rgb);
     assert_bitwise_equal(&remote.ground(&frame, &asked).unwrap(), &local.ground(&frame, &asked).unwrap());
+}
+
+/// `agdo serve` of the scripted plugin as replica `name` of the pool on `key`, listening on
+/// `port`, each forward pass held `delay_ms`; waits for its announcement.
+fn replica(key: &str, name: &str, port: u16, delay_ms: u64) -> ChildGuard {
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let script = common::repo("tests/scripts/short_T-shirt.yaml");
+    let delay = delay_ms.to_string();
+    let args = ["serve", "--plugin", "scripted", "--key", key, "--listen", &endpoint, "--replica", name];
+    let args = [&args[..], &["--fault-delay-ms", &delay, "--script", script.to_str().unwrap()]].concat();
+    common::spawn_announced(&args, &format!("as replica {name} ")).0
+}
+
+fn wait_for_replicas(remote: &RemotePlugin, want: &[&str]) {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while remote.replicas() != want {
+        assert!(Instant::now() < deadline, "replicas seen: {:?}, want {want:?}", remote.replicas());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn a_pool_spreads_the_queries_and_a_replica_killed_mid_query_costs_less_than_a_deadline() {
+    let key = "agdo/test/pool";
+    let (pa, pb) = (config::free_loopback_port().unwrap(), config::free_loopback_port().unwrap());
+    let delay = Duration::from_millis(300);
+    let mut a = replica(key, "a", pa, delay.as_millis() as u64);
+    let _b = replica(key, "b", pb, delay.as_millis() as u64);
+    let config =
+        remote::session_config(None, &[], &[format!("tcp/127.0.0.1:{pa}"), format!("tcp/127.0.0.1:{pb}")]).unwrap();
+    let session = remote::open_session(config).unwrap();
+    let timeout = Duration::from_millis(3000);
+    let remote = std::sync::Arc::new(RemotePlugin::connect(&session, &options(key, 3000)).unwrap());
+    wait_for_replicas(&remote, &["a", "b"]);
+    let asked = prompts(&["put_center"]);
+    // In turn: four queries, two to each replica.
+    let mut served = Vec::new();
+    for i in 0..4 {
+        remote.ground(&rgbd_frame(i), &asked).unwrap();
+        served.push(remote.last_served().unwrap().replica);
+    }
+    served.sort();
+    assert_eq!(served, ["a", "a", "b", "b"]);
+    // Two queries at once go to different replicas; `a` is killed while both are in flight.
+    let started = Instant::now();
+    let queries: Vec<_> = (0..2)
+        .map(|i| {
+            let (remote, asked) = (remote.clone(), asked.clone());
+            std::thread::spawn(move || {
+                let t = Instant::now();
+                let answer = remote.ground(&rgbd_frame(10 + i), &asked);
+                (answer.map(|g| g.len()), t.elapsed())
+            })
+        })
+        .collect();
+    std::thread::sleep(delay / 3);
+    a.0.kill().unwrap();
+    for q in queries {
+        let (answer, took) = q.join().unwrap();
+        println!("query in flight when replica a was killed: {answer:?} in {took:?}");
+        assert_eq!(answer.unwrap(), 1, "the query lost with `a` is answered by `b`");
+        assert!(took < timeout, "a lost replica cost {took:?}, more than the {timeout:?} deadline");
+    }
+    println!("both answered {:?} after the kill began", started.elapsed());
+    wait_for_replicas(&remote, &["b"]);
+    for i in 0..3 {
+        let t = Instant::now();
+        remote.ground(&rgbd_frame(20 + i), &asked).unwrap();
+        assert_eq!(remote.last_served().unwrap().replica, "b");
+        assert!(t.elapsed() < delay * 3, "took {:?}", t.elapsed());
+    }
+}
+
+#[test]
+fn a_replica_batches_the_frames_that_arrive_together_and_answers_each_its_own() {
+    let (server_session, planner_session) = sessions();
+    let key = "agdo/test/batch";
+    let options_batch =
+        remote::ServeOptions { replica: Some("one".into()), max_batch: 4, max_wait: Duration::from_millis(300) };
+    let server = GroundingServer::serve_with(&server_session, key, Box::new(FrameEcho), &options_batch).unwrap();
+    let remote = std::sync::Arc::new(RemotePlugin::connect(&planner_session, &options(key, 3000)).unwrap());
+    wait_for_replicas(&remote, &["one"]);
+    let asked = prompts(&["grasp_sleeve"]);
+    // Four planners ask at once, one of them for a prompt the plugin does not know.
+    let asks: Vec<_> = (0..4u64)
+        .map(|i| {
+            let (remote, asked) = (remote.clone(), asked.clone());
+            std::thread::spawn(move || {
+                let asked = if i == 2 { prompts(&["grasp_hem"]) } else { asked };
+                let answer = remote.ground(&rgbd_frame(30 + i), &asked);
+                (i, answer, remote.last_served())
+            })
+        })
+        .collect();
+    for ask in asks {
+        let (i, answer, served) = ask.join().unwrap();
+        if i == 2 {
+            assert!(matches!(answer, Err(GroundingError::UnknownPrompt { .. })), "{answer:?}");
+            continue;
+        }
+        let local = FrameEcho.ground(&rgbd_frame(30 + i), &asked).unwrap();
+        assert_bitwise_equal(&answer.unwrap(), &local);
+        let served = served.unwrap();
+        assert_eq!((served.replica.as_str(), served.batch), ("one", 4), "{served:?}");
+    }
+    let stats = server.stats();
+    assert_eq!(stats.served, 4);
+    assert_eq!(stats.batches, [(4, 1)].into_iter().collect());
+    // Alone, a query waits at most the batch wait, then goes in a batch of one.
+    let t = Instant::now();
+    remote.ground(&rgbd_frame(40), &asked).unwrap();
+    assert!(t.elapsed() < Duration::from_millis(1000), "took {:?}", t.elapsed());
+    assert_eq!(remote.last_served().unwrap().batch, 1);
+    server.stop().unwrap();
 }

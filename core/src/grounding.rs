@@ -145,7 +145,6 @@ pub struct Grounding {
     pub confidence: f32,
 }
 
-/// A swappable grounding model. Object-safe; speaks only core types.
 /// What the planner expects the object to look like when it asks for a grounding.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct Expectation {
@@ -157,6 +156,14 @@ pub struct Expectation {
     pub min_confidence: f32,
 }
 
+/// One frame and its prompts in a batch handed to [`GroundingPlugin::ground_batch`].
+#[derive(Debug, Clone, Copy)]
+pub struct BatchRequest<'a> {
+    pub frame: &'a Frame,
+    pub prompts: &'a [Affordance],
+}
+
+/// A swappable grounding model. Object-safe; speaks only core types.
 pub trait GroundingPlugin: Send + Sync {
     /// Registry name, e.g. `os-agdo`.
     fn name(&self) -> &str;
@@ -178,6 +185,14 @@ pub trait GroundingPlugin: Send + Sync {
     ) -> Result<Vec<Grounding>, GroundingError> {
         let _ = expected;
         self.ground(frame, prompts)
+    }
+
+    /// Ground several frames at once, each with its own prompts; one answer per request, in
+    /// order, each as [`Self::ground`] would give it. A learned model runs the batch in one
+    /// forward pass (what a grounding service serving several cells does); the default
+    /// grounds the requests one after another.
+    fn ground_batch(&self, requests: &[BatchRequest<'_>]) -> Vec<Result<Vec<Grounding>, GroundingError>> {
+        requests.iter().map(|r| self.ground(r.frame, r.prompts)).collect()
     }
 
     /// A stable hash of the weights or script behind the answers, for provenance.

@@ -31,7 +31,8 @@ pub mod world;
 
 pub use frame::{DepthImage, Frame, FrameReadError, Intrinsics};
 pub use grounding::{
-    Expectation, Grounding, GroundingError, GroundingPlugin, PluginConfig, PluginRegistry, Precision, PrecisionChoice,
+    BatchRequest, Expectation, Grounding, GroundingError, GroundingPlugin, PluginConfig, PluginRegistry, Precision,
+    PrecisionChoice,
 };
 pub use heatmap::{Heatmap, HeatmapSummary};
 pub use ids::{Affordance, Arm, Category, IdError, StepId};

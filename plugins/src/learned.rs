@@ -6,6 +6,8 @@
 //! are computed once per model. OS-AGDO refines its maps with OEKFM unless `no_oekfm`: ORB on
 //! the grayscale 224x224 photo, or with option `oekfm_input=released` on the normalised tensor
 //! times 255 cast to uint8 as the released code did.
+//! Several frames (a grounding service batching queries from several cells) run as one batch
+//! through every stage (`ground_batch`).
 //! Every libtorch or OpenCV failure comes back as a [`GroundingError`], never a panic.
 
 use crate::models::network::elapsed_ms;
@@ -14,8 +16,8 @@ use crate::models::preprocess;
 use crate::models::weights::WeightsHash;
 use crate::models::{GroundingModel, ModelError, ModelKind, StageTimes, VisualFeatures};
 use agdo_core::{
-    Affordance, Frame, Grounding, GroundingError, GroundingPlugin, Heatmap, PluginConfig, PluginRegistry, Precision,
-    PrecisionChoice,
+    Affordance, BatchRequest, Frame, Grounding, GroundingError, GroundingPlugin, Heatmap, PluginConfig, PluginRegistry,
+    Precision, PrecisionChoice,
 };
 use std::sync::Mutex;
 use tch::{Device, Kind, Tensor};
@@ -252,6 +254,167 @@ impl LearnedPlugin {
         Ok(out)
     }
 
+    /// Ground several frames, each with its own prompts, in one forward pass: the frames go
+    /// through the visual stage as one batch, the text side runs once over every frame's
+    /// prompts (the union of the prompts asked), then the decoder and the head; OEKFM refines
+    /// each frame with its own keypoints. One answer per request, in order; a request that
+    /// fails its checks gets its own error and leaves the others alone. A batch of one takes
+    /// [`Self::ground_stages`] (and its frame cache).
+    #[tracing::instrument(skip_all, fields(plugin = self.kind.name(), frames = requests.len()))]
+    pub fn ground_stages_batch(
+        &self,
+        requests: &[BatchRequest<'_>],
+    ) -> Vec<Result<Vec<StagedGrounding>, GroundingError>> {
+        let mut out: Vec<Option<Result<Vec<StagedGrounding>, GroundingError>>> = requests
+            .iter()
+            .map(|r| {
+                if let Err(e) = self.check_prompts(r.prompts) {
+                    Some(Err(e))
+                } else if r.frame.rgb.width() == 0 || r.frame.rgb.height() == 0 {
+                    Some(Err(GroundingError::BadFrame {
+                        plugin: self.kind.name().to_owned(),
+                        reason: "the colour image is empty".into(),
+                    }))
+                } else if r.prompts.is_empty() {
+                    Some(Ok(Vec::new()))
+                } else {
+                    None
+                }
+            })
+            .collect();
+        let pending: Vec<usize> = (0..requests.len()).filter(|&i| out[i].is_none()).collect();
+        if pending.len() == 1 {
+            let r = &requests[pending[0]];
+            out[pending[0]] = Some(self.ground_stages(r.frame, r.prompts));
+        } else if pending.len() > 1 {
+            let batch: Vec<BatchRequest<'_>> = pending.iter().map(|&i| requests[i]).collect();
+            let answers = match self.state.lock() {
+                Ok(mut state) => {
+                    let _no_grad = tch::no_grad_guard();
+                    self.run_batch(&mut state, &batch).map_err(|e| e.to_string())
+                }
+                Err(_) => Err("model state poisoned by an earlier failure".to_owned()),
+            };
+            match answers {
+                Ok(answers) => {
+                    for (&i, answer) in pending.iter().zip(answers) {
+                        out[i] = Some(Ok(answer));
+                    }
+                }
+                Err(reason) => {
+                    for &i in &pending {
+                        out[i] = Some(Err(self.backend(&reason)));
+                    }
+                }
+            }
+        }
+        out.into_iter()
+            .map(|o| o.unwrap_or_else(|| Err(self.backend("a request of the batch was left unanswered"))))
+            .collect()
+    }
+
+    fn run_batch(
+        &self,
+        state: &mut State,
+        batch: &[BatchRequest<'_>],
+    ) -> Result<Vec<Vec<StagedGrounding>>, ModelError> {
+        let mut times = StageTimes::default();
+        let device = state.model.device();
+        // The union of the prompts asked, in the order first asked; each request's rows in it.
+        let mut union: Vec<i64> = Vec::new();
+        let rows: Vec<Vec<i64>> = batch
+            .iter()
+            .map(|r| {
+                r.prompts
+                    .iter()
+                    .filter_map(|p| self.vocabulary.iter().position(|v| v == p))
+                    .map(|c| {
+                        let c = c as i64;
+                        match union.iter().position(|&u| u == c) {
+                            Some(row) => row as i64,
+                            None => {
+                                union.push(c);
+                                union.len() as i64 - 1
+                            }
+                        }
+                    })
+                    .collect()
+            })
+            .collect();
+        let started = std::time::Instant::now();
+        let prepared =
+            batch.iter().map(|r| preprocess::prepare(&r.frame.rgb, device)).collect::<Result<Vec<_>, _>>()?;
+        let images = Tensor::f_cat(&prepared.iter().map(|p| p.tensor.shallow_clone()).collect::<Vec<_>>(), 0)?;
+        times.preprocess = elapsed_ms(started);
+        let net = state.model.network();
+        let visual = net.visual_timed(&images, None, &mut times)?;
+        let started = std::time::Instant::now();
+        let keypoints = prepared
+            .iter()
+            .map(|p| match (&state.fixed_keypoints, self.use_oekfm) {
+                (_, false) => Ok(None),
+                (Some(fixed), true) => Ok(Some(fixed.clone())),
+                (None, true) => match self.oekfm_input {
+                    OekfmInput::Photo => oekfm::orb_keypoints(&p.rgb, &self.orb).map(Some),
+                    OekfmInput::Released => {
+                        oekfm::orb_keypoints(&oekfm::released_image(&p.tensor)?, &self.orb).map(Some)
+                    }
+                },
+            })
+            .collect::<Result<Vec<_>, ModelError>>()?;
+        times.orb = elapsed_ms(started);
+        let started = std::time::Instant::now();
+        let text = match self.kind {
+            ModelKind::OsAgdo => net.text(&union, &visual)?,
+            ModelKind::Ooal => {
+                if state.ooal_text.is_none() {
+                    let all: Vec<i64> = (0..net.config.n_affordances).collect();
+                    state.ooal_text = Some(net.text_features(&all)?);
+                }
+                let all = state.ooal_text.as_ref().ok_or_else(|| ModelError::Input("text cache is empty".into()))?;
+                let index = Tensor::f_from_slice(&union)?.f_to(all.device())?;
+                let features = all.f_index_select(0, &index)?;
+                let (k, c) = (features.size()[0], features.size()[1]);
+                features.f_unsqueeze(0)?.f_expand([batch.len() as i64, k, c], false)?
+            }
+        };
+        times.text = elapsed_ms(started);
+        let started = std::time::Instant::now();
+        let decoded = net.decode(&text, &visual)?;
+        times.decoder = elapsed_ms(started);
+        let started = std::time::Instant::now();
+        let maps = net.heatmaps(&decoded, &visual)?;
+        times.head = elapsed_ms(started);
+        let mut answers = Vec::with_capacity(batch.len());
+        let (mut oekfm_ms, mut output_ms) = (0.0, 0.0);
+        for (i, (request, rows)) in batch.iter().zip(&rows).enumerate() {
+            let index = Tensor::f_from_slice(rows)?.f_to(maps.device())?;
+            let raw = maps.f_select(0, i as i64)?.f_index_select(0, &index)?;
+            let started = std::time::Instant::now();
+            let refined = match &keypoints[i] {
+                Some(kps) => Some(oekfm::refine(&raw, kps)?),
+                None => None,
+            };
+            oekfm_ms += elapsed_ms(started);
+            let started = std::time::Instant::now();
+            let mut answer = Vec::with_capacity(request.prompts.len());
+            for (k, prompt) in request.prompts.iter().enumerate() {
+                let refined = match &refined {
+                    Some(r) => Some(to_heatmap(r, k as i64)?),
+                    None => None,
+                };
+                answer.push(StagedGrounding { prompt: prompt.clone(), raw: to_heatmap(&raw, k as i64)?, refined });
+            }
+            output_ms += elapsed_ms(started);
+            answers.push(answer);
+        }
+        times.oekfm = oekfm_ms;
+        times.output = output_ms;
+        tracing::debug!(frames = batch.len(), prompts = union.len(), ms = times.total(), "batched grounding");
+        state.times = Some(times);
+        Ok(answers)
+    }
+
     fn run(
         &self,
         state: &mut State,
@@ -321,6 +484,19 @@ impl LearnedPlugin {
     }
 }
 
+/// The answers of staged groundings: the refined map where there is one, its peak as the
+/// confidence.
+fn answers(staged: Vec<StagedGrounding>) -> Vec<Grounding> {
+    staged
+        .into_iter()
+        .map(|g| {
+            let heatmap = g.answer().clone();
+            let confidence = heatmap.max().clamp(0.0, 1.0);
+            Grounding { prompt: g.prompt, heatmap, confidence }
+        })
+        .collect()
+}
+
 /// Channel `i` of (K, H, W) maps as a core heatmap.
 fn to_heatmap(maps: &Tensor, i: i64) -> Result<Heatmap, ModelError> {
     let map = maps.f_select(0, i)?.f_to_kind(Kind::Float)?.f_to(Device::Cpu)?.f_contiguous()?;
@@ -341,15 +517,11 @@ impl GroundingPlugin for LearnedPlugin {
     }
 
     fn ground(&self, frame: &Frame, prompts: &[Affordance]) -> Result<Vec<Grounding>, GroundingError> {
-        Ok(self
-            .ground_stages(frame, prompts)?
-            .into_iter()
-            .map(|g| {
-                let heatmap = g.answer().clone();
-                let confidence = heatmap.max().clamp(0.0, 1.0);
-                Grounding { prompt: g.prompt, heatmap, confidence }
-            })
-            .collect())
+        self.ground_stages(frame, prompts).map(answers)
+    }
+
+    fn ground_batch(&self, requests: &[BatchRequest<'_>]) -> Vec<Result<Vec<Grounding>, GroundingError>> {
+        self.ground_stages_batch(requests).into_iter().map(|r| r.map(answers)).collect()
     }
 
     fn weights_hash(&self) -> Option<String> {

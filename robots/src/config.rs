@@ -45,6 +45,8 @@ pub enum SessionMode {
 pub enum Role {
     Planner,
     Driver,
+    /// A grounding service replica (`agdo serve`).
+    Grounding,
 }
 
 /// TLS files (PEM) for `tls/` endpoints; with `mutual`, both sides present certificates,
@@ -108,6 +110,11 @@ pub struct AccessControl {
     /// `KEY` of `agdo serve` needs `KEY/**`).
     #[serde(default)]
     pub grounding_keys: Vec<String>,
+    /// The site's routers (`agdo router`): a session behind a router only sees the router, so
+    /// the router relays every role's acts and enforces this same table itself on each
+    /// session connected to it.
+    #[serde(default)]
+    pub routers: Subjects,
 }
 
 impl AccessControl {
@@ -246,14 +253,7 @@ impl Settings {
             insert(&mut config, "id", &json(zid.clone().into()))?;
         }
         if let Some(tls) = &self.tls {
-            let path = |p: &PathBuf| json(p.display().to_string().into());
-            insert(&mut config, "transport/link/tls/root_ca_certificate", &path(&tls.root_ca_certificate))?;
-            insert(&mut config, "transport/link/tls/listen_certificate", &path(&tls.certificate))?;
-            insert(&mut config, "transport/link/tls/listen_private_key", &path(&tls.private_key))?;
-            insert(&mut config, "transport/link/tls/connect_certificate", &path(&tls.certificate))?;
-            insert(&mut config, "transport/link/tls/connect_private_key", &path(&tls.private_key))?;
-            insert(&mut config, "transport/link/tls/enable_mtls", &json(tls.mutual.into()))?;
-            insert(&mut config, "transport/link/tls/verify_name_on_connect", &json(tls.verify_name_on_connect.into()))?;
+            insert_tls(&mut config, tls)?;
         }
         if let Some(acl) = &self.access_control {
             let keys =
@@ -269,7 +269,8 @@ impl Settings {
 /// peer's role: everyone may subscribe (and ask liveliness); only the planner may declare
 /// planner tokens and query the command and grounding keys; only the drivers may publish `state` and
 /// `status`, declare `alive` tokens and serve and answer `cmd`; only the camera node may
-/// publish on its keys; only the grounding service may serve and answer on its keys.
+/// publish on its keys; only the grounding service may serve and answer on its keys and
+/// declare its replicas' tokens there.
 pub fn access_control_json(acl: &AccessControl, keys: &RigKeys) -> serde_json::Value {
     let rig = |leaf: &str| format!("{}/{}/{leaf}", keys.prefix(), keys.rig());
     let mut watched = vec![keys.all()];
@@ -304,7 +305,7 @@ pub fn access_control_json(acl: &AccessControl, keys: &RigKeys) -> serde_json::V
         rule("driver-token", &["liveliness_token"], &["ingress"], vec![rig("arm/*/alive")]),
         rule("driver-commands", &["declare_queryable", "reply"], &["ingress"], vec![keys.all_cmd()]),
         rule("camera", &["put"], &["ingress"], acl.camera_keys(keys)),
-        rule("grounding", &["declare_queryable", "reply"], &["ingress"], acl.grounding_keys(keys)),
+        rule("grounding", &["declare_queryable", "reply", "liveliness_token"], &["ingress"], acl.grounding_keys(keys)),
     ];
     let subject = |id: &str, s: &Subjects| {
         let mut m = serde_json::Map::new();
@@ -319,11 +320,16 @@ pub fn access_control_json(acl: &AccessControl, keys: &RigKeys) -> serde_json::V
     };
     let mut subjects = vec![serde_json::json!({ "id": "everyone" })];
     let mut policies = vec![serde_json::json!({ "rules": ["own-traffic", "subscribe"], "subjects": ["everyone"] })];
-    let roles: [(&str, &Subjects, &[&str]); 4] = [
+    let roles: [(&str, &Subjects, &[&str]); 5] = [
         ("planner", &acl.planner, &["planner", "planner-token"]),
         ("drivers", &acl.drivers, &["driver-streams", "driver-token", "driver-commands"]),
         ("camera", &acl.camera, &["camera"]),
         ("grounding", &acl.grounding, &["grounding"]),
+        (
+            "routers",
+            &acl.routers,
+            &["planner", "planner-token", "driver-streams", "driver-token", "driver-commands", "camera", "grounding"],
+        ),
     ];
     // A subject without names would match every session: a role nobody holds is left out.
     for (id, who, rules) in roles.into_iter().filter(|(_, who, _)| !who.is_empty()) {
@@ -337,6 +343,19 @@ pub fn access_control_json(acl: &AccessControl, keys: &RigKeys) -> serde_json::V
         "subjects": subjects,
         "policies": policies,
     })
+}
+
+/// The TLS files and choices of `tls` into a Zenoh configuration (both directions).
+pub(crate) fn insert_tls(config: &mut zenoh::Config, tls: &TlsSettings) -> Result<(), ConfigError> {
+    let json = |v: serde_json::Value| v.to_string();
+    let path = |p: &PathBuf| json(p.display().to_string().into());
+    insert(config, "transport/link/tls/root_ca_certificate", &path(&tls.root_ca_certificate))?;
+    insert(config, "transport/link/tls/listen_certificate", &path(&tls.certificate))?;
+    insert(config, "transport/link/tls/listen_private_key", &path(&tls.private_key))?;
+    insert(config, "transport/link/tls/connect_certificate", &path(&tls.certificate))?;
+    insert(config, "transport/link/tls/connect_private_key", &path(&tls.private_key))?;
+    insert(config, "transport/link/tls/enable_mtls", &json(tls.mutual.into()))?;
+    insert(config, "transport/link/tls/verify_name_on_connect", &json(tls.verify_name_on_connect.into()))
 }
 
 fn insert(config: &mut zenoh::Config, key: &str, value: &str) -> Result<(), ConfigError> {

@@ -16,6 +16,7 @@ pub mod readers;
 pub mod remote;
 pub mod safety;
 pub mod sim;
+pub mod site;
 pub mod world;
 
 pub use client::{ArmClient, ClientError, ClientOptions, Outcome, RigClient};

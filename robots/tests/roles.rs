@@ -76,6 +76,7 @@ fn settings(identity: &Identity, role: &str, listen: Option<u16>, connect: &[u16
             grounding: subjects("grounding"),
             camera_keys: vec![CAMERA_KEY.into()],
             grounding_keys: vec![format!("{GROUNDING_KEY}/**")],
+            routers: Default::default(),
         });
     }
     s
@@ -287,7 +288,9 @@ async fn run_table(identity: Identity, acl: bool) -> Reached {
     let (planner2, grounding2, viewer2) = (planner.clone(), grounding.clone(), viewer.clone());
     let forged_served = tokio::task::spawn_blocking(move || {
         let real = GroundingServer::serve(&grounding2, GROUNDING_KEY, Box::new(script(16))).unwrap();
-        let forged = GroundingServer::serve(&viewer2, GROUNDING_KEY, Box::new(script(8))).unwrap();
+        // The same model as the real one: a pool client leaves out a replica that serves
+        // another, so only the access control may keep this one out.
+        let forged = GroundingServer::serve(&viewer2, GROUNDING_KEY, Box::new(script(16))).unwrap();
         std::thread::sleep(Duration::from_millis(300));
         let remote = RemotePlugin::connect(
             &planner2,

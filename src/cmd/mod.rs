@@ -10,6 +10,7 @@ pub mod metrics;
 pub mod organize;
 pub mod plan;
 pub mod replay;
+pub mod router;
 pub mod serve;
 pub mod sim_arms;
 pub mod strategies;

@@ -453,6 +453,12 @@ pub fn organize(
             }
         }
         (Some(dir), _, _, _) => Box::new(DirFrames::open(dir.clone(), Some(run_dir.clone()))?),
+        // Real drivers and a camera on the same settings: one session (a fixed zid names one
+        // session, and a router refuses a second with the same id).
+        (None, Some(key), _, Some(link)) if matches!(args.robot, RobotKind::Zenoh) => {
+            let session = link.session().context("the rig link has no session")?;
+            Box::new(CameraFrames::on_session(session, key, Some(run_dir.clone()))?)
+        }
         (None, Some(key), _, _) => Box::new(CameraFrames::open(key, args.zenoh.as_deref(), Some(run_dir.clone()))?),
         _ => bail!("give --frame DIR, --camera KEY or --world"),
     };

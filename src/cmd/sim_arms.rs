@@ -34,6 +34,10 @@ pub struct SimArmsArgs {
     /// Stop after this many seconds instead of waiting for Ctrl-C.
     #[arg(long, value_name = "SECONDS")]
     pub run_for: Option<f64>,
+    /// Width (m) the grippers stop at when they close on nothing else: the cloth of a still
+    /// scene, which these arms cannot see (default: they close fully).
+    #[arg(long, value_name = "METRES")]
+    pub object_width: Option<f64>,
 }
 
 pub fn run(args: SimArmsArgs) -> Result<ExitCode> {
@@ -56,6 +60,11 @@ pub fn run(args: SimArmsArgs) -> Result<ExitCode> {
     {
         bail!("--run-for must be a positive number of seconds, got {secs}");
     }
+    if let Some(w) = args.object_width
+        && !(w.is_finite() && (0.0..=0.08).contains(&w))
+    {
+        bail!("--object-width must be 0 to 0.08 m (the hand's stroke), got {w}");
+    }
     let keys = settings.keys().with_context(|| format!("rig `{}`", args.rig))?;
     let zenoh_config = settings.to_zenoh(Role::Driver).context("building the Zenoh configuration")?;
     let options = SimOptions {
@@ -63,6 +72,7 @@ pub fn run(args: SimArmsArgs) -> Result<ExitCode> {
         state_rate_hz: args.state_rate,
         envelope: settings.safety.clone(),
         surface_z: args.surface_z,
+        default_object_width: args.object_width,
         ..SimOptions::default()
     };
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().context("starting tokio")?;

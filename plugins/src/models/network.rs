@@ -204,13 +204,17 @@ impl GroundingNetwork {
         let b = visual.dense.size()[0];
         match self.config.kind {
             ModelKind::OsAgdo => {
-                let mut rows = Vec::new();
+                // Each image's prompts, then one pass of the text transformer over all of them
+                // (B * K sequences), so a batch of frames costs one forward on the text side.
+                let mut prompts = Vec::with_capacity(b as usize);
                 for i in 0..b {
                     let feature = visual.dense.f_select(0, i)?.f_mean_dim([0i64].as_slice(), false, None::<Kind>)?;
-                    let prompts = self.prompt_learner.prompts(channels, Some(&feature))?;
-                    rows.push(self.lln_norm_2.forward(&self.text_encoder.forward(&prompts, &eot)?)?);
+                    prompts.push(self.prompt_learner.prompts(channels, Some(&feature))?);
                 }
-                Ok(Tensor::f_stack(&rows, 0)?)
+                let all_eot: Vec<i64> = (0..b).flat_map(|_| eot.iter().copied()).collect();
+                let encoded = self.text_encoder.forward(&Tensor::f_cat(&prompts, 0)?, &all_eot)?;
+                let k = channels.len() as i64;
+                Ok(self.lln_norm_2.forward(&encoded)?.f_reshape([b, k, self.config.dim])?)
             }
             ModelKind::Ooal => {
                 let features = self.text_features(channels)?;

@@ -115,6 +115,21 @@ pub struct ReplyHeader {
     /// Name of the served plugin.
     pub plugin: String,
     pub groundings: Vec<ReplyEntry>,
+    /// Which replica of a pool answered, and in what batch.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub served_by: Option<ServedBy>,
+}
+
+/// Which replica of a grounding pool answered a query, how many frames its forward pass
+/// held and how long that pass took.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServedBy {
+    pub replica: String,
+    /// Frames grounded in the same forward pass (1: alone).
+    pub batch: usize,
+    /// Wall time of the plugin call for the whole batch.
+    pub forward_ms: f64,
 }
 
 /// A decoded reply.
@@ -124,6 +139,7 @@ pub struct GroundReply {
     pub frame_id: u64,
     pub plugin: String,
     pub groundings: Vec<Grounding>,
+    pub served_by: Option<ServedBy>,
 }
 
 /// A grounding error as it travels: one kind per `GroundingError` variant, plus
@@ -158,6 +174,9 @@ pub struct Describe {
     pub plugin: String,
     pub vocabulary: Vec<Affordance>,
     pub weights_hash: Option<String>,
+    /// The replica's name in its pool.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub replica: Option<String>,
 }
 
 impl From<&GroundingError> for ErrorKind {
@@ -259,7 +278,17 @@ fn png(
 /// millimetres, the intrinsics (if any) in the header.
 pub fn encode_request(request_id: u64, frame: &Frame, prompts: &[Affordance]) -> Result<Vec<u8>, WireError> {
     let what = "grounding request";
-    let rgb = png(what, |c| frame.rgb.write_to(c, image::ImageFormat::Png))?;
+    // Fast deflate: a few times quicker to make than the default, a little larger, the same
+    // pixels; the planner encodes one a query.
+    let rgb = png(what, |c| {
+        use image::ImageEncoder;
+        image::codecs::png::PngEncoder::new_with_quality(
+            c,
+            image::codecs::png::CompressionType::Fast,
+            image::codecs::png::FilterType::Sub,
+        )
+        .write_image(frame.rgb.as_raw(), frame.rgb.width(), frame.rgb.height(), image::ExtendedColorType::Rgb8)
+    })?;
     let depth = match &frame.depth {
         Some(d) => d.to_png_mm().map_err(|e| malformed(what)(format!("depth image: {e}")))?,
         None => Vec::new(),
@@ -329,7 +358,19 @@ pub fn encode_reply(
     plugin: &str,
     groundings: &[Grounding],
 ) -> Result<Vec<u8>, WireError> {
+    encode_reply_served(request_id, frame_id, plugin, groundings, None)
+}
+
+/// [`encode_reply`], saying which replica answered and in what batch.
+pub fn encode_reply_served(
+    request_id: u64,
+    frame_id: u64,
+    plugin: &str,
+    groundings: &[Grounding],
+    served_by: Option<&ServedBy>,
+) -> Result<Vec<u8>, WireError> {
     let header = ReplyHeader {
+        served_by: served_by.cloned(),
         schema: REPLY_SCHEMA.into(),
         request_id,
         frame_id,
@@ -395,7 +436,21 @@ pub fn decode_reply(bytes: &[u8]) -> Result<GroundReply, WireError> {
     if !body.is_empty() {
         return Err(bad(format!("{} bytes left after the last heatmap", body.len())));
     }
-    Ok(GroundReply { request_id: header.request_id, frame_id: header.frame_id, plugin: header.plugin, groundings })
+    if let Some(served) = &header.served_by
+        && (served.batch == 0 || !served.forward_ms.is_finite() || served.forward_ms < 0.0)
+    {
+        return Err(bad(format!(
+            "served by `{}` in a batch of {} in {} ms",
+            served.replica, served.batch, served.forward_ms
+        )));
+    }
+    Ok(GroundReply {
+        request_id: header.request_id,
+        frame_id: header.frame_id,
+        plugin: header.plugin,
+        groundings,
+        served_by: header.served_by,
+    })
 }
 
 /// Encode an error reply.
@@ -418,7 +473,18 @@ pub fn encode_describe(
     vocabulary: &[Affordance],
     weights_hash: Option<String>,
 ) -> Result<Vec<u8>, WireError> {
+    encode_describe_replica(plugin, vocabulary, weights_hash, None)
+}
+
+/// [`encode_describe`] of one replica of a pool.
+pub fn encode_describe_replica(
+    plugin: &str,
+    vocabulary: &[Affordance],
+    weights_hash: Option<String>,
+    replica: Option<&str>,
+) -> Result<Vec<u8>, WireError> {
     let d = Describe {
+        replica: replica.map(str::to_owned),
         schema: DESCRIBE_SCHEMA.into(),
         plugin: plugin.into(),
         vocabulary: vocabulary.to_vec(),

@@ -13,7 +13,7 @@
 //! eager, one forward giving every affordance) with the same thread count: the ratio to it and
 //! the parity of the raw maps of the first frame (fp32 max abs difference, bf16 SIM) are added.
 
-mod measure;
+pub(super) mod measure;
 
 use agdo_core::{Affordance, Heatmap, Precision, PrecisionChoice, metrics};
 use agdo_plugins::models::config::ModelConfig;
@@ -142,7 +142,7 @@ fn precision_name(p: Precision) -> &'static str {
     p.name()
 }
 
-fn model_kind(name: &str) -> Result<ModelKind> {
+pub(super) fn model_kind(name: &str) -> Result<ModelKind> {
     ModelKind::from_name(name).ok_or_else(|| anyhow!("--model `{name}`: expected os-agdo or ooal"))
 }
 
@@ -316,7 +316,7 @@ pub fn run(args: GroundBenchArgs) -> Result<ExitCode> {
 }
 
 /// Random weights of the named size, saved where they are kept or in `work`.
-fn make_random_weights(kind: ModelKind, size: &str, keep: Option<&Path>, work: &Path) -> Result<PathBuf> {
+pub(super) fn make_random_weights(kind: ModelKind, size: &str, keep: Option<&Path>, work: &Path) -> Result<PathBuf> {
     let cfg = match size {
         "base" => ModelConfig::base(kind),
         "tiny" => ModelConfig::tiny(kind),

@@ -1,10 +1,12 @@
 //! `agdo bench`: measurements that print numbers and write JSON. `ground` times the grounding
 //! models (steps per precision and prompt count, matmul peak, load time, peak RSS, against
 //! the PyTorch reference); `task` organizes randomised scenes in the closed-loop world and
-//! scores every run.
+//! scores every run; `serve` loads a grounding pool with simulated planners (throughput,
+//! latency, batch sizes, percentage of the matmul peak).
 
 pub mod goals;
 pub mod ground;
+pub mod serve;
 pub mod task;
 
 use anyhow::Result;
@@ -17,6 +19,8 @@ pub enum BenchCmd {
     Ground(Box<ground::GroundBenchArgs>),
     /// Organize randomised scenes in the closed-loop world; success per category.
     Task(Box<task::TaskBenchArgs>),
+    /// Load a grounding pool with simulated planners: throughput, latency, batches, % of peak.
+    Serve(Box<serve::ServeBenchArgs>),
     /// Score every plan's goal on untouched and trivially handled scenes: both must fail.
     Goals(goals::GoalsBenchArgs),
 }
@@ -43,5 +47,6 @@ pub fn run(cmd: BenchCmd) -> Result<ExitCode> {
         BenchCmd::Ground(a) => ground::run(*a),
         BenchCmd::Task(a) => task::run(*a),
         BenchCmd::Goals(a) => goals::run(a),
+        BenchCmd::Serve(a) => serve::run(*a),
     }
 }

@@ -9,6 +9,17 @@
 //! `repeat-K/`, with the same run names) and reports per category how many seeds gave the
 //! same record every time, timings aside (`agdo_core::record::timeless`): every grounding,
 //! grasp point, command, outcome and the score. Success figures count the first run only.
+//!
+//! `--ray ADDRESS` runs the same list of runs, with the same organize arguments
+//! (`organize_args`), on a Ray cluster instead: `tools/ray_bench.py` connects to the cluster,
+//! submits one task per run (one CPU, `--gpus-per-run` GPUs), each of which runs this binary
+//! (the same path on every node, or `--ray-agdo`) into a node-local folder and returns its
+//! files; the script writes a finished attempt's files where the local benchmark writes them,
+//! so `read_run` reads them the same way, and reports JSON lines (started, finished, failed,
+//! summary) that drive the progress bar. A run whose worker or node is lost is tried again
+//! (`--max-retries`); one whose retries run out counts as failed. `summary.json` gets a `ray`
+//! object: the address, the nodes with the runs each finished, the runs retried and the wall
+//! time. Without `--ray` nothing of this runs.
 
 use agdo_core::record;
 use anyhow::{Context, Result, bail};
@@ -17,6 +28,8 @@ use serde_json::{Value, json};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+
+mod ray;
 
 #[derive(Args, Debug)]
 pub struct TaskBenchArgs {
@@ -44,6 +57,49 @@ pub struct TaskBenchArgs {
     /// Run every seed this many times and report how many agree (residual noise).
     #[arg(long, default_value_t = 1)]
     pub repeat: u32,
+    /// Run on a Ray cluster: the head's address, HOST:PORT (`ray start --head --port`). Each
+    /// node runs as many runs at once as it has CPUs (`--jobs` does not apply); every node
+    /// needs this agdo binary at the same path and the project's virtualenv.
+    #[arg(long, value_name = "ADDRESS")]
+    pub ray: Option<String>,
+    /// With `--ray`: this machine's address towards the cluster (`127.0.0.1` for a cluster on
+    /// this machine that binds loopback only).
+    #[arg(long, value_name = "IP", requires = "ray")]
+    pub node_ip: Option<String>,
+    /// With `--ray`: the agdo binary's path on the nodes (default: this binary's path).
+    #[arg(long, value_name = "PATH", requires = "ray")]
+    pub ray_agdo: Option<PathBuf>,
+    /// With `--ray`: GPUs each run asks of its node.
+    #[arg(long, default_value_t = 0.0, requires = "ray")]
+    pub gpus_per_run: f64,
+    /// With `--ray`: how often a run is tried again when its worker or node is lost.
+    #[arg(long, default_value_t = 3, requires = "ray")]
+    pub max_retries: u32,
+}
+
+/// The arguments of `agdo organize` for one run (all but `--out`), the same locally and on Ray.
+fn organize_args(category: &str, seed: u64, plugin: &str, weights: Option<&Path>) -> Vec<std::ffi::OsString> {
+    let mut args: Vec<std::ffi::OsString> =
+        ["organize", "--world", "--randomise", "--category", category, "--plugin", plugin]
+            .iter()
+            .map(Into::into)
+            .collect();
+    args.extend(["--seed".into(), seed.to_string().into()]);
+    // The in-process arms share the cores with the worlds of the other jobs: a state stream
+    // that pauses under that load is no lost driver.
+    args.extend(["--state-timeout-ms".into(), "2000".into()]);
+    if let Some(w) = weights {
+        args.extend(["--weights".into(), w.as_os_str().to_owned()]);
+    }
+    args
+}
+
+/// Where a run's folder lies under `--out`: `runs/<category>-<seed>` for the first run of a
+/// seed, `repeat-K/<category>-<seed>` for repetition K (the run's name tags its command ids,
+/// so repetitions keep it, in folders of their own). Its log is `<folder>.log` beside it.
+fn run_folder(category: &str, seed: u64, repetition: u32) -> PathBuf {
+    let parent = if repetition == 1 { "runs".to_owned() } else { format!("repeat-{repetition}") };
+    Path::new(&parent).join(format!("{category}-{seed}"))
 }
 
 /// The outcome of one run, read back from its record.
@@ -105,7 +161,9 @@ fn recoveries(events: &[Value]) -> BTreeMap<String, usize> {
 /// A short class of why a run did not reach its goal, for counting.
 fn failure_class(reason: &str) -> String {
     let r = reason.to_lowercase();
-    let class = if r.contains("grasp missed") {
+    let class = if r.starts_with(ray::FAILED_ON_RAY) {
+        ray::FAILED_ON_RAY
+    } else if r.contains("grasp missed") {
         "grasp missed"
     } else if r.contains("confidence") {
         "low grounding confidence"
@@ -327,49 +385,30 @@ fn html(summary: &Value) -> String {
     )
 }
 
-pub fn run(args: TaskBenchArgs) -> Result<ExitCode> {
-    let categories = super::categories(&args.categories)?;
-    if args.seeds == 0 || args.jobs == 0 || args.repeat == 0 || args.first_seed == 0 {
-        bail!("--seeds, --first-seed, --jobs and --repeat must be at least 1");
-    }
-    let (first, end) = (args.first_seed, args.first_seed.saturating_add(args.seeds));
-    let runs_dir = args.out.join("runs");
-    std::fs::create_dir_all(&runs_dir).with_context(|| format!("creating {}", runs_dir.display()))?;
+/// One run of the benchmark: (category, seed, repetition).
+type Job = (String, u64, u32);
+
+/// The runs, `--jobs` at once, each an `agdo organize` process on this machine.
+fn run_local(args: &TaskBenchArgs, jobs: Vec<Job>, bar: &indicatif::ProgressBar) -> Result<Vec<RunOutcome>> {
     let exe = std::env::current_exe().context("finding the agdo binary")?;
-    let jobs: Vec<(String, u64, u32)> = (1..=args.repeat)
-        .flat_map(|k| categories.iter().flat_map(move |c| (first..end).map(move |s| (c.clone(), s, k))))
-        .collect();
-    let bar = indicatif::ProgressBar::new(jobs.len() as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} runs, {msg} [{elapsed}, about {eta} left]")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
     let queue = std::sync::Mutex::new(jobs.into_iter());
     let results = std::sync::Mutex::new(Vec::new());
     std::thread::scope(|scope| {
         for _ in 0..args.jobs {
             scope.spawn(|| {
                 while let Some((category, seed, repetition)) = queue.lock().ok().and_then(|mut q| q.next()) {
-                    // Repetitions keep the run's name (it tags the command ids) in folders of their own.
-                    let folder =
-                        if repetition == 1 { runs_dir.clone() } else { args.out.join(format!("repeat-{repetition}")) };
-                    let _ = std::fs::create_dir_all(&folder);
-                    let dir = folder.join(format!("{category}-{seed}"));
+                    let dir = args.out.join(run_folder(&category, seed, repetition));
+                    if let Some(folder) = dir.parent() {
+                        let _ = std::fs::create_dir_all(folder);
+                    }
                     let _ = std::fs::remove_dir_all(&dir);
                     let started = std::time::Instant::now();
                     let mut cmd = std::process::Command::new(&exe);
-                    cmd.args(["organize", "--world", "--randomise", "--category", &category, "--plugin", &args.plugin])
-                        .args(["--seed", &seed.to_string()])
-                        // The in-process arms share the cores with the worlds of the other jobs:
-                        // a state stream that pauses under that load is no lost driver.
-                        .args(["--state-timeout-ms", "2000"])
+                    cmd.args(organize_args(&category, seed, &args.plugin, args.weights.as_deref()))
                         .arg("--out")
                         .arg(&dir)
                         .stdin(std::process::Stdio::null());
-                    if let Some(w) = &args.weights {
-                        cmd.arg("--weights").arg(w);
-                    }
-                    let log = std::fs::File::create(folder.join(format!("{category}-{seed}.log")));
+                    let log = std::fs::File::create(dir.with_file_name(format!("{category}-{seed}.log")));
                     let status = match log {
                         Ok(f) => {
                             let err =
@@ -395,10 +434,39 @@ pub fn run(args: TaskBenchArgs) -> Result<ExitCode> {
             });
         }
     });
+    Ok(results.into_inner().unwrap_or_default())
+}
+
+pub fn run(args: TaskBenchArgs) -> Result<ExitCode> {
+    let categories = super::categories(&args.categories)?;
+    if args.seeds == 0 || args.jobs == 0 || args.repeat == 0 || args.first_seed == 0 {
+        bail!("--seeds, --first-seed, --jobs and --repeat must be at least 1");
+    }
+    if !(args.gpus_per_run.is_finite() && args.gpus_per_run >= 0.0) {
+        bail!("--gpus-per-run must be 0 or more");
+    }
+    let (first, end) = (args.first_seed, args.first_seed.saturating_add(args.seeds));
+    let runs_dir = args.out.join("runs");
+    std::fs::create_dir_all(&runs_dir).with_context(|| format!("creating {}", runs_dir.display()))?;
+    let jobs: Vec<Job> = (1..=args.repeat)
+        .flat_map(|k| categories.iter().flat_map(move |c| (first..end).map(move |s| (c.clone(), s, k))))
+        .collect();
+    let bar = indicatif::ProgressBar::new(jobs.len() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} runs, {msg} [{elapsed}, about {eta} left]")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let result = match &args.ray {
+        Some(address) => ray::run(&args, address, jobs, &bar).map(|(runs, ray)| (runs, Some(ray))),
+        None => run_local(&args, jobs, &bar).map(|runs| (runs, None)),
+    };
     bar.finish_and_clear();
-    let mut runs = results.into_inner().unwrap_or_default();
+    let (mut runs, ray) = result?;
     runs.sort_by(|a, b| (a.category.as_str(), a.seed, a.repetition).cmp(&(b.category.as_str(), b.seed, b.repetition)));
-    let summary = summarize(&args, &runs);
+    let mut summary = summarize(&args, &runs);
+    if let (Some(ray), Some(obj)) = (&ray, summary.as_object_mut()) {
+        obj.insert("ray".into(), ray.clone());
+    }
     let json_path = args.out.join("summary.json");
     std::fs::write(&json_path, serde_json::to_string_pretty(&summary)? + "\n")
         .with_context(|| format!("writing {}", json_path.display()))?;
@@ -433,6 +501,9 @@ pub fn run(args: TaskBenchArgs) -> Result<ExitCode> {
         summary["success_rate"].as_f64().unwrap_or(0.0) * 100.0,
         summary["runs"]
     );
+    if let Some(ray) = &ray {
+        println!("{}", ray::report_line(ray));
+    }
     if args.repeat > 1 {
         let (same, n) = agreement(&runs).values().fold((0, 0), |(a, b), (s, k, _)| (a + s, b + k));
         println!("repeated {} times: {same} of {n} seeds gave the same record every time (timings aside)", args.repeat);
@@ -460,6 +531,30 @@ mod tests {
         assert_eq!(failure_class("step `pick`: infeasible: grasp missed: left arm closed at 0.0000 m"), "grasp missed");
         assert_eq!(failure_class("plan a: step `x`: confidence 0.2 below 0.3"), "low grounding confidence");
         assert_eq!(failure_class("goal: coverage 0.500 above the maximum 0.400"), "goal: coverage");
+        assert_eq!(failure_class("ray task failed: NodeDiedError: the node was lost"), "ray task failed");
+    }
+
+    #[test]
+    fn every_run_gets_the_same_organize_arguments_and_folder() {
+        let args = organize_args("tie", 3, "heuristic", Some(Path::new("w.safetensors")));
+        let expected = [
+            "organize",
+            "--world",
+            "--randomise",
+            "--category",
+            "tie",
+            "--plugin",
+            "heuristic",
+            "--seed",
+            "3",
+            "--state-timeout-ms",
+            "2000",
+            "--weights",
+            "w.safetensors",
+        ];
+        assert_eq!(args, expected.map(std::ffi::OsString::from));
+        assert_eq!(run_folder("tie", 3, 1), Path::new("runs/tie-3"));
+        assert_eq!(run_folder("tie", 3, 2), Path::new("repeat-2/tie-3"));
     }
 
     #[test]

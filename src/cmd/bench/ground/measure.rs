@@ -52,7 +52,7 @@ pub fn median_p90(values: &[f64]) -> (f64, f64) {
 }
 
 /// Frame `index`: smooth colour bands that move with the index, and per-pixel noise.
-fn frame_pixels(index: u64) -> image::RgbImage {
+pub fn frame_pixels(index: u64) -> image::RgbImage {
     let phase = index as f32 * 0.7;
     image::RgbImage::from_fn(FRAME_WIDTH, FRAME_HEIGHT, |x, y| {
         let (fx, fy) = (x as f32, y as f32);
