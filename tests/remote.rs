@@ -423,3 +423,33 @@ fn a_replica_batches_the_frames_that_arrive_together_and_answers_each_its_own() 
     assert_eq!(remote.last_served().unwrap().batch, 1);
     server.stop().unwrap();
 }
+
+#[test]
+fn a_replica_serving_another_model_is_left_out_of_the_pool() {
+    let (server_session, planner_session) = sessions();
+    let key = "agdo/test/mixed";
+    let one = |name: &str, script_file: &str| {
+        let options = remote::ServeOptions { replica: Some(name.into()), ..Default::default() };
+        GroundingServer::serve_with(&server_session, key, Box::new(script(script_file)), &options).unwrap()
+    };
+    let first = one("first", "short_T-shirt.yaml");
+    let remote = RemotePlugin::connect(&planner_session, &options(key, 3000)).unwrap();
+    wait_for_replicas(&remote, &["first"]);
+    // Another model joins the pool under the same key: the client sees it and never asks it.
+    let other = one("other", "dress_optional.yaml");
+    wait_for_replicas(&remote, &["first", "other"]);
+    let asked = prompts(&["put_center"]);
+    for i in 0..4 {
+        remote.ground(&rgbd_frame(50 + i), &asked).unwrap();
+        assert_eq!(remote.last_served().unwrap().replica, "first");
+    }
+    assert_eq!((first.served(), other.served()), (4, 0));
+    // With only the other model up, a query fails at once rather than ask it.
+    first.stop().unwrap();
+    wait_for_replicas(&remote, &["other"]);
+    let t = Instant::now();
+    let err = remote.ground(&rgbd_frame(60), &asked).unwrap_err();
+    assert!(err.to_string().contains("no grounding server answered"), "{err}");
+    assert!(t.elapsed() < Duration::from_millis(500), "took {:?}", t.elapsed());
+    assert_eq!(other.served(), 0);
+}

@@ -553,22 +553,26 @@ struct Pool {
 }
 
 impl Pool {
-    /// Replicas to try, in order: the usable ones from the round-robin position on.
+    /// Replicas to try, in order: the usable ones from the round-robin position on, then
+    /// those that failed lately (a last resort); never one that serves another model.
     fn order(&mut self) -> Vec<String> {
-        let usable: Vec<String> = self
-            .replicas
-            .iter()
-            .filter(|(_, r)| {
-                r.matches != Some(false) && r.failed_at.is_none_or(|t| t.elapsed() >= FAILED_REPLICA_PAUSE)
-            })
-            .map(|(id, _)| id.clone())
-            .collect();
-        if usable.is_empty() {
-            return usable;
+        let recent = |r: &ReplicaState| r.failed_at.is_some_and(|t| t.elapsed() < FAILED_REPLICA_PAUSE);
+        let pick = |failed: bool| -> Vec<String> {
+            self.replicas
+                .iter()
+                .filter(|(_, r)| r.matches != Some(false) && recent(r) == failed)
+                .map(|(id, _)| id.clone())
+                .collect()
+        };
+        let (usable, failed) = (pick(false), pick(true));
+        let mut order = Vec::with_capacity(usable.len() + failed.len());
+        if !usable.is_empty() {
+            let start = self.next % usable.len();
+            self.next = self.next.wrapping_add(1);
+            order.extend(usable[start..].iter().chain(&usable[..start]).cloned());
         }
-        let start = self.next % usable.len();
-        self.next = self.next.wrapping_add(1);
-        usable[start..].iter().chain(&usable[..start]).cloned().collect()
+        order.extend(failed);
+        order
     }
 }
 
@@ -769,7 +773,7 @@ impl RemotePlugin {
         let request_id = self.next_request.fetch_add(1, Ordering::Relaxed);
         let payload = wire::encode_request(request_id, frame, prompts)
             .map_err(|e| GroundingError::BadFrame { plugin: NAME.into(), reason: e.to_string() })?;
-        let order = self.pool.lock().map(|mut p| p.order()).unwrap_or_default();
+        let (order, known) = self.pool.lock().map(|mut p| (p.order(), !p.replicas.is_empty())).unwrap_or_default();
         let (mut tried, mut lost) = (0, None);
         for id in order {
             if !self.replica_matches(&id) {
@@ -806,6 +810,10 @@ impl RemotePlugin {
         }
         if let Some(e) = lost {
             return Err(e);
+        }
+        if known {
+            // Replicas are up, but none serves the pool's model.
+            return Err(backend(RemoteError::NoServer { key: self.keys.base.clone(), timeout_ms: 0 }));
         }
         // No replica token seen: whoever serves the shared key answers.
         let matching = self.querier.matching_status().wait().map_err(|e| backend(zerr("matching status")(e)))?;

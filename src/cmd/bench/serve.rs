@@ -49,7 +49,8 @@ pub struct ServeBenchArgs {
     /// Longest the first query of a batch waits for more, in ms.
     #[arg(long, default_value_t = 10)]
     pub wait_ms: u64,
-    /// Queries a second per planner (0: each planner asks again as soon as answered).
+    /// Queries a second per planner, the planners out of step with one another (0: each
+    /// planner asks again as soon as answered).
     #[arg(long, default_value_t = 0.0)]
     pub rate: f64,
     /// Timed queries per planner and case.
@@ -454,7 +455,8 @@ fn run_case(setup: &Setup, args: &ServeBenchArgs, planners: usize, replicas: usi
                     let mut latencies = Vec::with_capacity(frames.len());
                     for (q, frame) in frames.iter().enumerate() {
                         if let Some(period) = period {
-                            let due = start + period * q as u32;
+                            // Cells are not in step: planner p keeps its own phase.
+                            let due = start + period.mul_f64(q as f64 + p as f64 / planners as f64);
                             std::thread::sleep(due.saturating_duration_since(Instant::now()));
                         }
                         let t = Instant::now();
