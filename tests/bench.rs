@@ -95,6 +95,16 @@ fn bench_task_runs_the_seed_range_it_is_given() {
     assert!(!dir.path().join("runs/tie-1").exists());
     let record = std::fs::read_to_string(dir.path().join("runs/tie-101/record.jsonl")).unwrap();
     assert!(record.contains("\"seed\":101"), "the record names its seed");
+    // The grid picture: one row (the tie), the run's first and last frames side by side.
+    let grid = image::open(dir.path().join("grid.jpg")).expect("bench task writes grid.jpg").to_rgb8();
+    let first = image::open(dir.path().join("runs/tie-101/frames/0/rgb.png")).unwrap();
+    let side = first.width().max(first.height()).min(200);
+    assert!(grid.width() >= 2 * side * first.width() / first.width().max(first.height()), "{}", grid.width());
+    assert!(grid.height() <= side + 4, "one row: {}", grid.height());
+    // The bar under the last frame says whether the goal was reached.
+    let reached = s["categories"]["tie"]["succeeded"].as_u64() == Some(1);
+    let bar = grid.get_pixel(grid.width() - 2, side * first.height() / first.width().max(first.height()) - 2);
+    assert_eq!(bar[1] > bar[0], reached, "bar {bar:?} for a run that reached its goal: {reached}");
     let zero = agdo(&["bench", "task", "--first-seed", "0", "--out", dir.path().to_str().unwrap()]);
     assert!(!zero.status.success() && text(&zero).1.contains("--first-seed"), "{:?}", text(&zero));
 }

@@ -44,6 +44,9 @@ pub type ConfirmFn = Box<dyn FnMut(&str, &std::path::Path, &str) -> Confirmation
 /// longest drag (m).
 const DRAG_MARGIN: f64 = 0.06;
 const MAX_DRAG: f64 = 0.15;
+/// How far a fold may end short of its target, towards where the cloth was taken (m): within
+/// the shift the assignment allows a region.
+const PLACE_INSET: f64 = 0.03;
 /// How far past the object's trailing edge a pull draws it, and the longest pull (m).
 const PULL_MARGIN: f64 = 0.03;
 const MAX_PULL: f64 = 0.3;
@@ -497,7 +500,9 @@ impl<'a> OrganizeExecutor<'a> {
                     .iter()
                     .filter_map(|(a, g)| {
                         let h = held.get(a)?;
-                        let target = [g.point_world[0], g.point_world[1], g.surface];
+                        let (dx, dy) = (h.grasped_world[0] - g.point_world[0], h.grasped_world[1] - g.point_world[1]);
+                        let k = (m.place_inset / dx.hypot(dy).max(1e-9)).min(0.5);
+                        let target = [g.point_world[0] + k * dx, g.point_world[1] + k * dy, g.surface];
                         Some((*a, *self.tcp.get(*a), h.grasped_world, target, h.yaw))
                     })
                     .collect();
@@ -714,13 +719,13 @@ impl StepExecutor for OrganizeExecutor<'_> {
         } else {
             vec![vec![]]
         };
-        let tries: Vec<(Vec<Arm>, f64)> =
+        let tries: Vec<(Vec<Arm>, (f64, f64))> =
             arcs.iter().flat_map(|&a| flips.iter().map(move |f| (f.clone(), a))).collect();
         let mut built = Err(String::new());
         let mut used_yaws = BTreeMap::new();
-        let mut used_arc = 1.0;
-        for (flip, arc) in tries {
-            let m = MotionParams { arc_height: arc, ..self.motion.clone() };
+        let mut used_motion = (1.0, 0.0);
+        for (flip, motion) in tries {
+            let m = MotionParams { arc_height: motion.0, place_inset: motion.1, ..self.motion.clone() };
             let yaws: BTreeMap<Arm, f64> = plan
                 .grasps
                 .iter()
@@ -739,7 +744,7 @@ impl StepExecutor for OrganizeExecutor<'_> {
                 Ok(b) => {
                     built = Ok(b);
                     used_yaws = yaws;
-                    used_arc = arc;
+                    used_motion = motion;
                     break;
                 }
                 Err(e) if first => built = Err(e),
@@ -808,7 +813,7 @@ impl StepExecutor for OrganizeExecutor<'_> {
                 "overlay": overlay, "grasps": grasps_json, "candidates": candidates,
                 "solver_status": plan.status, "solution": plan.solution, "grasp_check": check,
                 "yaw": used_yaws.iter().map(|(a, y)| (a.to_string(), *y)).collect::<BTreeMap<_, _>>(),
-                "arc_height": used_arc,
+                "arc_height": used_motion.0, "place_inset": used_motion.1,
                 "commands": commands, "dry_run": self.link.is_none(),
                 "timings_ms": {"grasp_plan": plan_ms, "motion": sha_ms(t_exec), "grasp": plan.timings_ms},
             }),
@@ -912,13 +917,22 @@ fn check_stages(envelope: &SafetyEnvelope, stages: Vec<Stage>, link: Option<&Rob
     Ok(())
 }
 
-/// The wrist turns and fold heights a step may use: a grasp may turn the hand by half a turn
+/// The wrist turns and fold motions a step may use: a grasp may turn the hand by half a turn
 /// (the fingers are symmetric; held cloth keeps the turn it was taken with), a fold the
-/// wrist cannot follow over a full half circle may over a flatter arc.
-fn variants(action: StepAction) -> (bool, &'static [f64]) {
+/// wrist cannot follow over a full half circle may over a flatter arc, and a fold whose
+/// target lies next to the arm's base may end [`PLACE_INSET`] short of it.
+fn variants(action: StepAction) -> (bool, &'static [(f64, f64)]) {
     let takes_cloth = matches!(action, StepAction::Grasp | StepAction::Pull | StepAction::Roll);
-    let folds = matches!(action, StepAction::Place | StepAction::Roll);
-    (takes_cloth, if folds { &[1.0, 0.75, 0.55] } else { &[1.0] })
+    // (arc height, place inset): the full arc first, flatter ones, then the same ending a
+    // little short of the target (within the region the solver may shift it by).
+    let motions: &'static [(f64, f64)] = match action {
+        StepAction::Place => {
+            &[(1.0, 0.0), (0.75, 0.0), (0.55, 0.0), (1.0, PLACE_INSET), (0.75, PLACE_INSET), (0.55, PLACE_INSET)]
+        }
+        StepAction::Roll => &[(1.0, 0.0), (0.75, 0.0), (0.55, 0.0)],
+        _ => &[(1.0, 0.0)],
+    };
+    (takes_cloth, motions)
 }
 
 /// The planner's check of each arm's whole motion from a candidate, before the assignment.
@@ -932,8 +946,8 @@ impl grasp::MotionCheck for StepMotionCheck<'_, '_> {
         let (takes_cloth, arcs) = variants(self.setting.ctx.step.action);
         let yaws: &[f64] = if takes_cloth { &[g.pose.yaw, flip_half_turn(g.pose.yaw)] } else { &[g.pose.yaw] };
         let mut first = None;
-        for &arc in arcs {
-            let m = MotionParams { arc_height: arc, ..self.exec.motion.clone() };
+        for &(arc, inset) in arcs {
+            let m = MotionParams { arc_height: arc, place_inset: inset, ..self.exec.motion.clone() };
             for &yaw in yaws {
                 let grips = BTreeMap::from([(arm, Grip { point_world: g.point_world, surface: surface_z, yaw })]);
                 match self

@@ -49,6 +49,10 @@ pub struct MotionParams {
     pub grasp_min_width: f64,
     /// Height of a fold's arc over its radius: 1 is a half circle.
     pub arc_height: f64,
+    /// How far a fold's target is drawn back towards where the cloth was taken (m): a fold
+    /// that ends at the edge of the arm's reach (next to its base) still ends within the
+    /// target's region, a little short.
+    pub place_inset: f64,
 }
 
 impl Default for MotionParams {
@@ -68,6 +72,7 @@ impl Default for MotionParams {
             park: None,
             grasp_min_width: 0.0006,
             arc_height: 1.0,
+            place_inset: 0.0,
         }
     }
 }

@@ -102,6 +102,59 @@ fn run_folder(category: &str, seed: u64, repetition: u32) -> PathBuf {
     Path::new(&parent).join(format!("{category}-{seed}"))
 }
 
+/// Columns of the grid picture: the runs of each category shown, before and after each.
+const GRID_RUNS: usize = 3;
+
+/// Each category's first runs before and after, a row per category: the run's first frame and
+/// its last (the scene at rest after the last motion), with a green bar under a run that reached
+/// its goal and a red one under a run that did not. `None` when no run kept frames.
+fn grid(out: &Path, runs: &[RunOutcome]) -> Option<image::RgbImage> {
+    use super::super::eval::{fit, side_by_side};
+    const SIDE: u32 = 200;
+    let frames = |dir: &Path| -> Option<(image::RgbImage, image::RgbImage)> {
+        let mut ids: Vec<u64> = std::fs::read_dir(dir.join("frames"))
+            .ok()?
+            .filter_map(|e| e.ok()?.file_name().to_str()?.parse().ok())
+            .collect();
+        ids.sort_unstable();
+        let load = |id: &u64| image::open(dir.join("frames").join(id.to_string()).join("rgb.png")).ok();
+        Some((fit(&load(ids.first()?)?.to_rgb8(), SIDE), fit(&load(ids.last()?)?.to_rgb8(), SIDE)))
+    };
+    let mut rows = Vec::new();
+    let mut categories: Vec<&str> = runs.iter().map(|r| r.category.as_str()).collect();
+    categories.dedup();
+    for c in categories {
+        let mut panels = Vec::new();
+        for r in runs.iter().filter(|r| r.category == c && r.repetition == 1).take(GRID_RUNS) {
+            let Some((before, mut after)) = frames(&out.join(run_folder(&r.category, r.seed, 1))) else { continue };
+            let colour = if r.success { image::Rgb([40, 170, 60]) } else { image::Rgb([200, 40, 40]) };
+            let (w, h) = after.dimensions();
+            for y in h.saturating_sub(8)..h {
+                for x in 0..w {
+                    after.put_pixel(x, y, colour);
+                }
+            }
+            panels.extend([before, after]);
+        }
+        if !panels.is_empty() {
+            rows.push(side_by_side(&panels));
+        }
+    }
+    if rows.is_empty() {
+        return None;
+    }
+    const GAP: u32 = 4;
+    let w = rows.iter().map(|r| r.width()).max().unwrap_or(1);
+    let h = rows.iter().map(|r| r.height() + GAP).sum::<u32>();
+    let mut img = image::RgbImage::from_pixel(w, h, image::Rgb([24, 24, 24]));
+    let mut y = 0i64;
+    for r in &rows {
+        image::imageops::overlay(&mut img, r, 0, y);
+        y += i64::from(r.height() + GAP);
+    }
+    Some(img)
+}
+
 /// The outcome of one run, read back from its record.
 #[derive(Debug, Clone)]
 struct RunOutcome {
@@ -472,6 +525,10 @@ pub fn run(args: TaskBenchArgs) -> Result<ExitCode> {
         .with_context(|| format!("writing {}", json_path.display()))?;
     let html_path = args.out.join("summary.html");
     std::fs::write(&html_path, html(&summary)).with_context(|| format!("writing {}", html_path.display()))?;
+    let grid_path = args.out.join("grid.jpg");
+    if let Some(grid) = grid(&args.out, &runs) {
+        grid.save(&grid_path).with_context(|| format!("writing {}", grid_path.display()))?;
+    }
     println!(
         "{:<18} {:>5} {:>9} {:>7} {:>6} {:>8} {:>7}  failures",
         "category", "runs", "succeeded", "steps", "cov", "robot s", "agree"
