@@ -243,7 +243,9 @@ fn bench_task_on_ray_survives_a_lost_node_and_matches_the_local_run() {
     assert_eq!(removed["event"], "removed", "{removed}");
     println!("removed the added node {:.1} s into the run of {lost_run}", t1.elapsed().as_secs_f64());
 
-    let deadline = Instant::now() + Duration::from_secs(150);
+    // A liveness bound, not a speed target: the two runs left share the head's one CPU, and a
+    // busy machine takes a minute or more for each.
+    let deadline = Instant::now() + Duration::from_secs(360);
     let status = loop {
         if let Some(s) = bench.0.try_wait().unwrap() {
             break s;

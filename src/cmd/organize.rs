@@ -15,10 +15,11 @@ use agdo_core::geometry::Calibration;
 use agdo_core::grasp::GraspParams;
 use agdo_core::planner::{FrameSource, Planner, RunOutcome, RunSummary};
 use agdo_core::record::RunRecorder;
-use agdo_core::{GroundingPlugin, PluginConfig, PrecisionChoice};
+use agdo_core::{Arm, GroundingPlugin, PluginConfig, PrecisionChoice};
 use agdo_robots::SafetyEnvelope;
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
+use nalgebra::Point3;
 use serde_json::json;
 use std::io::{BufRead, IsTerminal, Write};
 use std::path::{Path, PathBuf};
@@ -260,6 +261,15 @@ pub fn cell_limits(calibration: &Calibration) -> (SafetyEnvelope, GraspParams) {
         workspace_min: [0.05, -0.75, params.table_z - base_z - 0.011],
         ..SafetyEnvelope::default()
     };
+    // The assignment's workspace ends where the envelope lets the arms go forward (each base's
+    // limit along its own x axis, in the world), so the solver keeps a grasp on a far edge
+    // inside what the arms may do instead of picking a point the envelope then refuses.
+    let forward = Arm::BOTH
+        .iter()
+        .map(|&a| (calibration.world_from_base.get(a) * Point3::new(envelope.workspace_max[0], 0.0, 0.0)).x)
+        .fold(f64::INFINITY, f64::min);
+    let mut params = params;
+    params.workspace.max[0] = params.workspace.max[0].min(forward);
     (envelope, params)
 }
 

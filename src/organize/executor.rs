@@ -44,6 +44,9 @@ pub type ConfirmFn = Box<dyn FnMut(&str, &std::path::Path, &str) -> Confirmation
 /// longest drag (m).
 const DRAG_MARGIN: f64 = 0.06;
 const MAX_DRAG: f64 = 0.15;
+/// Where a drag takes the object, in from its near edge (m): the edge itself first, then
+/// farther in, where the edge lies too close to the arms' bases for the wrist.
+const DRAG_INSETS: [f64; 3] = [0.02, 0.08, 0.15];
 /// How far a fold may end short of its target, towards where the cloth was taken (m): within
 /// the shift the assignment allows a region.
 const PLACE_INSET: f64 = 0.03;
@@ -407,24 +410,26 @@ impl<'a> OrganizeExecutor<'a> {
         let mid = pts.iter().map(|p| p[1]).sum::<f64>() / pts.len() as f64;
         // The near edge: points within 3 cm of the nearest, split at the object's middle.
         let near: Vec<[f64; 2]> = pts.iter().copied().filter(|p| p[0] < min_x + 0.03).collect();
-        let pick = |left: bool| {
-            let side: Vec<&[f64; 2]> = near.iter().filter(|p| (p[1] >= mid) == left).collect();
-            let n = side.len().max(1) as f64;
-            let y = side.iter().map(|p| p[1]).sum::<f64>() / n;
-            // 2 cm in from the edge, so that the fingers close on cloth.
-            (!side.is_empty()).then_some([min_x + 0.02, y, table])
+        // Each hand `inset` in from the near edge, at its own side of the object.
+        let grips_at = |inset: f64| -> BTreeMap<Arm, [f64; 3]> {
+            let pick = |left: bool| {
+                let side: Vec<&[f64; 2]> = near.iter().filter(|p| (p[1] >= mid) == left).collect();
+                let n = side.len().max(1) as f64;
+                let y = side.iter().map(|p| p[1]).sum::<f64>() / n;
+                (!side.is_empty()).then_some([min_x + inset, y, table])
+            };
+            [(Arm::Left, pick(true)), (Arm::Right, pick(false))]
+                .into_iter()
+                .filter_map(|(a, p)| Some((a, p?)))
+                .collect()
         };
-        let grips: BTreeMap<Arm, [f64; 3]> = [(Arm::Left, pick(true)), (Arm::Right, pick(false))]
-            .into_iter()
-            .filter_map(|(a, p)| Some((a, p?)))
-            .collect();
-        if grips.is_empty() || max_x - min_x < 0.05 {
+        if grips_at(DRAG_INSETS[0]).is_empty() || max_x - min_x < 0.05 {
             return None;
         }
         let f = Frames { calibration: self.calibration };
         let m = self.motion.clone();
         // The hand closes across the drag or along it, whichever the wrist reaches.
-        let drag = |yaw: f64| {
+        let drag = |grips: &BTreeMap<Arm, [f64; 3]>, yaw: f64| {
             let takes: Vec<(Arm, [f64; 3], f64, f64)> =
                 grips.iter().map(|(a, p)| (*a, *p, table + 0.002, yaw)).collect();
             let mut stages = m.take(&f, &takes);
@@ -439,15 +444,26 @@ impl<'a> OrganizeExecutor<'a> {
         };
         let mut refused = String::new();
         let yaws = [0.0, FRAC_PI_2, -FRAC_PI_2, PI];
-        let Some(stages) =
-            yaws.into_iter().map(drag).find(|s| match check_stages(&self.envelope, s.clone(), self.link) {
-                Ok(()) => true,
-                Err(e) => {
-                    refused = e;
-                    false
+        // 2 cm in from the near edge, so that the fingers close on cloth; farther in where the
+        // near edge lies too close to the arms' bases for the wrist (within the object).
+        let tries = DRAG_INSETS
+            .iter()
+            .filter(|&&inset| inset == DRAG_INSETS[0] || inset < max_x - min_x - 0.03)
+            .flat_map(|&inset| yaws.iter().map(move |&yaw| (inset, yaw)));
+        let mut found = None;
+        for (inset, yaw) in tries {
+            let grips = grips_at(inset);
+            let stages = drag(&grips, yaw);
+            match check_stages(&self.envelope, stages.clone(), self.link) {
+                Ok(()) => {
+                    found = Some((grips, stages, inset));
+                    break;
                 }
-            })
-        else {
+                Err(e) if refused.is_empty() => refused = e,
+                Err(_) => {}
+            }
+        }
+        let Some((grips, stages, inset)) = found else {
             tracing::info!(reason = %refused, "no drag towards the arms is possible either");
             return None;
         };
@@ -461,7 +477,7 @@ impl<'a> OrganizeExecutor<'a> {
         let note = match self.run_batches(&id, records, batches, &checked) {
             Ok(_) => format!(
                 "recovery: nothing on the object was within the arms' motions; dragged it {distance:.2} m towards \
-                 the arms by its near edge ({arms})"
+                 the arms, taken {inset:.2} m in from its near edge ({arms})"
             ),
             Err(e) if e.detail.get("grasp_check").is_some() => {
                 // The drag's grasp missed: open, lift and park, and look again.

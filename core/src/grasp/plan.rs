@@ -200,6 +200,19 @@ pub struct GraspPlan {
     pub timings_ms: PlanTimings,
 }
 
+/// `p` moved into the workspace box across the table (x and y, 1 mm inside its faces) when that
+/// is at most `radius` away, else `p`: a candidate just beyond the workspace whose region
+/// reaches into it is checked where the solver can put its grasp.
+fn within_workspace(p: [f64; 3], radius: f64, w: &BoxSpec) -> [f64; 3] {
+    const INSIDE: f64 = 0.001;
+    let clamp = |v: f64, i: usize| {
+        let (lo, hi) = (w.min[i] + INSIDE, w.max[i] - INSIDE);
+        if lo <= hi { v.clamp(lo, hi) } else { v }
+    };
+    let q = [clamp(p[0], 0), clamp(p[1], 1), p[2]];
+    if (q[0] - p[0]).hypot(q[1] - p[1]) <= radius { q } else { p }
+}
+
 fn ms(since: Instant) -> f64 {
     round6(since.elapsed().as_secs_f64() * 1e3)
 }
@@ -349,7 +362,10 @@ pub fn plan_step(request: &GraspRequest) -> Result<GraspPlan, GraspError> {
     if let Some(check) = request.motion_check {
         for (c, cand) in candidates.iter().enumerate() {
             for &arm in acting_arms(request.arms) {
-                let Some((record_index, grasp)) = grasp_at(arm, c, cand.point) else { continue };
+                // Where the solver may put the grasp: the candidate, or the nearest point of its
+                // region inside the workspace when it lies just beyond it.
+                let at = within_workspace(cand.point, cand.radius, &params.workspace);
+                let Some((record_index, grasp)) = grasp_at(arm, c, at) else { continue };
                 let surface = records[record_index].point_world.map(|p| p[2]).unwrap_or(cand.point[2]);
                 if let Err(reason) = check.check(arm, &grasp, surface) {
                     tracing::debug!(candidate = c, %arm, %reason, "candidate out of the arm's motion");
