@@ -131,14 +131,27 @@ pub fn fit(photo: &RgbImage, max_side: u32) -> RgbImage {
 
 /// Panels side by side with a 4-pixel dark gap.
 pub fn side_by_side(panels: &[RgbImage]) -> RgbImage {
+    tile(panels, true)
+}
+
+/// Panels one above the other with a 4-pixel dark gap.
+pub fn stacked(panels: &[RgbImage]) -> RgbImage {
+    tile(panels, false)
+}
+
+fn tile(panels: &[RgbImage], across: bool) -> RgbImage {
     const GAP: u32 = 4;
-    let h = panels.iter().map(|p| p.height()).max().unwrap_or(1);
-    let w = panels.iter().map(|p| p.width()).sum::<u32>() + GAP * panels.len().saturating_sub(1) as u32;
-    let mut out = RgbImage::from_pixel(w.max(1), h, image::Rgb([24, 24, 24]));
-    let mut x = 0i64;
-    for p in panels {
-        image::imageops::overlay(&mut out, p, x, 0);
-        x += i64::from(p.width() + GAP);
+    let gaps = GAP * panels.len().saturating_sub(1) as u32;
+    let (along, other): (Vec<u32>, Vec<u32>) =
+        panels.iter().map(|p| if across { (p.width(), p.height()) } else { (p.height(), p.width()) }).unzip();
+    let (length, thickness) = (along.iter().sum::<u32>() + gaps, other.iter().copied().max().unwrap_or(1));
+    let (w, h) = if across { (length, thickness) } else { (thickness, length) };
+    let mut out = RgbImage::from_pixel(w.max(1), h.max(1), image::Rgb([24, 24, 24]));
+    let mut at = 0i64;
+    for (p, n) in panels.iter().zip(along) {
+        let (x, y) = if across { (at, 0) } else { (0, at) };
+        image::imageops::overlay(&mut out, p, x, y);
+        at += i64::from(n + GAP);
     }
     out
 }

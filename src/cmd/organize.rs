@@ -248,7 +248,7 @@ pub fn cell_limits(calibration: &Calibration) -> (SafetyEnvelope, GraspParams) {
     // Regions of 16 heatmap pixels (at most 3 cm): a grasp or a placement may sit that far
     // from the peak, room the refinement uses to keep the grippers apart and in reach.
     // Two Franka Hands turned across the cloth fit 0.12 m apart.
-    let params = GraspParams {
+    let mut params = GraspParams {
         table_z: calibration.cell.table_z,
         table_clearance: 0.004,
         region_radius_px: 16.0,
@@ -268,7 +268,6 @@ pub fn cell_limits(calibration: &Calibration) -> (SafetyEnvelope, GraspParams) {
         .iter()
         .map(|&a| (calibration.world_from_base.get(a) * Point3::new(envelope.workspace_max[0], 0.0, 0.0)).x)
         .fold(f64::INFINITY, f64::min);
-    let mut params = params;
     params.workspace.max[0] = params.workspace.max[0].min(forward);
     (envelope, params)
 }

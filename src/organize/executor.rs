@@ -410,22 +410,22 @@ impl<'a> OrganizeExecutor<'a> {
         let mid = pts.iter().map(|p| p[1]).sum::<f64>() / pts.len() as f64;
         // The near edge: points within 3 cm of the nearest, split at the object's middle.
         let near: Vec<[f64; 2]> = pts.iter().copied().filter(|p| p[0] < min_x + 0.03).collect();
-        // Each hand `inset` in from the near edge, at its own side of the object.
-        let grips_at = |inset: f64| -> BTreeMap<Arm, [f64; 3]> {
-            let pick = |left: bool| {
-                let side: Vec<&[f64; 2]> = near.iter().filter(|p| (p[1] >= mid) == left).collect();
-                let n = side.len().max(1) as f64;
-                let y = side.iter().map(|p| p[1]).sum::<f64>() / n;
-                (!side.is_empty()).then_some([min_x + inset, y, table])
-            };
-            [(Arm::Left, pick(true)), (Arm::Right, pick(false))]
-                .into_iter()
-                .filter_map(|(a, p)| Some((a, p?)))
-                .collect()
+        // Each hand at its own side of the object: the mean y of that half of the edge.
+        let side_y = |left: bool| {
+            let side: Vec<f64> = near.iter().filter(|p| (p[1] >= mid) == left).map(|p| p[1]).collect();
+            (!side.is_empty()).then(|| side.iter().sum::<f64>() / side.len() as f64)
         };
-        if grips_at(DRAG_INSETS[0]).is_empty() || max_x - min_x < 0.05 {
+        let sides: Vec<(Arm, f64)> = [(Arm::Left, side_y(true)), (Arm::Right, side_y(false))]
+            .into_iter()
+            .filter_map(|(a, y)| Some((a, y?)))
+            .collect();
+        if sides.is_empty() || max_x - min_x < 0.05 {
             return None;
         }
+        // Each hand `inset` in from the near edge.
+        let grips_at = |inset: f64| -> BTreeMap<Arm, [f64; 3]> {
+            sides.iter().map(|&(a, y)| (a, [min_x + inset, y, table])).collect()
+        };
         let f = Frames { calibration: self.calibration };
         let m = self.motion.clone();
         // The hand closes across the drag or along it, whichever the wrist reaches.

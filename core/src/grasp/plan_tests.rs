@@ -264,33 +264,31 @@ impl super::MotionCheck for RefuseBeyond {
 #[test]
 fn a_candidate_just_beyond_the_workspace_is_checked_and_grasped_inside_it() {
     let calibration = parse_calibration(CALIBRATION, "test").unwrap();
-    let mut params = GraspParams::default();
     let (heat, frame) = (two_blobs(), frame(|_, _| 0.88));
+    let params = GraspParams::default();
     let free = plan_step(&request(Arms::Either, &heat, &frame, &calibration, &params)).unwrap();
     let (point, radius) = (free.problem.candidates[0].point, free.problem.candidates[0].radius);
+    // The workspace ends at `x_max`, and the motion check refuses what lies beyond it.
+    let plan_within = |x_max: f64| {
+        let mut params = GraspParams::default();
+        params.workspace.max[0] = x_max;
+        let check = RefuseBeyond { x_max };
+        plan_step(&GraspRequest {
+            motion_check: Some(&check),
+            ..request(Arms::Either, &heat, &frame, &calibration, &params)
+        })
+        .unwrap()
+    };
     // The workspace ends a third of the region short of the candidate: its region still
     // reaches into it.
     let x_max = point[0] - radius / 3.0;
-    params.workspace.max[0] = x_max;
-    let check = RefuseBeyond { x_max };
-    let plan = plan_step(&GraspRequest {
-        motion_check: Some(&check),
-        ..request(Arms::Either, &heat, &frame, &calibration, &params)
-    })
-    .unwrap();
+    let plan = plan_within(x_max);
     assert_eq!(plan.status, AssignStatus::Solved, "{:#?}", plan.solution);
     assert!(plan.candidates[0].unreachable.is_empty(), "{:?}", plan.candidates[0]);
     let g = plan.grasps.values().next().unwrap();
     assert!(g.point_world[0] <= x_max + 1e-6, "grasp at x {} beyond {x_max}", g.point_world[0]);
     assert!(g.point_world[0] > point[0] - radius, "the grasp stays in the candidate's region");
     // A workspace that ends beyond the region's reach leaves the candidate out of the motion.
-    let x_max = point[0] - 1.5 * radius;
-    params.workspace.max[0] = x_max;
-    let check = RefuseBeyond { x_max };
-    let plan = plan_step(&GraspRequest {
-        motion_check: Some(&check),
-        ..request(Arms::Either, &heat, &frame, &calibration, &params)
-    })
-    .unwrap();
+    let plan = plan_within(point[0] - 1.5 * radius);
     assert!(!plan.candidates[0].unreachable.is_empty(), "{:?}", plan.candidates[0]);
 }

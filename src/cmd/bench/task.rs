@@ -109,7 +109,7 @@ const GRID_RUNS: usize = 3;
 /// its last (the scene at rest after the last motion), with a green bar under a run that reached
 /// its goal and a red one under a run that did not. `None` when no run kept frames.
 fn grid(out: &Path, runs: &[RunOutcome]) -> Option<image::RgbImage> {
-    use super::super::eval::{fit, side_by_side};
+    use super::super::eval::{fit, side_by_side, stacked};
     const SIDE: u32 = 200;
     let frames = |dir: &Path| -> Option<(image::RgbImage, image::RgbImage)> {
         let mut ids: Vec<u64> = std::fs::read_dir(dir.join("frames"))
@@ -140,19 +140,7 @@ fn grid(out: &Path, runs: &[RunOutcome]) -> Option<image::RgbImage> {
             rows.push(side_by_side(&panels));
         }
     }
-    if rows.is_empty() {
-        return None;
-    }
-    const GAP: u32 = 4;
-    let w = rows.iter().map(|r| r.width()).max().unwrap_or(1);
-    let h = rows.iter().map(|r| r.height() + GAP).sum::<u32>();
-    let mut img = image::RgbImage::from_pixel(w, h, image::Rgb([24, 24, 24]));
-    let mut y = 0i64;
-    for r in &rows {
-        image::imageops::overlay(&mut img, r, 0, y);
-        y += i64::from(r.height() + GAP);
-    }
-    Some(img)
+    (!rows.is_empty()).then(|| stacked(&rows))
 }
 
 /// The outcome of one run, read back from its record.
