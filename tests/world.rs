@@ -196,6 +196,18 @@ fn a_missed_grasp_is_caught_before_any_place_then_retried_then_the_alternative_r
 }
 
 #[test]
+fn world_unit_tests_pass() {
+    let out = std::process::Command::new(crate::common::python())
+        .args(["-m", "unittest", "discover", "-s", "tests", "-t", "."])
+        .current_dir(repo("robots/world"))
+        .output()
+        .expect("run python");
+    let text = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "world unit tests failed:\n{text}");
+    assert!(text.contains("OK"), "{text}");
+}
+
+#[test]
 fn the_world_refuses_a_bad_scene_with_its_reason() {
     let dir = tempfile::tempdir().unwrap();
     std::fs::write(dir.path().join("scene.json"), r#"{"schema": "agdo.world-scene/0"}"#).unwrap();

@@ -425,11 +425,22 @@ impl ArmClient {
                 }
                 continue;
             };
-            let sample = reply.into_result().map_err(|e| ClientError::ReplyError {
-                arm: self.arm,
-                id: command.command_id.clone(),
-                reason: e.payload().try_to_string().map(|s| s.to_string()).unwrap_or_default(),
-            })?;
+            let sample = match reply.into_result() {
+                Ok(sample) => sample,
+                // The driver took longer than the query may last (a busy machine): no answer yet,
+                // so ask again under the same id, which the driver recognises and answers once.
+                Err(e) if plane::is_zenoh_timeout(&e) => {
+                    tracing::warn!(attempt, "the command query timed out");
+                    continue;
+                }
+                Err(e) => {
+                    return Err(ClientError::ReplyError {
+                        arm: self.arm,
+                        id: command.command_id.clone(),
+                        reason: e.payload().try_to_string().map(|s| s.to_string()).unwrap_or_default(),
+                    });
+                }
+            };
             let answer: CommandReply = plane::decode(sample.payload(), Some(sample.encoding()))?;
             if !answer.accepted {
                 return Err(ClientError::Rejected {

@@ -543,6 +543,12 @@ pub fn decode_json<M: PlaneMessage>(bytes: &[u8]) -> Result<M, PlaneError> {
     serde_json::from_slice(bytes).map_err(|source| PlaneError::Json { what: M::WHAT, source })
 }
 
+/// Zenoh ends a query that ran out of time with an error reply of its own, whose payload is
+/// `Timeout` (no node of this project answers an error with that word alone).
+pub(crate) fn is_zenoh_timeout(error: &zenoh::query::ReplyError) -> bool {
+    error.payload().to_bytes().as_ref() == b"Timeout"
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -605,10 +605,10 @@ enum Failure {
     Final(GroundingError),
 }
 
-/// Zenoh ends a query that ran out of time with an error reply of its own: `Timeout`, in
-/// `zenoh/string` from the local session or the default encoding from a router.
+/// Zenoh's own timeout reply (in `zenoh/string` from the local session or the default
+/// encoding from a router), never one of the service's error answers.
 fn is_zenoh_timeout(error: &zenoh::query::ReplyError) -> bool {
-    *error.encoding() != wire::error_encoding() && error.payload().to_bytes().as_ref() == b"Timeout"
+    *error.encoding() != wire::error_encoding() && crate::plane::is_zenoh_timeout(error)
 }
 
 /// Wait until `querier` matches a queryable, or `deadline`.

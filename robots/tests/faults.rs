@@ -137,6 +137,32 @@ fn dropped_reply_is_retried_and_executes_once() {
     });
 }
 
+/// A reply later than the query may last (a driver slowed by a busy machine): Zenoh ends the
+/// query with its own `Timeout` error, and the client asks again under the same id.
+#[test]
+fn reply_later_than_the_query_lasts_is_asked_again_and_executes_once() {
+    run(Duration::from_secs(120), async {
+        let options = ClientOptions { reply_timeout: Duration::from_millis(400), ..ClientOptions::default() };
+        let (_pair, rig, client) = rig(8.0, options).await;
+        let left = client.arm(Arm::Left);
+        let mut times = Vec::new();
+        for trial in 0..trials() {
+            rig.inject(Arm::Left, Fault::DelayNextReply(Duration::from_millis(900)));
+            let command = left.command(move_to(target(trial, Arm::Left), 0.3), Duration::from_secs(10));
+            let id = command.command_id.clone();
+            let sent = client.commands_sent();
+            let started = Instant::now();
+            let ticket = left.send(command).await.unwrap();
+            times.push(started.elapsed());
+            left.outcome(&ticket).await.unwrap();
+            assert_eq!(client.commands_sent() - sent, 2, "one resend with the same id");
+            assert_eq!(rig.executions(Arm::Left, &id), 1, "executed once");
+        }
+        report("reply_timed_out", "send to accepted, through one resend", times);
+        rig.shutdown().await;
+    });
+}
+
 #[test]
 fn reply_delayed_past_the_deadline_ends_in_the_drivers_abort() {
     run(Duration::from_secs(120), async {

@@ -19,6 +19,7 @@ import numpy as np
 import zenoh
 
 from . import mapping, plane
+from .kinematics import matrix_pose
 from .safety import Envelope, Refusal
 
 log = logging.getLogger("agdo_fr3_driver")
@@ -158,7 +159,7 @@ class ArmDriver:
                 self.start_motion(mapping.motion(self.franky, cmd, targets, self.fired))
                 self.motion_cmd = cmd
             elif kind == "gripper_grasp" and self.world_grasp is not None:
-                self.gripper_future = self._grasp_in_world(cmd["action"])
+                self.gripper_future = self._grasp_in_world(cmd["action"], matrix_pose(tcp)["position"])
                 self.gripper_cmd = cmd
             else:
                 self.gripper_future = mapping.gripper_call(self.gripper, cmd["action"])
@@ -169,17 +170,18 @@ class ArmDriver:
         self.publish(cid, "executing")
         return plane.reply(cid, self.arm, True, last_status="accepted")
 
-    def _grasp_in_world(self, action):
+    def _grasp_in_world(self, action, tcp_position):
         """A simulator whose fingers meet no cloth (franky-sim beside the simulated cell): ask
         the cell's world what lies between the fingers, then close to that width, as a real
-        hand stops on the cloth it holds. Returns a future like franky's."""
+        hand stops on the cloth it holds. The query carries where the arm is now, so the world
+        closes the hand only once its mirror of the arm has caught up with that pose, however
+        late the state samples reach it. Returns a future like franky's."""
         future = _Pending()
 
         def work():
             try:
-                replies = self.session.get(
-                    f"{self.world_grasp}/{self.arm}", payload=json.dumps({"opening": self.gripper_seen[0]}), timeout=120.0
-                )
+                ask = {"opening": self.gripper_seen[0], "tcp_position": tcp_position}
+                replies = self.session.get(f"{self.world_grasp}/{self.arm}", payload=json.dumps(ask), timeout=120.0)
                 answer = None
                 for reply in replies:
                     if reply.ok is not None:
@@ -271,8 +273,6 @@ class ArmDriver:
             log.error("%s: stop failed: %s", self.arm, e)
 
     def state_message(self, q, tcp, state):
-        from .kinematics import matrix_pose
-
         # The gripper is read only while it runs no command: a read racing an in-flight
         # command on the same connection can swallow the command's answer.
         if self.gripper_cmd is None:

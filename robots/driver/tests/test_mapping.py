@@ -355,6 +355,25 @@ class DriverTests(unittest.TestCase):
         self.wait_for(lambda: "aborted" in self.statuses("gg"))
         self.assertEqual(self.gripper.calls, [("move", 0.05, 0.1), ("grasp", 0.02, 0.1, 20, 0.005, 0.005)])
 
+    def test_a_grasp_in_the_world_says_where_the_arm_is_and_closes_to_what_it_caught(self):
+        asked = []
+
+        def get(key, payload, timeout):
+            asked.append((key, json.loads(payload)))
+            ok = types.SimpleNamespace(payload=types.SimpleNamespace(to_bytes=lambda: b'{"width": 0.004}'))
+            return [types.SimpleNamespace(ok=ok)]
+
+        self.session.get = get
+        self.driver.world_grasp = "agdo/t/world/grasp"
+        self.driver.tick()  # the hand's opening is read
+        self.driver.on_command(command({"type": "gripper_grasp", "width": 0.0, "speed": 0.1, "force": 20}, cid="w"))
+        self.wait_for(lambda: "succeeded" in self.statuses("w"))
+        key, ask = asked[0]
+        self.assertEqual(key, "agdo/t/world/grasp/left")
+        np.testing.assert_allclose(ask["tcp_position"], kinematics.forward(self.robot.q)[:3, 3])
+        self.assertEqual(ask["opening"], 0.08)
+        self.assertEqual(self.gripper.calls, [("move", 0.004, 0.1)])
+
 
 if __name__ == "__main__":
     unittest.main()

@@ -95,6 +95,8 @@ pub enum Fault {
     ReflexMidMotion(f64),
     /// Hold every reply this long before sending it.
     DelayReplies(Duration),
+    /// Hold the next reply this long before sending it (later ones go at once).
+    DelayNextReply(Duration),
     /// Execute the next command but lose its reply.
     DropNextReply,
     /// Send every reply of the next command twice.
@@ -198,6 +200,7 @@ struct FaultPlan {
     refuse_next: Option<String>,
     reflex_at: Option<f64>,
     reply_delay: Option<Duration>,
+    next_reply_delay: Option<Duration>,
     drop_next_reply: bool,
     duplicate_next_reply: bool,
     reorder_next_status: bool,
@@ -263,6 +266,7 @@ impl SimRig {
                 Fault::RefuseNext(reason) => plan.refuse_next = Some(reason),
                 Fault::ReflexMidMotion(at) => plan.reflex_at = Some(at.clamp(0.0, 1.0)),
                 Fault::DelayReplies(d) => plan.reply_delay = Some(d),
+                Fault::DelayNextReply(d) => plan.next_reply_delay = Some(d),
                 Fault::DropNextReply => plan.drop_next_reply = true,
                 Fault::DuplicateNextReply => plan.duplicate_next_reply = true,
                 Fault::ReorderNextStatus => plan.reorder_next_status = true,
@@ -490,7 +494,7 @@ impl ArmTask {
             tracing::warn!(arm = %self.arm, id = %reply.command_id, "sending the reply twice (injected fault)");
             let _ = query.reply(key.clone(), payload.clone()).encoding(encoding.clone()).await;
         }
-        match self.plan(|p| p.reply_delay).flatten() {
+        match self.plan(|p| p.next_reply_delay.take().or(p.reply_delay)).flatten() {
             Some(delay) => {
                 tokio::spawn(async move {
                     tokio::time::sleep(delay).await;

@@ -54,6 +54,9 @@ ARMS = scene_mod.ARMS
 # An arm whose reported pose has not changed for this long (on the world's clock: wall time,
 # or simulated time in lockstep) is still.
 STILL_AFTER_S = 0.3
+# A hand asked to close where the arm says it is waits until its mirror is this close to that
+# pose (the arm's own jitter at rest is far below).
+CAUGHT_UP_M = 0.002
 # Cloth held by a hand sways and may never come to rest the way cloth on the table does; it
 # counts as settled below this many times `settle_speed` (0.1 m/s: 3 mm in a 30 ms exposure).
 HELD_SETTLE_FACTOR = 10.0
@@ -129,6 +132,18 @@ class Gripper:
         if self.latest is None:
             return True
         return self.clock() - self.last_change >= STILL_AFTER_S
+
+    def reached(self, tcp_base_pos) -> bool:
+        """Whether the newest reported pose is within `CAUGHT_UP_M` of `tcp_base_pos` (the
+        TCP in the arm's base frame, as the arm says it is now)."""
+        if self.latest is None:
+            return False
+        return bool(np.linalg.norm(self.latest[0] - (self.base + np.asarray(tcp_base_pos, dtype=float))) <= CAUGHT_UP_M)
+
+    def ready_to_close(self, tcp_base_pos=None) -> bool:
+        """Still, and, if the arm said where it is, there: state samples may reach the world
+        late, and a hand closed where the mirror lags would catch what the arm never reached."""
+        return self.still() and (tcp_base_pos is None or self.reached(tcp_base_pos))
 
 
 class ClothWorld:

@@ -6,10 +6,11 @@ camera frames on the scene's camera key in the `agdo.rgbd/1` format of the RealS
 (`robots/camera/README.md`), each with its capture stamp and a `scene` block saying whether the
 cloth had settled and the arms were still when it was taken. It answers two queryables:
 
-- `<prefix>/<rig>/world/grasp/<arm>`: close that gripper in the world once the world has
-  caught up with the arm, and answer what it caught (`{"width": m, "vertices": n, "layers":
-  k}`): what a real hand's fingers would report, which the simulated arm's gripper takes as
-  the width it stops at;
+- `<prefix>/<rig>/world/grasp/<arm>` (`{"opening": m, "tcp_position": [x, y, z]}`, the TCP in
+  the arm's base frame when it asked): close that gripper in the world once the world's
+  mirror of the arm has reached that pose and is still, and answer what it caught
+  (`{"width": m, "vertices": n, "layers": k}`): what a real hand's fingers would report,
+  which the simulated arm's gripper takes as the width it stops at;
 - `<prefix>/<rig>/world/state`: the cloth's vertices now and when first settled, and the
   world's flags (for scoring and tests).
 
@@ -48,6 +49,8 @@ from . import scene as scene_mod
 log = logging.getLogger("agdo_world")
 RGBD_SCHEMA = "agdo.rgbd/1"
 STATE_SCHEMA = "fr3.state/1"
+# How long a grasp query waits for the world's mirror of the arm to be ready to close.
+CATCH_WAIT_S = 60.0
 
 
 def encode_frame(rgb, depth_mm, intrinsics, seq, stamp_ms, scene_state) -> bytes:
@@ -163,16 +166,25 @@ class WorldNode:
                 })
                 continue
             g = w.grippers[arm]
-            if not g.still() and time.monotonic() - since < 60.0:
-                keep.append((kind, arm, query, since))
-                continue
-            opening, force = None, None
+            payload = {}
             try:
                 payload = json.loads(query.payload.to_bytes()) if query.payload is not None else {}
-                opening, force = payload.get("opening"), payload.get("force")
             except ValueError:
                 pass
-            answer = w.catch(arm, opening, force)
+            if not isinstance(payload, dict):
+                payload = {}
+            # The arm's pose when it asked (in its base frame), if it said.
+            at = payload.get("tcp_position")
+            if not g.ready_to_close(at):
+                if time.monotonic() - since < CATCH_WAIT_S:
+                    keep.append((kind, arm, query, since))
+                    continue
+                if at is not None and not g.reached(at):
+                    reason = f"the world did not see the {arm} arm reach {at} within {CATCH_WAIT_S:.0f} s"
+                    log.warning("%s grasp: %s", arm, reason)
+                    self._reply(query, {"width": 0.0, "vertices": 0, "layers": 0, "reason": reason})
+                    continue
+            answer = w.catch(arm, payload.get("opening"), payload.get("force"))
             log.info("%s grasp: %s", arm, answer)
             self._reply(query, answer)
         with self.lock:
