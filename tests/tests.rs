@@ -20,3 +20,4 @@ mod site;
 mod strategies;
 mod train;
 mod world;
+mod world_data;

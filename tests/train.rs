@@ -2,17 +2,17 @@
 //! small synthetic data set lowers its loss and writes checkpoints that `agdo ground` and
 //! `agdo eval` load; a paused run resumed from its checkpoint ends with the same weights as an
 //! uninterrupted one; `--recipe fixed` trains DefoSEM and the Meta-Net while `published`
-//! leaves them alone; `agdo eval` JSON agrees with the metrics computed directly;
+//! leaves them alone, and `scratch` trains the backbones too on the many-shot split; `agdo eval` JSON agrees with the metrics computed directly;
 //! `agdo compare` of the heuristic against the trained model writes its report; and three
 //! training steps match the PyTorch reference trainer (`tools/reference/train_step.py`) on the
 //! same tiny weights and batch: the same losses and the same updated trainable weights.
 #![allow(clippy::unwrap_used)]
 
 use crate::common::{agdo, python, repo, text};
-use agdo_core::dataset::Dataset;
+use agdo_core::dataset::{Dataset, DatasetWriter};
 use agdo_core::synth::{SynthConfig, write_dataset};
 use agdo_core::vocab::AGDDO15_AFFORDANCES;
-use agdo_core::{Frame, GroundingPlugin, PluginConfig, Precision, PrecisionChoice, metrics};
+use agdo_core::{Frame, GroundingPlugin, Heatmap, PluginConfig, Precision, PrecisionChoice, metrics};
 use agdo_plugins::learned::LearnedPlugin;
 use agdo_plugins::models::weights::WeightFile;
 use agdo_plugins::models::{GroundingModel, ModelConfig, ModelKind};
@@ -263,9 +263,72 @@ fn fixed_recipe_trains_defosem_and_meta_net_and_published_does_not() {
         for name in frozen_upstream {
             match recipe {
                 Recipe::Published => assert_eq!(moved(name), 0.0, "published: {name} moved"),
-                Recipe::Fixed => assert!(moved(name) > 0.0, "fixed: {name} did not train"),
+                Recipe::Fixed | Recipe::Scratch => {
+                    assert!(moved(name) > 0.0, "{}: {name} did not train", recipe.name())
+                }
             }
         }
+    }
+}
+
+/// The scratch recipe (random weights): every variable trains, backbones included, on the
+/// many-shot split; a data set without one is refused naming the split.
+#[test]
+fn the_scratch_recipe_trains_the_backbones_on_the_many_shot_split() {
+    let f = fixture();
+    let dir = tempfile::tempdir().unwrap();
+    let names: Vec<String> = AGDDO15_AFFORDANCES.iter().map(|a| (*a).to_owned()).collect();
+    let model = GroundingModel::random(&ModelConfig::tiny(ModelKind::OsAgdo), &names, Device::Cpu, 23).unwrap();
+    let init_path = dir.path().join("init.safetensors");
+    model.save(&init_path).unwrap();
+    let opts = options(
+        f,
+        ModelKind::OsAgdo,
+        Init::Weights(init_path.clone()),
+        dir.path().join("none"),
+        2,
+        Some(Recipe::Scratch),
+    );
+    let err = train::train(&opts, |_| {}).unwrap_err().to_string();
+    assert!(err.contains("no many-shot") && err.contains("scratch"), "{err}");
+    // A copy of the data set whose one-shot examples are also its many-shot split.
+    let data = dir.path().join("data");
+    let source = Dataset::open(&f.data()).unwrap();
+    let writer = DatasetWriter::create(&data).unwrap();
+    for e in &source.one_shot {
+        let ex = e.load().unwrap();
+        writer.write_one_shot(&ex.category, &ex.rgb, &ex.heatmaps).unwrap();
+        writer.write_many_shot(&ex.category, "view_a", &ex.rgb, &ex.heatmaps).unwrap();
+    }
+    for t in &source.test {
+        let gt = t.load().unwrap();
+        let map = Heatmap::from_fn(gt.gt.width() as usize, gt.gt.height() as usize, |x, y| {
+            f32::from(gt.gt.get_pixel(x as u32, y as u32)[0]) / 255.0
+        });
+        writer.write_test(&t.affordance, &t.category, &t.name, &gt.rgb, &map).unwrap();
+    }
+    assert_eq!(Dataset::open(&data).unwrap().many_shot.len(), source.one_shot.len());
+    let mut opts = opts;
+    opts.data = data;
+    opts.out = dir.path().join("scratch");
+    let mut examples = 0;
+    let summary = train::train(&opts, |e| {
+        if let train::TrainEvent::Started { examples: n, .. } = e {
+            examples = n;
+        }
+    })
+    .unwrap();
+    assert_eq!(examples, source.one_shot.len());
+    let before = WeightFile::open(&init_path).unwrap();
+    let after = WeightFile::open(&summary.last_checkpoint).unwrap();
+    let moved = |name: &str| max_diff(&tensor_of(&before, name), &tensor_of(&after, name));
+    for name in [
+        "dino_model.blocks.0.attn.qkv.weight",
+        "aff_text_encoder.transformer.resblocks.0.mlp.c_fc.weight",
+        "sem.channel_att.0.weight",
+        "linear_cls.weight",
+    ] {
+        assert!(moved(name) > 0.0, "scratch: {name} did not train");
     }
 }
 

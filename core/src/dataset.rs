@@ -3,6 +3,8 @@
 //!
 //! Training: `one-shot-seen/<object>.jpg` with `one-shot-seen/<object>.npy`, a 15 x H x W
 //! array (0..255, one map per affordance in checkpoint channel order, zero where absent).
+//! Many-shot training (optional, e.g. from the simulated cell): `many-shot-seen/<object>/<name>.jpg`
+//! with `<name>.npy` of the same form.
 //! Test: `Seen/testset/egocentric/<affordance>/<object>/<name>.jpg` with
 //! `Seen/testset/GT/<affordance>/<object>/<name>.png` (8-bit grey, 0..255). Opening a data set
 //! checks that every file has its partner; loading an entry checks the channel count and that
@@ -14,6 +16,8 @@ use std::path::{Path, PathBuf};
 
 /// Folder of the one-shot training examples.
 pub const ONE_SHOT_DIR: &str = "one-shot-seen";
+/// Folder of the optional many-shot training examples, by object.
+pub const MANY_SHOT_DIR: &str = "many-shot-seen";
 /// Folder of the test images, by affordance and object.
 pub const TEST_IMAGE_DIR: &str = "Seen/testset/egocentric";
 /// Folder of the test ground truth, mirroring [`TEST_IMAGE_DIR`].
@@ -54,7 +58,7 @@ fn write_err(p: &Path, reason: impl ToString) -> DatasetError {
     DatasetError::Write { path: show(p), reason: reason.to_string() }
 }
 
-/// A one-shot training example on disk.
+/// A one-shot (or many-shot) training example on disk.
 #[derive(Debug, Clone, PartialEq)]
 pub struct OneShotEntry {
     pub category: Category,
@@ -95,6 +99,8 @@ pub struct TestSample {
 pub struct Dataset {
     pub root: PathBuf,
     pub one_shot: Vec<OneShotEntry>,
+    /// The many-shot examples, empty when the data set has no [`MANY_SHOT_DIR`].
+    pub many_shot: Vec<OneShotEntry>,
     pub test: Vec<TestEntry>,
 }
 
@@ -153,13 +159,23 @@ impl Dataset {
             }
         }
         confine_tree(root, root)?;
-        let one_shot = Self::scan_one_shot(&one_dir)?;
+        let one_shot = Self::scan_one_shot(&one_dir, None)?;
+        let many_dir = root.join(MANY_SHOT_DIR);
+        let mut many_shot = Vec::new();
+        if many_dir.is_dir() {
+            for obj_dir in sorted_entries(&many_dir)?.into_iter().filter(|p| p.is_dir()) {
+                let category = parse_category(&obj_dir, &dir_name(&obj_dir)?)?;
+                many_shot.extend(Self::scan_one_shot(&obj_dir, Some(&category))?);
+            }
+        }
         let test = Self::scan_test(&img_dir, &gt_dir)?;
-        tracing::debug!(one_shot = one_shot.len(), test = test.len(), "data set opened");
-        Ok(Self { root: root.to_owned(), one_shot, test })
+        tracing::debug!(one_shot = one_shot.len(), many_shot = many_shot.len(), test = test.len(), "data set opened");
+        Ok(Self { root: root.to_owned(), one_shot, many_shot, test })
     }
 
-    fn scan_one_shot(dir: &Path) -> Result<Vec<OneShotEntry>, DatasetError> {
+    /// The image and map pairs of a folder: named by their category (one-shot), or all of
+    /// `category` (a many-shot object folder).
+    fn scan_one_shot(dir: &Path, category: Option<&Category>) -> Result<Vec<OneShotEntry>, DatasetError> {
         let mut out = Vec::new();
         for p in sorted_entries(dir)? {
             let Some((stem, ext)) = stem_and_ext(&p) else { continue };
@@ -169,7 +185,11 @@ impl Dataset {
                     if !npy.is_file() {
                         return Err(DatasetError::MissingPair { path: show(&p), expected: show(&npy) });
                     }
-                    out.push(OneShotEntry { category: parse_category(&p, &stem)?, image: p, heatmaps: npy });
+                    let category = match category {
+                        Some(c) => c.clone(),
+                        None => parse_category(&p, &stem)?,
+                    };
+                    out.push(OneShotEntry { category, image: p, heatmaps: npy });
                 }
                 "npy" => {
                     let jpg = dir.join(format!("{stem}.jpg"));
@@ -383,29 +403,20 @@ impl DatasetWriter {
         rgb: &image::RgbImage,
         heatmaps: &[Heatmap],
     ) -> Result<(), DatasetError> {
-        let npy = self.root.join(ONE_SHOT_DIR).join(format!("{category}.npy"));
-        if heatmaps.len() != CHANNELS {
-            return Err(DatasetError::Channels {
-                path: show(&npy),
-                expected: CHANNELS,
-                shape: vec![heatmaps.len() as u64],
-            });
-        }
-        let jpg = self.root.join(ONE_SHOT_DIR).join(format!("{category}.jpg"));
-        for m in heatmaps {
-            if (m.width() as u32, m.height() as u32) != rgb.dimensions() {
-                return Err(DatasetError::SizeMismatch {
-                    path: show(&npy),
-                    map_w: m.width() as u32,
-                    map_h: m.height() as u32,
-                    image: show(&jpg),
-                    image_w: rgb.width(),
-                    image_h: rgb.height(),
-                });
-            }
-        }
-        save_jpeg(rgb, &jpg)?;
-        write_u8_stack(&npy, heatmaps).map_err(|e| write_err(&npy, e))
+        write_example(&self.root.join(ONE_SHOT_DIR), category.as_str(), rgb, heatmaps)
+    }
+
+    /// Write one many-shot example of a category, `many-shot-seen/<category>/<name>`.
+    pub fn write_many_shot(
+        &self,
+        category: &Category,
+        name: &str,
+        rgb: &image::RgbImage,
+        heatmaps: &[Heatmap],
+    ) -> Result<(), DatasetError> {
+        let dir = self.root.join(MANY_SHOT_DIR).join(category.as_str());
+        std::fs::create_dir_all(&dir).map_err(|e| write_err(&dir, e))?;
+        write_example(&dir, name, rgb, heatmaps)
     }
 
     /// Write one test image with the ground truth of one affordance.
@@ -438,6 +449,34 @@ impl DatasetWriter {
         save_jpeg(rgb, &jpg)?;
         heatmap_to_grey(gt).save(&png).map_err(|e| write_err(&png, e))
     }
+}
+
+/// Write a training example `<dir>/<name>.jpg` with its 15 maps `<dir>/<name>.npy` ([0, 1],
+/// stored as uint8 0..255).
+fn write_example(dir: &Path, name: &str, rgb: &image::RgbImage, heatmaps: &[Heatmap]) -> Result<(), DatasetError> {
+    let npy = dir.join(format!("{name}.npy"));
+    if heatmaps.len() != CHANNELS {
+        return Err(DatasetError::Channels {
+            path: show(&npy),
+            expected: CHANNELS,
+            shape: vec![heatmaps.len() as u64],
+        });
+    }
+    let jpg = dir.join(format!("{name}.jpg"));
+    for m in heatmaps {
+        if (m.width() as u32, m.height() as u32) != rgb.dimensions() {
+            return Err(DatasetError::SizeMismatch {
+                path: show(&npy),
+                map_w: m.width() as u32,
+                map_h: m.height() as u32,
+                image: show(&jpg),
+                image_w: rgb.width(),
+                image_h: rgb.height(),
+            });
+        }
+    }
+    save_jpeg(rgb, &jpg)?;
+    write_u8_stack(&npy, heatmaps).map_err(|e| write_err(&npy, e))
 }
 
 fn write_u8_stack(path: &Path, maps: &[Heatmap]) -> std::io::Result<()> {

@@ -91,6 +91,17 @@ pub struct SceneFlags {
     /// Why the world stopped simulating, if it did.
     #[serde(default)]
     pub error: Option<String>,
+    /// Every cloth vertex as rendered, world frame, tenths of a millimetre (the source of the
+    /// cell's ground truth, `agdo_core::world::labels`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cloth_vertices_dmm: Option<Vec<[i64; 3]>>,
+}
+
+impl SceneFlags {
+    /// The cloth's vertices as rendered, metres, if the world sent them.
+    pub fn cloth_vertices(&self) -> Option<Vec<[f64; 3]>> {
+        self.cloth_vertices_dmm.as_ref().map(|v| v.iter().map(|p| p.map(|c| c as f64 * 1e-4)).collect())
+    }
 }
 
 /// The Zenoh encoding of frame messages.

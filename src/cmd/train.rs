@@ -35,7 +35,9 @@ pub struct TrainArgs {
     /// Pause after this iteration (checkpoint written; continue with --resume).
     #[arg(long)]
     pub stop_at: Option<u64>,
-    /// published (the released code) or fixed (also DefoSEM and Meta-Net; no ground truth fed).
+    /// published (the released code), fixed (also DefoSEM and Meta-Net; no ground truth fed),
+    /// or scratch (for random weights: every variable, backbones included, on the many-shot
+    /// split of `agdo synth --world`).
     #[arg(long)]
     pub recipe: Option<Recipe>,
     /// Continue from a checkpoint of an earlier run (its recipe and seed are kept).
@@ -90,7 +92,7 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
             bar.reset_eta();
             bar.suspend(|| {
                 println!(
-                    "{} from iteration {start} of {total}: {trainable} trainable tensors ({parameters} values), {examples} one-shot examples",
+                    "{} from iteration {start} of {total}: {trainable} trainable tensors ({parameters} values), {examples} training examples",
                     kind.name()
                 )
             });

@@ -8,6 +8,7 @@
 
 use agdo_core::Frame;
 use agdo_core::planner::{Capture, FrameError, FrameRequest, FrameSource};
+use agdo_core::synth::world::CLOTH_FILE;
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -25,13 +26,24 @@ impl Keeper {
     }
 
     fn keep(&mut self, frame: &Frame) -> Result<(), FrameError> {
+        self.keep_with_cloth(frame, None)
+    }
+
+    /// Keep a frame and, from a simulated cell, where its cloth's vertices were when it was
+    /// rendered (`cloth.json`, world frame, metres: the source of the cell's ground truth).
+    fn keep_with_cloth(&mut self, frame: &Frame, cloth: Option<Vec<[f64; 3]>>) -> Result<(), FrameError> {
         let Some(dir) = &self.dir else { return Ok(()) };
         let content = (frame.rgb.clone(), frame.depth.as_ref().map(|d| d.data.clone()));
         if self.last.as_ref() == Some(&content) {
             return Ok(());
         }
         let d = dir.join("frames").join(frame.id.to_string());
-        frame.save_dir(&d).map_err(|e| FrameError(format!("saving frame to {}: {e}", d.display())))?;
+        let failed = |e: &dyn std::fmt::Display| FrameError(format!("saving frame to {}: {e}", d.display()));
+        frame.save_dir(&d).map_err(|e| failed(&e))?;
+        if let Some(vertices) = cloth {
+            let text = serde_json::to_string(&serde_json::json!({ "vertices": vertices })).map_err(|e| failed(&e))?;
+            std::fs::write(d.join(CLOTH_FILE), text).map_err(|e| failed(&e))?;
+        }
         self.last = Some(content);
         Ok(())
     }
@@ -164,6 +176,7 @@ impl FrameSource for CameraFrames {
         let fresh = agdo_robots::camera::Freshness { not_before_ms, dwell_ms };
         let (header, mut frame) =
             self.rt.block_on(self.subscriber.fresh_frame(fresh, timeout)).map_err(|e| FrameError(e.to_string()))?;
+        let cloth = header.scene.as_ref().and_then(|s| s.cloth_vertices());
         let header = Some(header);
         self.last = Some(Capture {
             stamp_ms: header.as_ref().map(|h| h.stamp_ms),
@@ -176,7 +189,7 @@ impl FrameSource for CameraFrames {
         if frame.depth.is_none() || frame.intrinsics.is_none() {
             return Err(FrameError("camera frame without depth or intrinsics".into()));
         }
-        self.keeper.keep(&frame)?;
+        self.keeper.keep_with_cloth(&frame, cloth)?;
         Ok(frame)
     }
 

@@ -13,6 +13,7 @@
 
 pub mod render;
 pub mod templates;
+pub mod world;
 
 use crate::dataset::{DatasetError, DatasetWriter};
 use crate::vocab::{AGDDO15_AFFORDANCES, AGDDO15_CATEGORIES};

@@ -6,11 +6,16 @@
 //! iterations keeping the best checkpoint by KLD, and resumable safetensors checkpoints
 //! (`checkpoint`) that `agdo ground` loads as they are.
 //!
-//! Two recipes: `published` trains the upstream trainable set only (DefoSEM and the Meta-Net
-//! keep their initialisation, because their names miss the list) and feeds the ground truth to
-//! DefoSEM at train time, as the released code does (the augmented maps in [0, 1], the same
-//! label / 255 the loss compares with); `fixed` trains DefoSEM and the Meta-Net too and feeds
-//! DefoSEM zeros, as at test time.
+//! Three recipes:
+//! - `published` trains the upstream trainable set only (DefoSEM and the Meta-Net keep their
+//!   initialisation, because their names miss the list) and feeds the ground truth to DefoSEM
+//!   at train time, as the released code does (the augmented maps in [0, 1], the same
+//!   label / 255 the loss compares with);
+//! - `fixed` trains DefoSEM and the Meta-Net too and feeds DefoSEM zeros, as at test time;
+//! - `scratch` is for random weights, where a frozen backbone has learned nothing to build on:
+//!   every variable trains (backbones included), DefoSEM gets zeros, and the examples are the
+//!   many-shot split (`many-shot-seen/`, e.g. from `agdo synth --world`), since one image per
+//!   category cannot teach a backbone to see.
 
 pub mod augment;
 pub mod checkpoint;
@@ -70,6 +75,8 @@ pub enum Recipe {
     Published,
     /// Also DefoSEM and the Meta-Net; DefoSEM gets zeros as at test time.
     Fixed,
+    /// Everything, backbones included, on the many-shot split; DefoSEM gets zeros.
+    Scratch,
 }
 
 impl Recipe {
@@ -77,16 +84,23 @@ impl Recipe {
         match self {
             Self::Published => "published",
             Self::Fixed => "fixed",
+            Self::Scratch => "scratch",
         }
     }
 
     /// Name prefixes of the variables that train.
     pub fn trainable_prefixes(self) -> Vec<&'static str> {
-        let mut p = TRAINABLE_PREFIXES.to_vec();
-        if self == Self::Fixed {
-            p.extend(FIXED_EXTRA_PREFIXES);
+        match self {
+            Self::Published => TRAINABLE_PREFIXES.to_vec(),
+            Self::Fixed => TRAINABLE_PREFIXES.iter().chain(&FIXED_EXTRA_PREFIXES).copied().collect(),
+            // Every name starts with the empty prefix.
+            Self::Scratch => vec![""],
         }
-        p
+    }
+
+    /// Whether the examples are the many-shot split (else the one-shot split).
+    pub fn many_shot(self) -> bool {
+        self == Self::Scratch
     }
 
     /// Whether DefoSEM is fed the ground-truth maps during training.
@@ -101,7 +115,8 @@ impl std::str::FromStr for Recipe {
         match s {
             "published" => Ok(Self::Published),
             "fixed" => Ok(Self::Fixed),
-            other => Err(format!("unknown recipe `{other}` (expected published or fixed)")),
+            "scratch" => Ok(Self::Scratch),
+            other => Err(format!("unknown recipe `{other}` (expected published, fixed or scratch)")),
         }
     }
 }

@@ -251,14 +251,22 @@ impl Run<'_> {
 pub fn train(opts: &TrainOptions, mut on_event: impl FnMut(TrainEvent<'_>)) -> Result<TrainSummary, TrainError> {
     std::fs::create_dir_all(&opts.out).map_err(|e| io_err(&opts.out, e))?;
     let dataset = Dataset::open(&opts.data)?;
-    if dataset.one_shot.is_empty() {
-        return Err(TrainError::Options(format!("{}: no one-shot training examples", opts.data.display())));
-    }
     let (model, mut state, momentum) = start(opts)?;
+    let (entries, split) = if state.recipe.many_shot() {
+        (&dataset.many_shot, "many-shot (many-shot-seen/, e.g. from `agdo synth --world`)")
+    } else {
+        (&dataset.one_shot, "one-shot (one-shot-seen/)")
+    };
+    if entries.is_empty() {
+        return Err(TrainError::Options(format!(
+            "{}: no {split} training examples for the {} recipe",
+            opts.data.display(),
+            state.recipe.name()
+        )));
+    }
     let params = trainable_params(&model, state.recipe)?;
     let parameters: i64 = params.iter().map(|(_, t)| t.numel() as i64).sum();
-    let examples = dataset
-        .one_shot
+    let examples = entries
         .iter()
         .map(|entry| {
             let ex = entry.load()?;

@@ -4,7 +4,9 @@ It mirrors both arms of the rig from the command plane's `state` topics (TCP pos
 arm's base frame, gripper width, whether a command is active), steps the cloth, and publishes
 camera frames on the scene's camera key in the `agdo.rgbd/1` format of the RealSense node
 (`robots/camera/README.md`), each with its capture stamp and a `scene` block saying whether the
-cloth had settled and the arms were still when it was taken. It answers two queryables:
+cloth had settled and the arms were still when it was taken, and where each cloth vertex was
+(`cloth_vertices_dmm`, world frame, tenths of a millimetre: the ground truth's source). It
+answers two queryables:
 
 - `<prefix>/<rig>/world/grasp/<arm>` (`{"opening": m, "tcp_position": [x, y, z]}`, the TCP in
   the arm's base frame when it asked): close that gripper in the world once the world's
@@ -236,7 +238,9 @@ class WorldNode:
     def publish_frame(self, stamp=None):
         t0 = time.perf_counter()
         stamp = now_ms() if stamp is None else stamp
-        state = self.scene_state()
+        # The cloth as rendered, for ground truth (tenths of a millimetre keep the header of a
+        # 1500-vertex cloth near 30 KiB).
+        state = {**self.scene_state(), "cloth_vertices_dmm": np.round(self.world.vertices() * 1e4).astype(int).tolist()}
         rgb, depth = self.world.render(self.rng)
         self.stats["render_s"] += time.perf_counter() - t0
         self.stats["frames"] += 1
