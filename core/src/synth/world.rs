@@ -89,8 +89,16 @@ impl LabelledFrame {
     }
 }
 
-/// The `step` events of a record: (step, prompt, frame id), and the run's category and seed.
-fn read_record(run_dir: &Path) -> Result<(String, u64, Vec<(String, String, u64)>), WorldSynthError> {
+/// What labelling needs of a run's record.
+struct RunRecord {
+    category: String,
+    seed: u64,
+    /// Every `step` event: (step, prompt, frame id).
+    steps: Vec<(String, String, u64)>,
+}
+
+/// The `step` events of a record and the run's category and seed.
+fn read_record(run_dir: &Path) -> Result<RunRecord, WorldSynthError> {
     let path = run_dir.join("record.jsonl");
     let text = std::fs::read_to_string(&path).map_err(|e| read_err(&path, e))?;
     let (mut category, mut seed, mut steps) = (None, None, Vec::new());
@@ -116,7 +124,7 @@ fn read_record(run_dir: &Path) -> Result<(String, u64, Vec<(String, String, u64)
     let category = category.ok_or_else(|| read_err(&path, "no run_config event naming the category"))?;
     let seed =
         seed.ok_or_else(|| read_err(&path, "the run_config event names no world seed (not a run of the cell)"))?;
-    Ok((category, seed, steps))
+    Ok(RunRecord { category, seed, steps })
 }
 
 /// Kept frame ids of a run, ascending.
@@ -149,7 +157,7 @@ fn read_cloth(dir: &Path) -> Result<Vec<[f64; 3]>, WorldSynthError> {
 #[tracing::instrument(skip_all, fields(run = %run_dir.display()))]
 pub fn label_run(run_dir: &Path) -> Result<Vec<LabelledFrame>, WorldSynthError> {
     let run = run_dir.file_name().and_then(|n| n.to_str()).unwrap_or("run").to_owned();
-    let (category, seed, steps) = read_record(run_dir)?;
+    let RunRecord { category, seed, steps } = read_record(run_dir)?;
     let scene_path = run_dir.join("scene").join(SCENE_FILE);
     let scene = read_scene(&scene_path).map_err(|e| read_err(&scene_path, e))?;
     let points = labels::label_points(&scene)?;
@@ -202,29 +210,29 @@ pub struct WorldSynthSummary {
     pub hidden: BTreeMap<String, usize>,
 }
 
-/// Every prompt a split's steps ground in a category must show on at least one of its frames.
+/// Every prompt a split's steps ground in a category must show on at least one frame of that
+/// category in the split (not necessarily the frame it was grounded on: a misfold may cover it
+/// there, and that frame then has no ground truth for it).
 fn check_prompts_seen(split: &'static str, frames: &[LabelledFrame]) -> Result<(), WorldSynthError> {
-    let mut prompts: BTreeMap<(String, String), (usize, bool)> = BTreeMap::new();
+    let mut visible: BTreeMap<String, BTreeSet<&str>> = BTreeMap::new();
+    let mut count: BTreeMap<String, usize> = BTreeMap::new();
+    for f in frames {
+        visible.entry(f.category.to_string()).or_default().extend(f.maps.keys().map(String::as_str));
+        *count.entry(f.category.to_string()).or_default() += 1;
+    }
     for f in frames {
         for (_, prompt) in &f.steps {
+            let category = f.category.to_string();
             if !f.seen.iter().any(|p| &p.affordance == prompt) {
-                return Err(WorldSynthError::NoSuchPoint {
-                    split,
-                    category: f.category.to_string(),
-                    prompt: prompt.clone(),
-                });
+                return Err(WorldSynthError::NoSuchPoint { split, category, prompt: prompt.clone() });
             }
-            let e = prompts.entry((f.category.to_string(), prompt.clone())).or_default();
-            e.0 += 1;
-            e.1 |= f.maps.contains_key(prompt);
+            if !visible.get(&category).is_some_and(|v| v.contains(prompt.as_str())) {
+                let frames = count.get(&category).copied().unwrap_or(0);
+                return Err(WorldSynthError::HiddenEverywhere { split, category, prompt: prompt.clone(), frames });
+            }
         }
     }
-    match prompts.into_iter().find(|(_, (_, seen))| !seen) {
-        Some(((category, prompt), (frames, _))) => {
-            Err(WorldSynthError::HiddenEverywhere { split, category, prompt, frames })
-        }
-        None => Ok(()),
-    }
+    Ok(())
 }
 
 /// Write the data set under `root` from the labelled frames of the training and the test runs;
