@@ -117,6 +117,14 @@ fn short_run_lowers_the_loss_and_its_checkpoint_grounds() {
     assert!(second < 0.7 * first, "mean BCE of iterations 13..24 ({second}) not well below 1..12 ({first})");
     let best_iter = log.iter().filter(|l| l["best"] == true).map(|l| l["iter"].as_u64().unwrap()).max().unwrap();
     assert!(best_iter > 0, "the starting weights never count as best");
+    // Every iteration's loss, and the curve drawn from them.
+    let csv = std::fs::read_to_string(f.run_dir().join(train::LOSS_FILE)).unwrap();
+    let its: Vec<u64> = csv.lines().map(|l| l.split(',').next().unwrap().parse().unwrap()).collect();
+    assert_eq!(its, (1..=SHORT_ITERS).collect::<Vec<_>>());
+    let svg = std::fs::read_to_string(f.run_dir().join(train::LOSS_CURVE)).unwrap();
+    let curve = svg.lines().find(|l| l.starts_with("<polyline")).unwrap();
+    assert_eq!(curve.matches(',').count(), SHORT_ITERS as usize, "{curve}");
+    assert!(svg.contains("24 of 24 iterations"), "{svg}");
 
     // The best checkpoint is a training checkpoint at the best iteration, and grounds.
     let state = checkpoint::read_state(&f.best()).unwrap().unwrap();

@@ -19,6 +19,7 @@ pub mod inputs;
 pub mod metrics;
 pub mod overlay;
 pub mod planner;
+pub mod plot;
 pub mod readers;
 pub mod record;
 pub mod score;

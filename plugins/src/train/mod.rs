@@ -39,6 +39,10 @@ pub const FIXED_EXTRA_PREFIXES: [&str; 2] = ["sem.", "prompt_learner.meta_net."]
 pub const LAST_CHECKPOINT: &str = "last.safetensors";
 pub const BEST_CHECKPOINT: &str = "best.safetensors";
 pub const LOG_FILE: &str = "train_log.jsonl";
+/// Every iteration's loss (`iter,loss` lines, appended across resumed legs).
+pub const LOSS_FILE: &str = "loss.csv";
+/// The loss curve, redrawn at every evaluation.
+pub const LOSS_CURVE: &str = "loss.svg";
 
 /// Why training failed.
 #[derive(Debug, thiserror::Error)]

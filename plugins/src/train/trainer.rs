@@ -11,8 +11,8 @@ use super::augment::{CropFlip, PreparedExample, example_for_iteration};
 use super::checkpoint::{self, TrainState};
 use super::optim::{LEARNING_RATE, NesterovSgd, cosine_lr};
 use super::{
-    BEST_CHECKPOINT, DEFAULT_ITERATIONS, EvalPoint, Init, LAST_CHECKPOINT, LOG_FILE, Recipe, TrainError, TrainEvent,
-    TrainOptions, TrainSummary,
+    BEST_CHECKPOINT, DEFAULT_ITERATIONS, EvalPoint, Init, LAST_CHECKPOINT, LOG_FILE, LOSS_CURVE, LOSS_FILE, Recipe,
+    TrainError, TrainEvent, TrainOptions, TrainSummary,
 };
 use crate::learned::LearnedPlugin;
 use crate::models::{GroundingModel, ModelKind, OekfmInput, oekfm};
@@ -198,6 +198,7 @@ struct Run<'a> {
     opts: &'a TrainOptions,
     dataset: Dataset,
     log: std::fs::File,
+    losses: std::fs::File,
     last: PathBuf,
     best_path: PathBuf,
     best_written: bool,
@@ -242,7 +243,49 @@ impl Run<'_> {
         let full = eval_dir.join(format!("iter_{:06}.json", state.iter));
         let text = serde_json::to_string_pretty(&report).map_err(|e| io_err(&full, e))?;
         std::fs::write(&full, text).map_err(|e| io_err(&full, e))?;
+        self.draw_loss_curve(state)?;
         Ok(point)
+    }
+
+    /// Redraw `loss.svg` from `loss.csv`: every iteration's loss, and its running mean over a
+    /// tenth of the iterations so far (the last value of an iteration run twice counts).
+    fn draw_loss_curve(&self, state: &TrainState) -> Result<(), TrainError> {
+        let csv = self.opts.out.join(LOSS_FILE);
+        let text = std::fs::read_to_string(&csv).map_err(|e| io_err(&csv, e))?;
+        let mut by_iter: BTreeMap<u64, f64> = BTreeMap::new();
+        for line in text.lines() {
+            if let Some((i, l)) = line.split_once(',')
+                && let (Ok(i), Ok(l)) = (i.parse::<u64>(), l.parse::<f64>())
+            {
+                by_iter.insert(i, l);
+            }
+        }
+        let points: Vec<(f64, f64)> = by_iter.into_iter().map(|(i, l)| (i as f64, l)).collect();
+        let window = (points.len() / 10).max(1);
+        let mean: Vec<(f64, f64)> = points
+            .windows(window)
+            .map(|w| (w[w.len() - 1].0, w.iter().map(|p| p.1).sum::<f64>() / w.len() as f64))
+            .collect();
+        let mean_name = format!("mean of {window}");
+        let title = format!(
+            "{} training loss, {} recipe, {} of {} iterations",
+            self.opts.kind.name(),
+            state.recipe.name(),
+            state.iter,
+            state.total
+        );
+        let svg = agdo_core::plot::line_chart_svg(
+            &title,
+            "iteration",
+            "BCE loss",
+            &[
+                agdo_core::plot::Series { name: "each iteration", colour: "#9bb", points: &points },
+                agdo_core::plot::Series { name: &mean_name, colour: "#036", points: &mean },
+            ],
+            true,
+        );
+        let path = self.opts.out.join(LOSS_CURVE);
+        std::fs::write(&path, svg).map_err(|e| io_err(&path, e))
     }
 }
 
@@ -277,10 +320,14 @@ pub fn train(opts: &TrainOptions, mut on_event: impl FnMut(TrainEvent<'_>)) -> R
     let log_path = opts.out.join(LOG_FILE);
     let log =
         std::fs::OpenOptions::new().create(true).append(true).open(&log_path).map_err(|e| io_err(&log_path, e))?;
+    let loss_path = opts.out.join(LOSS_FILE);
+    let losses =
+        std::fs::OpenOptions::new().create(true).append(true).open(&loss_path).map_err(|e| io_err(&loss_path, e))?;
     let mut run = Run {
         opts,
         dataset,
         log,
+        losses,
         last: opts.out.join(LAST_CHECKPOINT),
         best_path: opts.out.join(BEST_CHECKPOINT),
         best_written: false,
@@ -311,6 +358,7 @@ pub fn train(opts: &TrainOptions, mut on_event: impl FnMut(TrainEvent<'_>)) -> R
             return Err(TrainError::NonFiniteLoss { iter, loss: value });
         }
         state.iter = iter;
+        writeln!(run.losses, "{iter},{value}").map_err(|e| io_err(&loss_path, e))?;
         losses.push(value);
         since_eval.push(value);
         on_event(TrainEvent::Step { iter, total: state.total, loss: value, lr });
