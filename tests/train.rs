@@ -97,6 +97,15 @@ fn log_lines(run_dir: &Path) -> Vec<serde_json::Value> {
         .collect()
 }
 
+/// A tiny random OS-AGDO saved as `init.safetensors` in `dir`.
+fn tiny_os_agdo_saved(dir: &Path, seed: i64) -> PathBuf {
+    let names: Vec<String> = AGDDO15_AFFORDANCES.iter().map(|a| (*a).to_owned()).collect();
+    let model = GroundingModel::random(&ModelConfig::tiny(ModelKind::OsAgdo), &names, Device::Cpu, seed).unwrap();
+    let path = dir.join("init.safetensors");
+    model.save(&path).unwrap();
+    path
+}
+
 fn tensor_of(file: &WeightFile, name: &str) -> Tensor {
     file.tensor(name).unwrap().to_kind(Kind::Float)
 }
@@ -247,10 +256,7 @@ fn resumed_run_matches_an_uninterrupted_one() {
 fn fixed_recipe_trains_defosem_and_meta_net_and_published_does_not() {
     let f = fixture();
     let dir = tempfile::tempdir().unwrap();
-    let names: Vec<String> = AGDDO15_AFFORDANCES.iter().map(|a| (*a).to_owned()).collect();
-    let model = GroundingModel::random(&ModelConfig::tiny(ModelKind::OsAgdo), &names, Device::Cpu, 21).unwrap();
-    let init_path = dir.path().join("init.safetensors");
-    model.save(&init_path).unwrap();
+    let init_path = tiny_os_agdo_saved(dir.path(), 21);
     let before = WeightFile::open(&init_path).unwrap();
     let frozen_upstream =
         ["sem.channel_att.0.weight", "sem.spatial_att.0.weight", "prompt_learner.meta_net.linear1.weight"];
@@ -285,10 +291,7 @@ fn fixed_recipe_trains_defosem_and_meta_net_and_published_does_not() {
 fn the_scratch_recipe_trains_the_backbones_on_the_many_shot_split() {
     let f = fixture();
     let dir = tempfile::tempdir().unwrap();
-    let names: Vec<String> = AGDDO15_AFFORDANCES.iter().map(|a| (*a).to_owned()).collect();
-    let model = GroundingModel::random(&ModelConfig::tiny(ModelKind::OsAgdo), &names, Device::Cpu, 23).unwrap();
-    let init_path = dir.path().join("init.safetensors");
-    model.save(&init_path).unwrap();
+    let init_path = tiny_os_agdo_saved(dir.path(), 23);
     let opts = options(
         f,
         ModelKind::OsAgdo,

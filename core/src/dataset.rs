@@ -433,22 +433,33 @@ impl DatasetWriter {
         let gt_dir = self.root.join(TEST_GT_DIR).join(&rel);
         let jpg = img_dir.join(format!("{name}.jpg"));
         let png = gt_dir.join(format!("{name}.png"));
-        if (gt.width() as u32, gt.height() as u32) != rgb.dimensions() {
-            return Err(DatasetError::SizeMismatch {
-                path: show(&png),
-                map_w: gt.width() as u32,
-                map_h: gt.height() as u32,
-                image: show(&jpg),
-                image_w: rgb.width(),
-                image_h: rgb.height(),
-            });
-        }
+        check_map_size(gt, &png, rgb, &jpg)?;
         for d in [&img_dir, &gt_dir] {
             std::fs::create_dir_all(d).map_err(|e| write_err(d, e))?;
         }
         save_jpeg(rgb, &jpg)?;
         heatmap_to_grey(gt).save(&png).map_err(|e| write_err(&png, e))
     }
+}
+
+/// A map to be written at `map_path` must have the size of its image at `image_path`.
+fn check_map_size(
+    map: &Heatmap,
+    map_path: &Path,
+    rgb: &image::RgbImage,
+    image_path: &Path,
+) -> Result<(), DatasetError> {
+    if (map.width() as u32, map.height() as u32) == rgb.dimensions() {
+        return Ok(());
+    }
+    Err(DatasetError::SizeMismatch {
+        path: show(map_path),
+        map_w: map.width() as u32,
+        map_h: map.height() as u32,
+        image: show(image_path),
+        image_w: rgb.width(),
+        image_h: rgb.height(),
+    })
 }
 
 /// Write a training example `<dir>/<name>.jpg` with its 15 maps `<dir>/<name>.npy` ([0, 1],
@@ -464,16 +475,7 @@ fn write_example(dir: &Path, name: &str, rgb: &image::RgbImage, heatmaps: &[Heat
     }
     let jpg = dir.join(format!("{name}.jpg"));
     for m in heatmaps {
-        if (m.width() as u32, m.height() as u32) != rgb.dimensions() {
-            return Err(DatasetError::SizeMismatch {
-                path: show(&npy),
-                map_w: m.width() as u32,
-                map_h: m.height() as u32,
-                image: show(&jpg),
-                image_w: rgb.width(),
-                image_h: rgb.height(),
-            });
-        }
+        check_map_size(m, &npy, rgb, &jpg)?;
     }
     save_jpeg(rgb, &jpg)?;
     write_u8_stack(&npy, heatmaps).map_err(|e| write_err(&npy, e))

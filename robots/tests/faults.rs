@@ -114,14 +114,15 @@ fn driver_killed_mid_motion_fails_the_command_at_once() {
     });
 }
 
-#[test]
-fn dropped_reply_is_retried_and_executes_once() {
+/// A reply lost to `fault` before every trial: the client resends under the same id once, and
+/// the command executes once.
+fn resent_once(name: &str, options: ClientOptions, fault: Fault) {
     run(Duration::from_secs(120), async {
-        let (_pair, rig, client) = rig(8.0, ClientOptions::default()).await;
+        let (_pair, rig, client) = rig(8.0, options).await;
         let left = client.arm(Arm::Left);
         let mut times = Vec::new();
         for trial in 0..trials() {
-            rig.inject(Arm::Left, Fault::DropNextReply);
+            rig.inject(Arm::Left, fault.clone());
             let command = left.command(move_to(target(trial, Arm::Left), 0.3), Duration::from_secs(10));
             let id = command.command_id.clone();
             let sent = client.commands_sent();
@@ -132,35 +133,22 @@ fn dropped_reply_is_retried_and_executes_once() {
             assert_eq!(client.commands_sent() - sent, 2, "one resend with the same id");
             assert_eq!(rig.executions(Arm::Left, &id), 1, "executed once");
         }
-        report("reply_dropped", "send to accepted, through one resend", times);
+        report(name, "send to accepted, through one resend", times);
         rig.shutdown().await;
     });
+}
+
+#[test]
+fn dropped_reply_is_retried_and_executes_once() {
+    resent_once("reply_dropped", ClientOptions::default(), Fault::DropNextReply);
 }
 
 /// A reply later than the query may last (a driver slowed by a busy machine): Zenoh ends the
 /// query with its own `Timeout` error, and the client asks again under the same id.
 #[test]
 fn reply_later_than_the_query_lasts_is_asked_again_and_executes_once() {
-    run(Duration::from_secs(120), async {
-        let options = ClientOptions { reply_timeout: Duration::from_millis(400), ..ClientOptions::default() };
-        let (_pair, rig, client) = rig(8.0, options).await;
-        let left = client.arm(Arm::Left);
-        let mut times = Vec::new();
-        for trial in 0..trials() {
-            rig.inject(Arm::Left, Fault::DelayNextReply(Duration::from_millis(900)));
-            let command = left.command(move_to(target(trial, Arm::Left), 0.3), Duration::from_secs(10));
-            let id = command.command_id.clone();
-            let sent = client.commands_sent();
-            let started = Instant::now();
-            let ticket = left.send(command).await.unwrap();
-            times.push(started.elapsed());
-            left.outcome(&ticket).await.unwrap();
-            assert_eq!(client.commands_sent() - sent, 2, "one resend with the same id");
-            assert_eq!(rig.executions(Arm::Left, &id), 1, "executed once");
-        }
-        report("reply_timed_out", "send to accepted, through one resend", times);
-        rig.shutdown().await;
-    });
+    let options = ClientOptions { reply_timeout: Duration::from_millis(400), ..ClientOptions::default() };
+    resent_once("reply_timed_out", options, Fault::DelayNextReply(Duration::from_millis(900)));
 }
 
 #[test]
