@@ -170,8 +170,8 @@ fn run_world(args: &SynthArgs, categories: Vec<String>) -> Result<ExitCode> {
     let organized_s = start.elapsed().as_secs_f64();
     let train = label_runs(&train_dir, "train")?;
     let test = label_runs(&test_dir, "test")?;
-    let bar = indicatif::ProgressBar::new((train.len() * 2 + test.len()) as u64).with_style(
-        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} images {msg} [{elapsed_precise}]")
+    let bar = indicatif::ProgressBar::new((train.len() + test.len()) as u64).with_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} frames written {msg} [{elapsed_precise}]")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     let summary = agdo_core::synth::world::write_world_dataset(&args.out, &train, &test, |name| {

@@ -8,7 +8,7 @@
 
 use agdo_core::Frame;
 use agdo_core::planner::{Capture, FrameError, FrameRequest, FrameSource};
-use agdo_core::synth::world::CLOTH_FILE;
+use agdo_core::synth::world::write_cloth;
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -41,8 +41,7 @@ impl Keeper {
         let failed = |e: &dyn std::fmt::Display| FrameError(format!("saving frame to {}: {e}", d.display()));
         frame.save_dir(&d).map_err(|e| failed(&e))?;
         if let Some(vertices) = cloth {
-            let text = serde_json::to_string(&serde_json::json!({ "vertices": vertices })).map_err(|e| failed(&e))?;
-            std::fs::write(d.join(CLOTH_FILE), text).map_err(|e| failed(&e))?;
+            write_cloth(&d, &vertices).map_err(|e| failed(&e))?;
         }
         self.last = Some(content);
         Ok(())

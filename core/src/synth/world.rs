@@ -139,18 +139,26 @@ fn kept_frames(run_dir: &Path) -> Result<Vec<u64>, WorldSynthError> {
     Ok(ids)
 }
 
+/// The content of [`CLOTH_FILE`].
+#[derive(Serialize, Deserialize)]
+struct Cloth<'a> {
+    vertices: std::borrow::Cow<'a, [[f64; 3]]>,
+}
+
+/// Write the cloth's vertices (world frame, metres) beside a kept frame in `dir`.
+pub fn write_cloth(dir: &Path, vertices: &[[f64; 3]]) -> std::io::Result<()> {
+    let text = serde_json::to_string(&Cloth { vertices: vertices.into() }).map_err(std::io::Error::other)?;
+    std::fs::write(dir.join(CLOTH_FILE), text)
+}
+
 fn read_cloth(dir: &Path) -> Result<Vec<[f64; 3]>, WorldSynthError> {
-    #[derive(Deserialize)]
-    struct Cloth {
-        vertices: Vec<[f64; 3]>,
-    }
     let path = dir.join(CLOTH_FILE);
     if !path.is_file() {
         return Err(WorldSynthError::NoCloth { path: dir.display().to_string() });
     }
     let text = std::fs::read_to_string(&path).map_err(|e| read_err(&path, e))?;
     let cloth: Cloth = serde_json::from_str(&text).map_err(|e| read_err(&path, e))?;
-    Ok(cloth.vertices)
+    Ok(cloth.vertices.into_owned())
 }
 
 /// Label every kept frame a step of the run grounded on.
@@ -236,7 +244,8 @@ fn check_prompts_seen(split: &'static str, frames: &[LabelledFrame]) -> Result<(
 }
 
 /// Write the data set under `root` from the labelled frames of the training and the test runs;
-/// `on_image` is called with each image's name as it is written.
+/// `on_image` is called with each frame's name once its images are written (every training
+/// frame, then every test frame; the one-shot examples are copies of training frames).
 pub fn write_world_dataset(
     root: &Path,
     train: &[LabelledFrame],
@@ -297,7 +306,6 @@ pub fn write_world_dataset(
     for f in best.values() {
         writer.write_one_shot(&f.category, &f.rgb, &f.channels())?;
         summary.one_shot += 1;
-        on_image(&f.name);
     }
     for f in train {
         writer.write_many_shot(&f.category, &f.name, &f.rgb, &f.channels())?;
@@ -341,33 +349,15 @@ mod tests {
     use super::*;
     use crate::dataset::Dataset;
     use crate::frame::DepthImage;
-    use crate::world::cell::object_to_world;
-    use crate::world::{CellLayout, SceneOptions, WorldKeys, scene};
 
     /// A run directory of a towel lying flat (or with its right half folded over its left):
     /// its scene, a record grounding `prompts` on frame 0, and that frame with its cloth.
     fn towel_run(root: &Path, seed: u64, prompts: &[&str], folded: bool, with_cloth: bool) -> PathBuf {
-        let built = scene::build(
-            "towel",
-            &CellLayout::default(),
-            WorldKeys::new("agdo", "sim"),
-            SceneOptions { seed, randomise: true, scale: None },
-        )
-        .unwrap();
+        let built = crate::world::labels::laid_out::built("towel", seed);
         let run = root.join(format!("towel-{seed}"));
         built.write_dir(&run.join("scene")).unwrap();
         let s = &built.scene;
-        let t = s.cloth.material.thickness;
-        let cloth: Vec<[f64; 3]> = s
-            .cloth
-            .rest
-            .iter()
-            .map(|p| {
-                let (q, z) = if folded && p[0] > 0.0 { ([-p[0], p[1]], 1.5 * t) } else { (*p, 0.5 * t) };
-                let w = object_to_world(q, s.object.centre, s.object.yaw);
-                [w[0], w[1], s.table_z + z]
-            })
-            .collect();
+        let cloth = crate::world::labels::laid_out::cloth(s, folded);
         let mut record = vec![serde_json::json!({"event": "run_config", "category": "towel", "world": {"seed": seed}})];
         for (k, p) in prompts.iter().enumerate() {
             record.push(serde_json::json!({"event": "step", "step": format!("step_{k}"), "prompt": p, "frame": 0}));
@@ -385,7 +375,7 @@ mod tests {
         let dir = run.join("frames").join("0");
         frame.save_dir(&dir).unwrap();
         if with_cloth {
-            std::fs::write(dir.join(CLOTH_FILE), serde_json::json!({ "vertices": cloth }).to_string()).unwrap();
+            write_cloth(&dir, &cloth).unwrap();
         }
         run
     }
@@ -405,6 +395,7 @@ mod tests {
         let mut names = Vec::new();
         let summary = write_world_dataset(&root, &train, &test, |n| names.push(n.to_owned())).unwrap();
         assert_eq!((summary.one_shot, summary.many_shot), (1, 1));
+        assert_eq!(names, ["towel_s1_f0", "towel_s2_f0"]);
         assert_eq!(summary.test_images, test[0].maps.len());
         assert!(summary.hidden["under_cloth"] >= 1);
         let data = Dataset::open(&root).unwrap();

@@ -351,14 +351,16 @@ pub fn heatmaps(scene: &WorldScene, seen: &[SeenPoint], sigma: f64) -> BTreeMap<
     maps
 }
 
+/// Cloth laid out for tests: a randomised scene of `category`, and its cloth flat at its rest
+/// shape, or with its right half (object x > 0) folded over its left, mirrored about x = 0,
+/// one layer up.
 #[cfg(test)]
-#[allow(clippy::unwrap_used)]
-mod tests {
-    use super::*;
-    use crate::vocab::AGDDO15_CATEGORIES;
-    use crate::world::{CellLayout, SceneOptions, WorldKeys, scene};
+pub(crate) mod laid_out {
+    use crate::world::cell::object_to_world;
+    use crate::world::{CellLayout, SceneOptions, WorldKeys, WorldScene, scene};
 
-    fn built(category: &str, seed: u64) -> scene::BuiltScene {
+    #[allow(clippy::unwrap_used)]
+    pub(crate) fn built(category: &str, seed: u64) -> scene::BuiltScene {
         scene::build(
             category,
             &CellLayout::default(),
@@ -368,17 +370,30 @@ mod tests {
         .unwrap()
     }
 
-    /// The cloth lying flat at its rest shape, placed as the scene places it.
-    fn flat(s: &WorldScene) -> Vec<[f64; 3]> {
-        let z = s.table_z + s.cloth.material.thickness / 2.0;
+    pub(crate) fn cloth(s: &WorldScene, folded: bool) -> Vec<[f64; 3]> {
+        let t = s.cloth.material.thickness;
         s.cloth
             .rest
             .iter()
             .map(|p| {
-                let w = super::super::cell::object_to_world(*p, s.object.centre, s.object.yaw);
-                [w[0], w[1], z]
+                let (q, z) = if folded && p[0] > 0.0 { ([-p[0], p[1]], 1.5 * t) } else { (*p, 0.5 * t) };
+                let w = object_to_world(q, s.object.centre, s.object.yaw);
+                [w[0], w[1], s.table_z + z]
             })
             .collect()
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::laid_out::built;
+    use super::*;
+    use crate::vocab::AGDDO15_CATEGORIES;
+
+    /// The cloth lying flat at its rest shape, placed as the scene places it.
+    fn flat(s: &WorldScene) -> Vec<[f64; 3]> {
+        super::laid_out::cloth(s, false)
     }
 
     #[test]
@@ -448,18 +463,8 @@ mod tests {
         let b = built("towel", 1);
         let s = &b.scene;
         let labels = label_points(s).unwrap();
-        let t = s.cloth.material.thickness;
-        // Fold the right half (object x > 0) over the left, mirrored about x = 0, one layer up.
-        let positions: Vec<[f64; 3]> = s
-            .cloth
-            .rest
-            .iter()
-            .map(|p| {
-                let (q, z) = if p[0] > 0.0 { ([-p[0], p[1]], 1.5 * t) } else { (*p, 0.5 * t) };
-                let w = super::super::cell::object_to_world(q, s.object.centre, s.object.yaw);
-                [w[0], w[1], s.table_z + z]
-            })
-            .collect();
+        // The right half (object x > 0) folded over the left, mirrored about x = 0, one layer up.
+        let positions = super::laid_out::cloth(s, true);
         let seen = observe(s, &labels, &positions, None).unwrap();
         for (p, l) in seen.iter().zip(&labels) {
             // Points well inside the left half lie under the folded right half; points of the
