@@ -50,6 +50,9 @@ enum Command {
     Eval(cmd::eval::EvalArgs),
     /// Run two plugins on the same test images: side-by-side pictures and a report.
     Compare(cmd::compare::CompareArgs),
+    /// Several grounding plugins on the same test split: a metric table and their maps beside
+    /// the ground truth at several stages of organizing.
+    Grid(cmd::grid::GridArgs),
     /// Benchmarks: grounding speed and memory (`ground`), organizing success (`task`).
     #[command(subcommand)]
     Bench(cmd::bench::BenchCmd),
@@ -81,6 +84,7 @@ fn main() -> ExitCode {
         Command::Train(a) => cmd::train::run(*a),
         Command::Eval(a) => cmd::eval::run(a),
         Command::Compare(a) => cmd::compare::run(a),
+        Command::Grid(a) => cmd::grid::run(a),
         Command::Bench(c) => cmd::bench::run(c),
     };
     stop::yield_to_panic();

@@ -2,7 +2,9 @@
 //! small synthetic data set lowers its loss and writes checkpoints that `agdo ground` and
 //! `agdo eval` load; a paused run resumed from its checkpoint ends with the same weights as an
 //! uninterrupted one; `--recipe fixed` trains DefoSEM and the Meta-Net while `published`
-//! leaves them alone, and `scratch` trains the backbones too on the many-shot split; `agdo eval` JSON agrees with the metrics computed directly;
+//! leaves them alone, and `scratch` trains the backbones too on the many-shot split; an
+//! ablation (`--without defosem,meta-net,oekfm`) trains and grounds without those parts;
+//! `agdo eval` JSON agrees with the metrics computed directly;
 //! `agdo compare` of the heuristic against the trained model writes its report; and three
 //! training steps match the PyTorch reference trainer (`tools/reference/train_step.py`) on the
 //! same tiny weights and batch: the same losses and the same updated trainable weights.
@@ -15,7 +17,7 @@ use agdo_core::vocab::AGDDO15_AFFORDANCES;
 use agdo_core::{Frame, GroundingPlugin, Heatmap, PluginConfig, Precision, PrecisionChoice, metrics};
 use agdo_plugins::learned::LearnedPlugin;
 use agdo_plugins::models::weights::WeightFile;
-use agdo_plugins::models::{GroundingModel, ModelConfig, ModelKind};
+use agdo_plugins::models::{Ablation, GroundingModel, ModelConfig, ModelKind};
 use agdo_plugins::tch::{Device, Kind, Tensor};
 use agdo_plugins::train::optim::{LEARNING_RATE, NesterovSgd, cosine_lr};
 use agdo_plugins::train::{self, Batch, Init, Recipe, TrainOptions, checkpoint};
@@ -341,6 +343,147 @@ fn the_scratch_recipe_trains_the_backbones_on_the_many_shot_split() {
     ] {
         assert!(moved(name) > 0.0, "scratch: {name} did not train");
     }
+}
+
+/// The paper's ablation: OS-AGDO trained without DefoSEM, the Meta-Net and OEKFM stores none
+/// of their tensors, says so in its metadata and grounds without them wherever it is loaded: the
+/// dense features are the merge's as they are, the prompts no longer depend on the image, the
+/// maps are the raw ones. A resumed run keeps what its checkpoint left out, and OOAL, which has
+/// none of these parts, refuses to leave them out.
+#[test]
+fn an_ablation_trains_without_its_parts_and_loads_without_them() {
+    let f = fixture();
+    let dir = tempfile::tempdir().unwrap();
+    let init_path = tiny_os_agdo_saved(dir.path(), 29);
+    let without: Ablation = "defosem,meta-net,oekfm".parse().unwrap();
+    let mut opts = options(
+        f,
+        ModelKind::OsAgdo,
+        Init::Weights(init_path.clone()),
+        dir.path().join("ablation"),
+        3,
+        Some(Recipe::Fixed),
+    );
+    opts.without = Some(without);
+    opts.stop_at = Some(2);
+    let summary = train::train(&opts, |_| {}).unwrap();
+    let file = WeightFile::open(&summary.last_checkpoint).unwrap();
+    assert_eq!(file.metadata().get("without").map(String::as_str), Some("defosem,meta-net,oekfm"));
+    let stored = file.shapes();
+    assert!(
+        !stored.keys().any(|k| k.contains("sem.") || k.contains("meta_net")),
+        "an ablation stores no DefoSEM or Meta-Net tensors (nor their momentum)"
+    );
+    let before = WeightFile::open(&init_path).unwrap();
+    let moved = max_diff(&tensor_of(&before, "prompt_learner.ctx"), &tensor_of(&file, "prompt_learner.ctx"));
+    assert!(moved > 0.0, "the ablation did not train");
+
+    // Loaded back as a checkpoint, its network matches the full model with those parts skipped.
+    let ablated = GroundingModel::load(&summary.last_checkpoint, Device::Cpu, Precision::Fp32).unwrap();
+    assert_eq!(ablated.config().without, without);
+    assert_eq!(ablated.kind(), ModelKind::OsAgdo);
+    let no_grad = agdo_plugins::tch::no_grad_guard();
+    let images = Tensor::randn([2, 3, 224, 224], (Kind::Float, Device::Cpu));
+    let net = ablated.network();
+    assert!(net.sem.is_none());
+    let visual = net.visual(&images, None).unwrap();
+    let (merged, _) = net.merge.forward(&net.dino.last_blocks(&images, net.config.merge_layers).unwrap()).unwrap();
+    assert_eq!(max_diff(&visual.dense, &merged), 0.0, "without DefoSEM the dense features are the merge's");
+    let prompts = net.text(&[0, 4], &visual).unwrap();
+    assert!(max_diff(&prompts.get(0), &prompts.get(1)) < 1e-6, "without the Meta-Net the prompts ignore the image");
+    let full = GroundingModel::load(&init_path, Device::Cpu, Precision::Fp32).unwrap();
+    let full_visual = full.network().visual(&images, None).unwrap();
+    let full_text = full.network().text(&[0, 4], &full_visual).unwrap();
+    assert!(max_diff(&full_text.get(0), &full_text.get(1)) > 1e-4, "the full model's prompts follow the image");
+    // Leaving parts out of full weights at load time gives the same network.
+    let from_full = GroundingModel::load_without(&init_path, Device::Cpu, Precision::Fp32, without).unwrap();
+    assert!(from_full.network().sem.is_none() && from_full.config().without == without);
+
+    let plugin = LearnedPlugin::from_config(
+        ModelKind::OsAgdo,
+        &PluginConfig { weights: Some(summary.last_checkpoint.clone()), ..Default::default() },
+    )
+    .unwrap();
+    assert!(!plugin.uses_oekfm(), "an ablation without OEKFM never refines");
+    let sample = Dataset::open(&f.data()).unwrap().test[0].load().unwrap();
+    let staged = plugin
+        .ground_stages(&Frame::rgb_only(1, sample.rgb.clone()), &[agdo_core::Affordance::new("grasp_sleeve").unwrap()])
+        .unwrap();
+    assert!(staged[0].refined.is_none());
+    drop(no_grad);
+
+    // A resumed run keeps what was left out.
+    let mut resume = options(f, ModelKind::OsAgdo, Init::Resume(summary.last_checkpoint.clone()), opts.out, 3, None);
+    resume.seed = None;
+    resume.without = Some(Ablation::default());
+    let err = train::train(&resume, |_| {}).unwrap_err().to_string();
+    assert!(err.contains("left out: defosem,meta-net,oekfm") && err.contains("asked for nothing"), "{err}");
+    resume.without = None;
+    let resumed = train::train(&resume, |_| {}).unwrap();
+    assert_eq!((resumed.start, resumed.losses.len()), (2, 1));
+
+    let out = agdo(&[
+        "train",
+        "--plugin",
+        "ooal",
+        "--init",
+        "random:tiny",
+        "--without",
+        "oekfm",
+        "--data",
+        s(&f.data()),
+        "--out",
+        s(&dir.path().join("ooal")),
+        "--iters",
+        "1",
+    ]);
+    let (_, stderr) = text(&out);
+    assert!(!out.status.success() && stderr.contains("OOAL has no oekfm to leave out"), "{stderr}");
+    let out = agdo(&["train", "--plugin", "os-agdo", "--init", "random:tiny", "--without", "defosem,sem"]);
+    let (_, stderr) = text(&out);
+    assert!(!out.status.success() && stderr.contains("unknown part `sem`"), "{stderr}");
+}
+
+/// `agdo grid` scores every plugin it is given on the same images, as `agdo eval` would, and
+/// draws a row per picked frame: photo, ground truth, then one panel per plugin.
+#[test]
+fn grid_scores_each_plugin_and_draws_a_row_per_stage() {
+    let f = fixture();
+    let out_dir = f.root.join("grid");
+    let trained = format!("trained=os-agdo:{}", s(&f.best()));
+    let data = f.data();
+    let args = ["grid", "--plugin", "heuristic:", "--plugin", &trained, "--data", s(&data), "--out", s(&out_dir)];
+    let out = agdo(&[&args[..], &["--stages", "2", "--precision", "fp32"]].concat());
+    let (stdout, stderr) = text(&out);
+    assert!(out.status.success(), "agdo grid failed:\n{stdout}\n{stderr}");
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out_dir.join("metrics.json")).unwrap()).unwrap();
+    let labels: Vec<&str> = json["plugins"].as_array().unwrap().iter().map(|p| p["label"].as_str().unwrap()).collect();
+    assert_eq!(labels, ["heuristic", "trained"]);
+    let dataset = Dataset::open(&f.data()).unwrap();
+    let cfg = PluginConfig { weights: Some(f.best()), precision: PrecisionChoice::Fp32, ..Default::default() };
+    let plugin = LearnedPlugin::from_config(ModelKind::OsAgdo, &cfg).unwrap();
+    let direct = agdo_core::eval::evaluate_plugin(&plugin, &dataset, |_| {}).unwrap();
+    let grid_kld = json["plugins"][1]["report"]["mean"]["kld"].as_f64().unwrap();
+    assert!((grid_kld - direct.mean.kld).abs() < 1e-9, "grid {grid_kld}, direct {}", direct.mean.kld);
+    let md = std::fs::read_to_string(out_dir.join("metrics.md")).unwrap();
+    assert!(md.contains("| trained |") && md.contains("| towel |"), "{md}");
+    // Three categories of two test views each: two stages each, photo + truth + 2 plugins.
+    let rows = json["grid_rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 6, "{rows:?}");
+    let grid = image::open(out_dir.join("grid.jpg")).unwrap();
+    let panel = image::open(&dataset.test[0].image).unwrap();
+    // Panels are shrunk to 200 pixels on their longest side, never enlarged.
+    let side = |w: u32, h: u32| w.min((f64::from(w) * 200.0 / f64::from(w.max(h))).round() as u32);
+    assert_eq!(grid.width(), 4 * side(panel.width(), panel.height()) + 3 * 4);
+    assert!(
+        std::fs::read_to_string(out_dir.join("grid.html"))
+            .unwrap()
+            .contains("photo | ground truth | heuristic | trained")
+    );
+    let out = agdo(&["grid", "--plugin", "=heuristic:", "--data", s(&f.data()), "--out", s(&out_dir)]);
+    let (_, stderr) = text(&out);
+    assert!(!out.status.success() && stderr.contains("empty label"), "{stderr}");
 }
 
 #[test]

@@ -243,6 +243,54 @@ pub fn view_order(dataset: &Dataset) -> Vec<&TestEntry> {
     v
 }
 
+/// Seed and frame of a world data set's image name (`<category>_s<seed>_f<frame>`, as
+/// `agdo synth --world` names them).
+pub fn world_seed_and_frame(name: &str) -> Option<(u64, u64)> {
+    let (rest, frame) = name.rsplit_once("_f")?;
+    let (_, seed) = rest.rsplit_once("_s")?;
+    Some((seed.parse().ok()?, frame.parse().ok()?))
+}
+
+/// Test entries that show each category at `stages` stages of organizing, for a picture of a
+/// plugin's maps as the cloth changes: of each category's first run (lowest seed) the frames
+/// spread evenly from its first to its last, one entry per frame, with the affordance that
+/// `preferred` names for that image (e.g. the prompt of the step that frame was grounded for)
+/// where it has one, else the first in channel order. Names that are not world names count as
+/// frames of one run, in name order. Sorted by category, then frame.
+pub fn stage_picks<'a>(
+    entries: &'a [TestEntry],
+    stages: usize,
+    preferred: &BTreeMap<String, String>,
+) -> Vec<&'a TestEntry> {
+    let mut by_category: BTreeMap<&str, Vec<&TestEntry>> = BTreeMap::new();
+    for e in entries {
+        by_category.entry(e.category.as_str()).or_default().push(e);
+    }
+    let mut picks = Vec::new();
+    for list in by_category.values() {
+        let key = |e: &TestEntry| world_seed_and_frame(&e.name).unwrap_or((0, 0));
+        let Some(seed) = list.iter().map(|e| key(e).0).min() else { continue };
+        let mut names: Vec<&str> = list.iter().filter(|e| key(e).0 == seed).map(|e| e.name.as_str()).collect();
+        names.sort_by_key(|n| (world_seed_and_frame(n).map(|k| k.1), *n));
+        names.dedup();
+        let n = names.len();
+        let mut chosen: Vec<&str> = match stages {
+            0 => Vec::new(),
+            1 => names.first().copied().into_iter().collect(),
+            k => (0..k.min(n)).map(|i| names[i * (n - 1) / (k.min(n) - 1).max(1)]).collect(),
+        };
+        chosen.dedup();
+        for name in chosen {
+            let mut shown: Vec<&TestEntry> = list.iter().copied().filter(|e| e.name == name).collect();
+            shown.sort_by_key(|e| e.channel);
+            let wanted = preferred.get(name);
+            let pick = shown.iter().find(|e| wanted.is_some_and(|w| e.affordance.as_str() == w)).or(shown.first());
+            picks.extend(pick.copied());
+        }
+    }
+    picks
+}
+
 /// What [`evaluate_plugin`] reports after each image.
 pub struct EvalProgress<'a> {
     pub done: usize,
@@ -289,6 +337,44 @@ mod tests {
         let mut m = Heatmap::zeros(32, 32);
         m.add_gaussian_max(cx, cy, 3.0, 1.0);
         m
+    }
+
+    fn entry(category: &str, name: &str, affordance: &str, channel: usize) -> TestEntry {
+        TestEntry {
+            affordance: crate::Affordance::new(affordance).unwrap(),
+            channel,
+            category: crate::Category::new(category).unwrap(),
+            name: name.to_owned(),
+            image: PathBuf::from(format!("{name}.jpg")),
+            gt: PathBuf::from(format!("{name}.png")),
+        }
+    }
+
+    #[test]
+    fn stage_picks_spread_over_the_first_run_and_prefer_the_step_prompt() {
+        assert_eq!(world_seed_and_frame("long_T-shirt_s1001_f12"), Some((1001, 12)));
+        assert_eq!(world_seed_and_frame("view_3"), None);
+        let mut entries = Vec::new();
+        for f in 0..7 {
+            entries.push(entry("towel", &format!("towel_s1001_f{f}"), "pick", 10));
+            entries.push(entry("towel", &format!("towel_s1001_f{f}"), "place", 11));
+            entries.push(entry("towel", &format!("towel_s1002_f{f}"), "pick", 10));
+        }
+        entries.push(entry("hat", "hat_s1001_f0", "grasp_hat", 2));
+        let preferred: BTreeMap<String, String> = [("towel_s1001_f3".to_owned(), "place".to_owned())].into();
+        let picks = stage_picks(&entries, 3, &preferred);
+        let got: Vec<(&str, &str)> = picks.iter().map(|e| (e.name.as_str(), e.affordance.as_str())).collect();
+        assert_eq!(
+            got,
+            [
+                ("hat_s1001_f0", "grasp_hat"),
+                ("towel_s1001_f0", "pick"),
+                ("towel_s1001_f3", "place"),
+                ("towel_s1001_f6", "pick")
+            ]
+        );
+        assert!(stage_picks(&entries, 0, &preferred).is_empty());
+        assert_eq!(stage_picks(&entries, 1, &preferred).len(), 2);
     }
 
     #[test]

@@ -5,6 +5,7 @@ pub mod bench;
 pub mod compare;
 pub mod demo;
 pub mod eval;
+pub mod grid;
 pub mod ground;
 pub mod metrics;
 pub mod organize;

@@ -5,7 +5,7 @@
 //! iterations and keeps `best.safetensors` by KLD; checkpoints load in `agdo ground`.
 
 use agdo_plugins::learned::parse_device;
-use agdo_plugins::models::{ModelKind, OekfmInput, OrbParams};
+use agdo_plugins::models::{Ablation, ModelKind, OekfmInput, OrbParams};
 use agdo_plugins::train::{self, Init, Recipe, TrainEvent, TrainOptions};
 use anyhow::{Context, Result, anyhow, bail};
 use clap::Args;
@@ -59,6 +59,10 @@ pub struct TrainArgs {
     /// Skip the evaluation of the starting weights.
     #[arg(long)]
     pub no_initial_eval: bool,
+    /// OS-AGDO parts to leave out, for the paper's ablation: a comma list of defosem,
+    /// meta-net and oekfm (in training and wherever the result is loaded).
+    #[arg(long, value_name = "PARTS")]
+    pub without: Option<Ablation>,
 }
 
 pub fn run(args: TrainArgs) -> Result<ExitCode> {
@@ -79,6 +83,7 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     opts.eval_at_start = !args.no_initial_eval;
     opts.orb.features = args.orb_features;
     opts.oekfm_input = args.oekfm_input;
+    opts.without = args.without;
 
     let bar = indicatif::ProgressBar::new(0).with_style(
         indicatif::ProgressStyle::with_template("{bar:36} {pos}/{len} it {msg} [{elapsed_precise} < {eta}]")
@@ -92,8 +97,9 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
             bar.reset_eta();
             bar.suspend(|| {
                 println!(
-                    "{} from iteration {start} of {total}: {trainable} trainable tensors ({parameters} values), {examples} training examples",
-                    kind.name()
+                    "{}{} from iteration {start} of {total}: {trainable} trainable tensors ({parameters} values), {examples} training examples",
+                    kind.name(),
+                    args.without.unwrap_or_default().describe()
                 )
             });
         }

@@ -48,6 +48,83 @@ impl ModelKind {
     }
 }
 
+/// Parts of OS-AGDO left out, for the paper's ablation: a model without DefoSEM grounds on the
+/// merged features as they are, one without the Meta-Net uses the shared context vectors (CoOp
+/// prompts), one without OEKFM takes the raw heatmaps, in training and at inference alike. Kept
+/// in a weight file's metadata as `without` (a comma list, e.g. `defosem,oekfm`), so a trained
+/// ablation grounds as it was trained wherever it is loaded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub struct Ablation {
+    pub defosem: bool,
+    pub meta_net: bool,
+    pub oekfm: bool,
+}
+
+impl Ablation {
+    /// Metadata key of the parts left out.
+    pub const METADATA_KEY: &'static str = "without";
+    /// Part names, as `--without` and the metadata spell them.
+    pub const PARTS: [&'static str; 3] = ["defosem", "meta-net", "oekfm"];
+
+    /// Whether every part is there (the published model).
+    pub fn is_full(self) -> bool {
+        self == Self::default()
+    }
+
+    /// Names of the parts left out, in [`Self::PARTS`] order.
+    pub fn names(self) -> Vec<&'static str> {
+        let flags = [self.defosem, self.meta_net, self.oekfm];
+        Self::PARTS.iter().zip(flags).filter(|(_, off)| *off).map(|(n, _)| *n).collect()
+    }
+
+    /// Leave out one more part by name.
+    pub fn without(mut self, part: &str) -> Result<Self, ModelError> {
+        match part.trim() {
+            "defosem" => self.defosem = true,
+            "meta-net" => self.meta_net = true,
+            "oekfm" => self.oekfm = true,
+            other => {
+                return Err(ModelError::Config(format!(
+                    "unknown part `{other}` to leave out (expected {})",
+                    Self::PARTS.join(", ")
+                )));
+            }
+        }
+        Ok(self)
+    }
+
+    /// Parse a comma list of parts (empty: nothing left out).
+    pub fn parse(text: &str) -> Result<Self, ModelError> {
+        text.split(',').filter(|p| !p.trim().is_empty()).try_fold(Self::default(), |a, p| a.without(p))
+    }
+
+    /// The comma list [`Self::parse`] reads.
+    pub fn to_list(self) -> String {
+        self.names().join(",")
+    }
+
+    /// The parts left out as a name suffix, e.g. ` without DefoSEM and OEKFM` (empty when full).
+    pub fn describe(self) -> String {
+        let words: Vec<&str> = [(self.defosem, "DefoSEM"), (self.meta_net, "the Meta-Net"), (self.oekfm, "OEKFM")]
+            .into_iter()
+            .filter(|(off, _)| *off)
+            .map(|(_, w)| w)
+            .collect();
+        match words.as_slice() {
+            [] => String::new(),
+            [one] => format!(" without {one}"),
+            [init @ .., last] => format!(" without {} and {last}", init.join(", ")),
+        }
+    }
+}
+
+impl std::str::FromStr for Ablation {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::parse(s).map_err(|e| e.to_string())
+    }
+}
+
 /// DINOv2 ViT sizes.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct DinoConfig {
@@ -97,6 +174,8 @@ pub struct ModelConfig {
     pub sem_groups: i64,
     /// Label channels of DefoSEM (OS-AGDO).
     pub sem_label_channels: i64,
+    /// Parts of OS-AGDO left out (none in the published models).
+    pub without: Ablation,
 }
 
 impl ModelConfig {
@@ -118,6 +197,7 @@ impl ModelConfig {
             sem_hidden: 256,
             sem_groups: 16,
             sem_label_channels: 15,
+            without: Ablation::default(),
         }
     }
 
@@ -167,11 +247,20 @@ impl ModelConfig {
         let n_affordances = reader.dims("prompt_learner.token_prefix", 3)[0];
         let decoder_layers = count_indexed(shapes, "seg_decoder.decoder.layers.", ".norm2.weight");
         let decoder_ffn = reader.dims("seg_decoder.decoder.layers.0.linear1.weight", 2)[0];
+        let without = match metadata.get(Ablation::METADATA_KEY) {
+            Some(list) => Ablation::parse(list)
+                .map_err(|e| ModelError::Config(format!("metadata `{}` = `{list}`: {e}", Ablation::METADATA_KEY)))?,
+            None => Ablation::default(),
+        };
         let (mut meta_hidden, mut sem_hidden, mut sem_label_channels) = (0, 0, 0);
         if kind == ModelKind::OsAgdo {
-            meta_hidden = reader.dims("prompt_learner.meta_net.linear1.weight", 2)[0];
-            sem_hidden = reader.dims("sem.channel_att.0.weight", 4)[0];
-            sem_label_channels = reader.dims("sem.label_processor.1.weight", 4)[1];
+            if !without.meta_net {
+                meta_hidden = reader.dims("prompt_learner.meta_net.linear1.weight", 2)[0];
+            }
+            if !without.defosem {
+                sem_hidden = reader.dims("sem.channel_att.0.weight", 4)[0];
+                sem_label_channels = reader.dims("sem.label_processor.1.weight", 4)[1];
+            }
         }
         if !reader.missing.is_empty() || !reader.misshaped.is_empty() {
             return Err(ModelError::WeightsMismatch { missing: reader.missing, misshaped: reader.misshaped });
@@ -219,6 +308,7 @@ impl ModelConfig {
                 None => 16,
             },
             sem_label_channels,
+            without,
         };
         cfg.validate()?;
         Ok(cfg)
@@ -263,7 +353,11 @@ impl ModelConfig {
         );
         need(self.n_affordances > 0, "no affordance channels".into());
         need(self.decoder_layers > 0, "no decoder layers".into());
-        if self.kind == ModelKind::OsAgdo {
+        need(
+            self.kind == ModelKind::OsAgdo || self.without.is_full(),
+            format!("OOAL has no {} to leave out", self.without.names().join(", ")),
+        );
+        if self.kind == ModelKind::OsAgdo && !self.without.defosem {
             need(
                 self.sem_groups > 0 && self.dim % self.sem_groups == 0,
                 format!("DefoSEM width {} is not divisible by {} groups", self.dim, self.sem_groups),
@@ -326,5 +420,22 @@ mod tests {
         cfg.text.heads = 3;
         let err = cfg.validate().unwrap_err().to_string();
         assert!(err.contains("text width 32 is not divisible by 3 heads"), "{err}");
+    }
+
+    #[test]
+    fn ablations_parse_name_and_refuse_what_they_cannot_be() {
+        let a = Ablation::parse("oekfm, defosem").unwrap();
+        assert_eq!(a, Ablation { defosem: true, meta_net: false, oekfm: true });
+        assert_eq!(a.to_list(), "defosem,oekfm");
+        assert_eq!(Ablation::parse(&a.to_list()).unwrap(), a);
+        assert_eq!(a.describe(), " without DefoSEM and OEKFM");
+        assert_eq!(Ablation::parse("").unwrap(), Ablation::default());
+        assert_eq!(Ablation::default().describe(), "");
+        let err = Ablation::parse("defosem,oekfmm").unwrap_err().to_string();
+        assert!(err.contains("unknown part `oekfmm`"), "{err}");
+        let mut cfg = ModelConfig::tiny(ModelKind::Ooal);
+        cfg.without.meta_net = true;
+        let err = cfg.validate().unwrap_err().to_string();
+        assert!(err.contains("OOAL has no meta-net to leave out"), "{err}");
     }
 }

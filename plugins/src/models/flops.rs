@@ -30,12 +30,12 @@ pub fn visual_flops(cfg: &ModelConfig) -> f64 {
     let h = cfg.embed_hidden as f64;
     let merge = cfg.merge_layers as f64 * 2.0 * g2 * d * d + 2.0 * g2 * d * h + 2.0 * g2 * h * c + 2.0 * d * c;
     let sem = match cfg.kind {
-        ModelKind::OsAgdo => {
+        ModelKind::OsAgdo if !cfg.without.defosem => {
             let hs = cfg.sem_hidden as f64;
             let label = 2.0 * g2 * c * (cfg.sem_label_channels * 9) as f64;
             label + 2.0 * g2 * 2.0 * c * hs + 2.0 * g2 * hs * c + 2.0 * g2 * c
         }
-        ModelKind::Ooal => 0.0,
+        _ => 0.0,
     };
     dino + merge + sem
 }

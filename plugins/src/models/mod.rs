@@ -26,7 +26,7 @@ pub mod prompt;
 pub mod tokenizer;
 pub mod weights;
 
-pub use config::{DinoConfig, INPUT_SIZE, ModelConfig, ModelKind, TextConfig};
+pub use config::{Ablation, DinoConfig, INPUT_SIZE, ModelConfig, ModelKind, TextConfig};
 pub use model::GroundingModel;
 pub use network::{GroundingNetwork, StageTimes, VisualFeatures};
 pub use oekfm::{OekfmInput, OrbParams};

@@ -6,7 +6,7 @@
 //! and the real CLIP BPE tokens) and saves itself as safetensors with metadata.
 
 use super::ModelError;
-use super::config::{ModelConfig, ModelKind};
+use super::config::{Ablation, ModelConfig, ModelKind};
 use super::layers::Vars;
 use super::network::GroundingNetwork;
 use super::tokenizer::ClipTokenizer;
@@ -46,12 +46,29 @@ pub fn precision_kind(precision: Precision) -> Kind {
 
 impl GroundingModel {
     /// Load a weight file onto `device` in `precision`.
-    #[tracing::instrument(skip_all, fields(path = %path.display()))]
     pub fn load(path: &Path, device: Device, precision: Precision) -> Result<Self, ModelError> {
+        Self::load_without(path, device, precision, Ablation::default())
+    }
+
+    /// [`Self::load`], leaving out `without` on top of what the file already leaves out (e.g. to
+    /// train an ablation from full pretrained weights: the left-out tensors are not read).
+    #[tracing::instrument(skip_all, fields(path = %path.display(), without = %without.to_list()))]
+    pub fn load_without(
+        path: &Path,
+        device: Device,
+        precision: Precision,
+        without: Ablation,
+    ) -> Result<Self, ModelError> {
         let file = WeightFile::open(path)?;
         let kind = file.kind()?;
         let affordances = file.affordances()?;
-        let cfg = ModelConfig::from_shapes(kind, &file.shapes(), file.metadata())?;
+        let mut cfg = ModelConfig::from_shapes(kind, &file.shapes(), file.metadata())?;
+        cfg.without = Ablation {
+            defosem: cfg.without.defosem || without.defosem,
+            meta_net: cfg.without.meta_net || without.meta_net,
+            oekfm: cfg.without.oekfm || without.oekfm,
+        };
+        cfg.validate()?;
         if cfg.n_affordances != affordances.len() as i64 {
             return Err(ModelError::Read {
                 path: path.to_owned(),
@@ -89,7 +106,8 @@ impl GroundingModel {
         Ok(Self { vs, network, affordances, precision: Precision::Fp32, weights_hash: None, mapped: false })
     }
 
-    /// Save every tensor (f32) with metadata: format, model kind, affordances, head counts.
+    /// Save every tensor (f32) with metadata: format, model kind, affordances, head counts and
+    /// the parts left out (`without`, only for an ablation).
     pub fn save(&self, path: &Path) -> Result<(), ModelError> {
         let cfg = &self.network.config;
         let mut meta = HashMap::new();
@@ -104,6 +122,9 @@ impl GroundingModel {
         meta.insert("decoder_heads".to_owned(), cfg.decoder_heads.to_string());
         if cfg.kind == ModelKind::OsAgdo {
             meta.insert("sem_groups".to_owned(), cfg.sem_groups.to_string());
+        }
+        if !cfg.without.is_full() {
+            meta.insert(Ablation::METADATA_KEY.to_owned(), cfg.without.to_list());
         }
         weights::save_var_store(&self.vs, path, meta)
     }

@@ -21,7 +21,7 @@ use tch::{Kind, Tensor};
 /// Output of the visual stage for a batch of images.
 #[derive(Debug)]
 pub struct VisualFeatures {
-    /// Dense features (B, N, C): after DefoSEM for OS-AGDO.
+    /// Dense features (B, N, C): after DefoSEM for OS-AGDO (unless left out).
     pub dense: Tensor,
     /// CLS feature (B, C).
     pub cls: Tensor,
@@ -139,8 +139,8 @@ impl GroundingNetwork {
                 dino: DinoV2::new(&(root / "dino_model"), &cfg.dino, unused_tensors)?,
                 merge: FeatureMerge::new(root, cfg)?,
                 sem: match cfg.kind {
-                    ModelKind::OsAgdo => Some(DefoSem::new(&(root / "sem"), cfg)?),
-                    ModelKind::Ooal => None,
+                    ModelKind::OsAgdo if !cfg.without.defosem => Some(DefoSem::new(&(root / "sem"), cfg)?),
+                    _ => None,
                 },
                 prompt_learner: PromptLearner::new(&(root / "prompt_learner"), cfg)?,
                 text_encoder: ClipText::new(&(root / "aff_text_encoder"), &cfg.text)?,

@@ -16,7 +16,7 @@ use tch::{Kind, Tensor};
 #[derive(Debug)]
 pub struct PromptLearner {
     pub ctx: Tensor,
-    /// Meta-Net of CoCoOp (OS-AGDO); `None` for CoOp (OOAL).
+    /// Meta-Net of CoCoOp (OS-AGDO); `None` for CoOp (OOAL, or OS-AGDO without its Meta-Net).
     meta_net: Option<(Linear, Linear)>,
     pub token_prefix: Tensor,
     pub token_suffix: Tensor,
@@ -29,14 +29,14 @@ impl PromptLearner {
     pub fn new(vs: &Vars, cfg: &ModelConfig) -> TchResult<Self> {
         let (k, w, n) = (cfg.n_affordances, cfg.text.width, cfg.n_ctx);
         let meta_net = match cfg.kind {
-            ModelKind::OsAgdo => {
+            ModelKind::OsAgdo if !cfg.without.meta_net => {
                 let m = vs / "meta_net";
                 Some((
                     Linear::new(&(&m / "linear1"), cfg.dim, cfg.meta_hidden)?,
                     Linear::new(&(&m / "linear2"), cfg.meta_hidden, w)?,
                 ))
             }
-            ModelKind::Ooal => None,
+            _ => None,
         };
         Ok(Self {
             ctx: vs.var("ctx", &[n, w], Init::Randn { mean: 0.0, stdev: 0.02 })?,

@@ -132,14 +132,17 @@ impl WeightFile {
         Ok(Tensor::f_from_data_size(&data, &t.shape, kind)?)
     }
 
-    /// The model kind: metadata `model`, else OS-AGDO when DefoSEM tensors are stored.
+    /// The model kind: metadata `model`, else OS-AGDO when DefoSEM or Meta-Net tensors are
+    /// stored (or parts are said to be left out: an ablation may have neither).
     pub fn kind(&self) -> Result<ModelKind, ModelError> {
-        let detected =
-            if self.index.tensors.keys().any(|k| k.starts_with("sem.") || k.starts_with("prompt_learner.meta_net.")) {
-                ModelKind::OsAgdo
-            } else {
-                ModelKind::Ooal
-            };
+        let ablation = self.index.metadata.get(super::Ablation::METADATA_KEY).is_some_and(|w| !w.trim().is_empty());
+        let detected = if ablation
+            || self.index.tensors.keys().any(|k| k.starts_with("sem.") || k.starts_with("prompt_learner.meta_net."))
+        {
+            ModelKind::OsAgdo
+        } else {
+            ModelKind::Ooal
+        };
         match self.index.metadata.get("model") {
             None => Ok(detected),
             Some(name) => match ModelKind::from_name(name) {

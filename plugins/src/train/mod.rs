@@ -6,6 +6,9 @@
 //! iterations keeping the best checkpoint by KLD, and resumable safetensors checkpoints
 //! (`checkpoint`) that `agdo ground` loads as they are.
 //!
+//! Any recipe can leave parts of OS-AGDO out (`TrainOptions::without`: DefoSEM, the Meta-Net,
+//! OEKFM), for the paper's ablation; the trained file keeps that in its metadata.
+//!
 //! Three recipes:
 //! - `published` trains the upstream trainable set only (DefoSEM and the Meta-Net keep their
 //!   initialisation, because their names miss the list) and feeds the ground truth to DefoSEM
@@ -25,7 +28,7 @@ mod trainer;
 pub use trainer::{Batch, batch_loss, train, train_step, trainable_params};
 
 use crate::models::model::TRAINABLE_PREFIXES;
-use crate::models::{ModelConfig, ModelError, ModelKind, OekfmInput, OrbParams};
+use crate::models::{Ablation, ModelConfig, ModelError, ModelKind, OekfmInput, OrbParams};
 use agdo_core::eval::{EvalError, EvalReport, GroupScore};
 use std::path::PathBuf;
 
@@ -175,6 +178,9 @@ pub struct TrainOptions {
     pub orb: OrbParams,
     /// What ORB looks at in OEKFM, in training and in the evaluations.
     pub oekfm_input: OekfmInput,
+    /// Parts of OS-AGDO to leave out (the paper's ablation); `None` when resuming takes the
+    /// checkpoint's, else none.
+    pub without: Option<Ablation>,
 }
 
 impl TrainOptions {
@@ -194,6 +200,7 @@ impl TrainOptions {
             eval_at_start: true,
             orb: OrbParams::default(),
             oekfm_input: OekfmInput::Photo,
+            without: None,
         }
     }
 }

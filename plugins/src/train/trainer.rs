@@ -15,7 +15,7 @@ use super::{
     TrainError, TrainEvent, TrainOptions, TrainSummary,
 };
 use crate::learned::LearnedPlugin;
-use crate::models::{GroundingModel, ModelKind, OekfmInput, oekfm};
+use crate::models::{Ablation, GroundingModel, ModelKind, OekfmInput, oekfm};
 use agdo_core::dataset::{CHANNELS, Dataset};
 use agdo_core::eval::{self, EvalReport};
 use agdo_core::vocab::AGDDO15_AFFORDANCES;
@@ -51,14 +51,17 @@ fn start(opts: &TrainOptions) -> Result<(GroundingModel, TrainState, BTreeMap<St
             best: None,
         })
     };
+    let without = opts.without.unwrap_or_default();
     let (model, state, momentum) = match &opts.init {
-        Init::Weights(path) => {
-            (GroundingModel::load(path, opts.device, Precision::Fp32)?, fresh(opts.iterations)?, BTreeMap::new())
-        }
+        Init::Weights(path) => (
+            GroundingModel::load_without(path, opts.device, Precision::Fp32, without)?,
+            fresh(opts.iterations)?,
+            BTreeMap::new(),
+        ),
         Init::Random(cfg) => {
             let state = fresh(opts.iterations)?;
             let names: Vec<String> = AGDDO15_AFFORDANCES.iter().map(|s| (*s).to_owned()).collect();
-            let cfg = crate::models::ModelConfig { kind: opts.kind, ..cfg.clone() };
+            let cfg = crate::models::ModelConfig { kind: opts.kind, without, ..cfg.clone() };
             (GroundingModel::random(&cfg, &names, opts.device, state.seed as i64)?, state, BTreeMap::new())
         }
         Init::Resume(path) => {
@@ -75,6 +78,11 @@ fn start(opts: &TrainOptions) -> Result<(GroundingModel, TrainState, BTreeMap<St
             }
             if let Some(s) = opts.seed.filter(|s| *s != state.seed) {
                 return Err(conflict("seed", s.to_string(), state.seed.to_string()));
+            }
+            let kept = loaded.model.config().without;
+            if let Some(w) = opts.without.filter(|w| *w != kept) {
+                let list = |a: Ablation| if a.is_full() { "nothing".to_owned() } else { a.to_list() };
+                return Err(conflict("these parts left out:", list(w), list(kept)));
             }
             if let Some(total) = opts.iterations
                 && total != state.total
@@ -131,14 +139,17 @@ fn batch_of(
     opts: &TrainOptions,
 ) -> Result<Batch, TrainError> {
     let aug = example.augment(cf)?;
-    let keypoints = match (model.kind(), opts.oekfm_input) {
-        (ModelKind::Ooal, _) => Vec::new(),
-        (ModelKind::OsAgdo, OekfmInput::Photo) => oekfm::orb_keypoints(&aug.rgb, &opts.orb)?,
-        (ModelKind::OsAgdo, OekfmInput::Released) => {
-            oekfm::orb_keypoints(&oekfm::released_image(&aug.image)?, &opts.orb)?
-        }
+    let keypoints = match (uses_oekfm(model), opts.oekfm_input) {
+        (false, _) => Vec::new(),
+        (true, OekfmInput::Photo) => oekfm::orb_keypoints(&aug.rgb, &opts.orb)?,
+        (true, OekfmInput::Released) => oekfm::orb_keypoints(&oekfm::released_image(&aug.image)?, &opts.orb)?,
     };
     Ok(Batch { image: aug.image, labels: aug.labels, keypoints })
+}
+
+/// Whether OEKFM refines this model's maps (OS-AGDO unless left out).
+fn uses_oekfm(model: &GroundingModel) -> bool {
+    model.kind() == ModelKind::OsAgdo && !model.config().without.oekfm
 }
 
 /// BCE between all K maps (after OEKFM for OS-AGDO) and the labels; DefoSEM is fed the labels
@@ -147,10 +158,7 @@ pub fn batch_loss(model: &GroundingModel, batch: &Batch, recipe: Recipe) -> Resu
     let channels: Vec<i64> = (0..model.config().n_affordances).collect();
     let label = recipe.feeds_ground_truth().then_some(&batch.labels);
     let heat = model.network().forward(&batch.image, &channels, label)?;
-    let pred = match model.kind() {
-        ModelKind::OsAgdo => oekfm::refine(&heat, &batch.keypoints)?,
-        ModelKind::Ooal => heat,
-    };
+    let pred = if uses_oekfm(model) { oekfm::refine(&heat, &batch.keypoints)? } else { heat };
     Ok(pred.f_binary_cross_entropy(&batch.labels, None::<Tensor>, Reduction::Mean)?)
 }
 
