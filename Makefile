@@ -30,18 +30,20 @@ lint: setup
 	$(CARGO) clippy --release --workspace --all-targets -- -D warnings
 	$(CARGO) clippy --release -p agdo-robots --features tls --all-targets -- -D warnings
 
-# The learned plugins trained on the simulated cell: a world data set (`agdo synth --world`),
-# then OS-AGDO and OOAL from random weights with the scratch recipe (every variable, on the
-# many-shot split), each where `agdo bench task --weights` and `agdo eval --weights` find it:
-# $(WORLD_MODELS)/<plugin>/best.safetensors.
+# The learned plugins trained on the simulated cell and compared (tools/world_models.sh): a
+# world data set (`agdo synth --world`), then OS-AGDO, its three ablations and OOAL from random
+# weights with the scratch recipe (every variable, on the many-shot split), each where
+# `agdo bench task --weights` and `agdo eval --weights` find it:
+# $(WORLD_MODELS)/<name>/best.safetensors; then `agdo grid` of them all and the heuristic in
+# $(WORLD_MODELS)/compare, and with WORLD_BENCH_SEEDS > 0 `agdo bench task` of each.
 WORLD_DATA ?= data/world
 WORLD_MODELS ?= runs/world-models
 WORLD_TRAIN_SEEDS ?= 3
 WORLD_TEST_SEEDS ?= 2
 WORLD_ITERS ?= 3000
+WORLD_JOBS ?= 2
+WORLD_BENCH_SEEDS ?= 0
 world-models: build
-	target/release/agdo synth --world --out $(WORLD_DATA) --train-seeds $(WORLD_TRAIN_SEEDS) --test-seeds $(WORLD_TEST_SEEDS) --jobs 2
-	for m in os-agdo ooal; do \
-	  target/release/agdo train --plugin $$m --init random:tiny --recipe scratch --data $(WORLD_DATA) \
-	    --out $(WORLD_MODELS)/$$m --iters $(WORLD_ITERS) --eval-every 1000 || exit 1; \
-	done
+	AGDO=target/release/agdo DATA=$(WORLD_DATA) OUT=$(WORLD_MODELS) TRAIN_SEEDS=$(WORLD_TRAIN_SEEDS) \
+	  TEST_SEEDS=$(WORLD_TEST_SEEDS) ITERS=$(WORLD_ITERS) JOBS=$(WORLD_JOBS) BENCH_SEEDS=$(WORLD_BENCH_SEEDS) \
+	  tools/world_models.sh

@@ -20,9 +20,6 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-/// Longest side of each panel of the grid.
-const PANEL_SIDE: u32 = 200;
-
 #[derive(Args)]
 pub struct GridArgs {
     /// A plugin as LABEL=PLUGIN:WEIGHTS or PLUGIN:WEIGHTS (`heuristic:` has no weights); repeat,
@@ -41,6 +38,9 @@ pub struct GridArgs {
     /// Only these categories in the picture (comma list; the tables keep every category).
     #[arg(long, value_delimiter = ',')]
     pub categories: Vec<String>,
+    /// Longest side of each panel of the picture, in pixels (photos are never enlarged).
+    #[arg(long, default_value_t = 200)]
+    pub panel_side: u32,
     /// Compute device for learned plugins: cpu, cuda or cuda:N.
     #[arg(long)]
     pub device: Option<String>,
@@ -162,7 +162,7 @@ pub fn run(args: GridArgs) -> Result<ExitCode> {
         let sample = entry.load()?;
         let frame = eval::frame_for(&dataset, entry, &sample);
         let pick = picks.iter().position(|(n, a)| *n == entry.name && *a == entry.affordance.as_str());
-        let photo = fit(&sample.rgb, PANEL_SIDE);
+        let photo = fit(&sample.rgb, args.panel_side.max(16));
         let mut panels = vec![photo.clone(), heatmap_overlay(&photo, &gt_heatmap(&sample.gt), 0.6)];
         let mut klds = Vec::new();
         for ((label, _), (plugin, (ok, skipped))) in specs.iter().zip(plugins.iter().zip(scores.iter_mut())) {
