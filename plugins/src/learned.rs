@@ -179,7 +179,7 @@ impl LearnedPlugin {
             kind: model.kind(),
             vocabulary,
             weights_hash: model.weights_hash_handle(),
-            use_oekfm: use_oekfm && model.kind() == ModelKind::OsAgdo && !model.config().without.oekfm,
+            use_oekfm: use_oekfm && model.config().uses_oekfm(),
             orb: OrbParams::default(),
             oekfm_input: OekfmInput::Photo,
             precision: model.precision(),

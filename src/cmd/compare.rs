@@ -182,7 +182,8 @@ fn reports_html(a_label: &str, b_label: &str, a: &EvalReport, b: &EvalReport, da
     h
 }
 
-fn jpeg(img: &image::RgbImage) -> Result<Vec<u8>> {
+/// A picture as JPEG bytes (quality 88).
+pub fn jpeg(img: &image::RgbImage) -> Result<Vec<u8>> {
     let mut bytes = Vec::new();
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 88).encode_image(img)?;
     Ok(bytes)

@@ -8,6 +8,7 @@
 //! category's first test run, with the prompt of the step each frame was grounded for when the
 //! data set has `world-frames.jsonl` (`agdo synth --world`).
 
+use super::compare::jpeg;
 use super::eval::{PluginSpec, create_plugin, fit, gt_heatmap, image_bar, side_by_side, stacked};
 use agdo_core::dataset::Dataset;
 use agdo_core::eval::{self, EvalReport, GroupScore};
@@ -15,9 +16,8 @@ use agdo_core::overlay::heatmap_overlay;
 use anyhow::{Context, Result, bail};
 use base64::Engine;
 use clap::Args;
-use std::collections::BTreeMap;
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 #[derive(Args)]
@@ -59,21 +59,6 @@ fn labelled(text: &str) -> Result<(String, PluginSpec)> {
             Ok((spec.label(), spec))
         }
     }
-}
-
-/// The prompt each frame of a world data set was grounded for (image name -> first step's prompt).
-fn step_prompts(data: &Path) -> Result<BTreeMap<String, String>> {
-    let path = data.join("world-frames.jsonl");
-    let mut out = BTreeMap::new();
-    let Ok(text) = std::fs::read_to_string(&path) else { return Ok(out) };
-    for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-        let v: serde_json::Value =
-            serde_json::from_str(line).with_context(|| format!("{} line {}", path.display(), i + 1))?;
-        if let (Some(name), Some(prompt)) = (v["name"].as_str(), v["steps"][0]["prompt"].as_str()) {
-            out.insert(name.to_owned(), prompt.to_owned());
-        }
-    }
-    Ok(out)
 }
 
 fn cells(g: &GroupScore) -> String {
@@ -146,7 +131,7 @@ pub fn run(args: GridArgs) -> Result<ExitCode> {
         .filter(|t| args.categories.is_empty() || args.categories.iter().any(|c| c == t.category.as_str()))
         .cloned()
         .collect();
-    let prompts = step_prompts(&args.data)?;
+    let prompts = agdo_core::synth::world::step_prompts(&args.data)?;
     let picks: Vec<(String, String)> = eval::stage_picks(&shown, args.stages, &prompts)
         .into_iter()
         .map(|e| (e.name.clone(), e.affordance.to_string()))
@@ -162,8 +147,10 @@ pub fn run(args: GridArgs) -> Result<ExitCode> {
         let sample = entry.load()?;
         let frame = eval::frame_for(&dataset, entry, &sample);
         let pick = picks.iter().position(|(n, a)| *n == entry.name && *a == entry.affordance.as_str());
-        let photo = fit(&sample.rgb, args.panel_side.max(16));
-        let mut panels = vec![photo.clone(), heatmap_overlay(&photo, &gt_heatmap(&sample.gt), 0.6)];
+        // Panels are drawn for the picked rows only.
+        let photo = pick.map(|_| fit(&sample.rgb, args.panel_side.max(16)));
+        let mut panels: Vec<image::RgbImage> =
+            photo.iter().flat_map(|p| [p.clone(), heatmap_overlay(p, &gt_heatmap(&sample.gt), 0.6)]).collect();
         let mut klds = Vec::new();
         for ((label, _), (plugin, (ok, skipped))) in specs.iter().zip(plugins.iter().zip(scores.iter_mut())) {
             let pred = eval::ground_entry(plugin.as_ref(), entry, &frame).with_context(|| format!("plugin {label}"))?;
@@ -177,8 +164,8 @@ pub fn run(args: GridArgs) -> Result<ExitCode> {
                     skipped.push(s);
                 }
             }
-            if pick.is_some() {
-                panels.push(heatmap_overlay(&photo, &pred, 0.6));
+            if let Some(p) = &photo {
+                panels.push(heatmap_overlay(p, &pred, 0.6));
             }
         }
         if let Some(k) = pick {
@@ -199,11 +186,10 @@ pub fn run(args: GridArgs) -> Result<ExitCode> {
     rows.sort_by_key(|r| r.0);
     let labels: Vec<String> = specs.iter().map(|(l, _)| l.clone()).collect();
     let md = markdown(&labels, &reports, &args.data.display().to_string());
-    let mut grid_bytes = Vec::new();
-    if !rows.is_empty() {
-        let grid = stacked(&rows.iter().map(|r| r.1.clone()).collect::<Vec<_>>());
-        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut grid_bytes, 85).encode_image(&grid)?;
-    }
+    let grid_bytes = match rows.is_empty() {
+        true => Vec::new(),
+        false => jpeg(&stacked(&rows.iter().map(|r| r.1.clone()).collect::<Vec<_>>()))?,
+    };
     let captions: Vec<String> = rows.iter().map(|r| r.2.clone()).collect();
     let json = serde_json::json!({
         "plugins": specs.iter().zip(&reports).map(|((label, spec), r)| serde_json::json!({

@@ -161,6 +161,25 @@ fn read_cloth(dir: &Path) -> Result<Vec<[f64; 3]>, WorldSynthError> {
     Ok(cloth.vertices.into_owned())
 }
 
+/// The prompt of the first step each image of a world data set was grounded for (image name ->
+/// prompt), from its [`FRAMES_INDEX_FILE`]; empty for a data set without one.
+pub fn step_prompts(root: &Path) -> Result<BTreeMap<String, String>, WorldSynthError> {
+    let path = root.join(FRAMES_INDEX_FILE);
+    let mut out = BTreeMap::new();
+    if !path.is_file() {
+        return Ok(out);
+    }
+    let text = std::fs::read_to_string(&path).map_err(|e| read_err(&path, e))?;
+    for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        let v: serde_json::Value =
+            serde_json::from_str(line).map_err(|e| read_err(&path, format!("line {}: {e}", i + 1)))?;
+        if let (Some(name), Some(prompt)) = (v["name"].as_str(), v["steps"][0]["prompt"].as_str()) {
+            out.insert(name.to_owned(), prompt.to_owned());
+        }
+    }
+    Ok(out)
+}
+
 /// Label every kept frame a step of the run grounded on.
 #[tracing::instrument(skip_all, fields(run = %run_dir.display()))]
 pub fn label_run(run_dir: &Path) -> Result<Vec<LabelledFrame>, WorldSynthError> {

@@ -93,6 +93,15 @@ impl Ablation {
         Ok(self)
     }
 
+    /// The parts either leaves out.
+    pub fn union(self, other: Self) -> Self {
+        Self {
+            defosem: self.defosem || other.defosem,
+            meta_net: self.meta_net || other.meta_net,
+            oekfm: self.oekfm || other.oekfm,
+        }
+    }
+
     /// Parse a comma list of parts (empty: nothing left out).
     pub fn parse(text: &str) -> Result<Self, ModelError> {
         text.split(',').filter(|p| !p.trim().is_empty()).try_fold(Self::default(), |a, p| a.without(p))
@@ -215,6 +224,11 @@ impl ModelConfig {
             sem_hidden: 16,
             ..Self::base(kind)
         }
+    }
+
+    /// Whether OEKFM refines the maps (OS-AGDO, unless left out), in training and grounding.
+    pub fn uses_oekfm(&self) -> bool {
+        self.kind == ModelKind::OsAgdo && !self.without.oekfm
     }
 
     /// Side of the patch grid for the 224x224 input.

@@ -63,11 +63,7 @@ impl GroundingModel {
         let kind = file.kind()?;
         let affordances = file.affordances()?;
         let mut cfg = ModelConfig::from_shapes(kind, &file.shapes(), file.metadata())?;
-        cfg.without = Ablation {
-            defosem: cfg.without.defosem || without.defosem,
-            meta_net: cfg.without.meta_net || without.meta_net,
-            oekfm: cfg.without.oekfm || without.oekfm,
-        };
+        cfg.without = cfg.without.union(without);
         cfg.validate()?;
         if cfg.n_affordances != affordances.len() as i64 {
             return Err(ModelError::Read {

@@ -15,7 +15,7 @@ use super::{
     TrainError, TrainEvent, TrainOptions, TrainSummary,
 };
 use crate::learned::LearnedPlugin;
-use crate::models::{Ablation, GroundingModel, ModelKind, OekfmInput, oekfm};
+use crate::models::{Ablation, GroundingModel, OekfmInput, oekfm};
 use agdo_core::dataset::{CHANNELS, Dataset};
 use agdo_core::eval::{self, EvalReport};
 use agdo_core::vocab::AGDDO15_AFFORDANCES;
@@ -139,17 +139,12 @@ fn batch_of(
     opts: &TrainOptions,
 ) -> Result<Batch, TrainError> {
     let aug = example.augment(cf)?;
-    let keypoints = match (uses_oekfm(model), opts.oekfm_input) {
+    let keypoints = match (model.config().uses_oekfm(), opts.oekfm_input) {
         (false, _) => Vec::new(),
         (true, OekfmInput::Photo) => oekfm::orb_keypoints(&aug.rgb, &opts.orb)?,
         (true, OekfmInput::Released) => oekfm::orb_keypoints(&oekfm::released_image(&aug.image)?, &opts.orb)?,
     };
     Ok(Batch { image: aug.image, labels: aug.labels, keypoints })
-}
-
-/// Whether OEKFM refines this model's maps (OS-AGDO unless left out).
-fn uses_oekfm(model: &GroundingModel) -> bool {
-    model.kind() == ModelKind::OsAgdo && !model.config().without.oekfm
 }
 
 /// BCE between all K maps (after OEKFM for OS-AGDO) and the labels; DefoSEM is fed the labels
@@ -158,7 +153,7 @@ pub fn batch_loss(model: &GroundingModel, batch: &Batch, recipe: Recipe) -> Resu
     let channels: Vec<i64> = (0..model.config().n_affordances).collect();
     let label = recipe.feeds_ground_truth().then_some(&batch.labels);
     let heat = model.network().forward(&batch.image, &channels, label)?;
-    let pred = if uses_oekfm(model) { oekfm::refine(&heat, &batch.keypoints)? } else { heat };
+    let pred = if model.config().uses_oekfm() { oekfm::refine(&heat, &batch.keypoints)? } else { heat };
     Ok(pred.f_binary_cross_entropy(&batch.labels, None::<Tensor>, Reduction::Mean)?)
 }
 
