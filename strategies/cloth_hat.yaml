@@ -1,12 +1,12 @@
 # Soft cloth hat (beanie, bucket hat): folded in half right onto left, then placed.
 category: cloth_hat
-description: Fold right onto left; fallback grasp and place with one arm.
+description: Fold right onto left with both arms; fallback grasp and place with one arm.
 min_confidence: 0.3
 plans:
   - id: fold_half
     steps:
-      - { id: pick_right, prompt: pick, arms: either, regions: 1, action: grasp, side: right }
-      - { id: place_left, prompt: place, arms: either, regions: 1, action: place, side: left, continues: pick_right }
+      - { id: pick_right, prompt: pick, arms: both, regions: 2, action: grasp, side: right, retries: 1 }
+      - { id: place_left, prompt: place, arms: both, regions: 2, action: place, side: left, continues: pick_right }
     goal:
       description: Folded in half, right onto left.
       ideal:

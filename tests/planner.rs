@@ -144,3 +144,93 @@ fn plan_command_writes_record_and_heatmaps() {
     let h = agdo_core::Heatmap::read_npy(&dir.path().join("heatmaps/pick_right-0.npy")).unwrap();
     assert_eq!((h.width(), h.height()), (224, 224));
 }
+
+/// Answers every prompt confidently except `place`, which it finds only on the frame the last
+/// `pick` was grounded on (later frames show the hand and the lifted cloth over the object),
+/// or nowhere.
+struct HiddenWhileHeld {
+    vocabulary: Vec<agdo_core::Affordance>,
+    pick_frame: std::sync::Mutex<Option<u64>>,
+    place_anywhere: bool,
+}
+
+impl HiddenWhileHeld {
+    fn new(place_anywhere: bool) -> Self {
+        Self {
+            vocabulary: agdo_core::vocab::agddo15_affordances(),
+            pick_frame: std::sync::Mutex::new(None),
+            place_anywhere,
+        }
+    }
+}
+
+impl GroundingPlugin for HiddenWhileHeld {
+    fn name(&self) -> &str {
+        "hidden-while-held"
+    }
+    fn vocabulary(&self) -> &[agdo_core::Affordance] {
+        &self.vocabulary
+    }
+    fn ground(
+        &self,
+        frame: &Frame,
+        prompts: &[agdo_core::Affordance],
+    ) -> Result<Vec<agdo_core::Grounding>, agdo_core::GroundingError> {
+        let mut pick_frame = self.pick_frame.lock().unwrap();
+        Ok(prompts
+            .iter()
+            .map(|p| {
+                let confidence = match p.as_str() {
+                    "pick" => {
+                        *pick_frame = Some(frame.id);
+                        0.9
+                    }
+                    "place" if self.place_anywhere => 0.0,
+                    "place" if *pick_frame == Some(frame.id) => 0.8,
+                    "place" => 0.05,
+                    _ => 0.9,
+                };
+                let heatmap = agdo_core::Heatmap::from_fn(16, 16, |x, y| if (x, y) == (4, 8) { 1.0 } else { 0.0 });
+                agdo_core::Grounding { prompt: p.clone(), heatmap, confidence }
+            })
+            .collect())
+    }
+}
+
+fn run_with(plugin: &dyn GroundingPlugin, category: &str) -> (RunSummary, Vec<Value>) {
+    let strategy = StrategySource::Embedded.load(category).unwrap();
+    let mut frames = StaticFrames::new(Frame::rgb_only(0, image::RgbImage::new(16, 16)));
+    let mut rec = RunRecorder::in_memory();
+    let summary = Planner::new(plugin).run(&strategy, &mut frames, &mut GroundOnly, &mut rec).unwrap();
+    (summary, rec.events().to_vec())
+}
+
+#[test]
+fn a_place_hidden_by_the_held_cloth_grounds_on_the_frame_of_its_grasp() {
+    let (summary, events) = run_with(&HiddenWhileHeld::new(false), "cloth_hat");
+    assert_eq!(summary.outcome, RunOutcome::Succeeded);
+    assert_eq!(summary.plan.as_deref(), Some("fold_half"), "no plan is abandoned: {:?}", decisions(&events));
+    let steps: Vec<&Value> = events.iter().filter(|e| e["event"] == "step").collect();
+    assert_eq!(steps.len(), 2, "{steps:?}");
+    let (pick, place) = (steps[0], steps[1]);
+    assert!(pick["before_grasp"].is_null(), "a grasp grounds on the frame of now: {pick}");
+    // The place was asked on a later frame, where it grounded low, then on the grasp's frame.
+    assert_eq!(place["decision"], "proceed");
+    assert_eq!(place["frame"], pick["frame"], "{place}");
+    assert_eq!(place["confidence"], 0.8);
+    assert_eq!(place["before_grasp"]["confidence"], 0.05);
+    assert!(place["before_grasp"]["frame"].as_u64().unwrap() > pick["frame"].as_u64().unwrap(), "{place}");
+}
+
+#[test]
+fn a_place_found_nowhere_is_still_abandoned() {
+    let (summary, events) = run_with(&HiddenWhileHeld::new(true), "cloth_hat");
+    assert_eq!(summary.outcome, RunOutcome::Failed);
+    let places: Vec<&Value> = events.iter().filter(|e| e["event"] == "step" && e["prompt"] == "place").collect();
+    assert!(!places.is_empty());
+    for p in places {
+        assert_eq!(p["decision"], "abandon_plan", "{p}");
+        assert!(p["before_grasp"].is_null(), "no better grounding, no switch: {p}");
+        assert_ne!(p["frame"], 0, "grounded on the frame of now: {p}");
+    }
+}

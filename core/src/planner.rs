@@ -8,6 +8,7 @@ use crate::strategy::{Plan, Step, Strategy, StrategyError, arms_name};
 use crate::{Expectation, Frame, Grounding, GroundingError, GroundingPlugin, HeatmapSummary, StepId};
 use serde::Serialize;
 use serde_json::{Value, json};
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -241,6 +242,11 @@ struct StepEvent<'a> {
     /// `turned_cw` when the step was grounded on the view turned a quarter turn.
     #[serde(skip_serializing_if = "Option::is_none")]
     view: Option<&'static str>,
+    /// Set when a step that puts held cloth down grounded on the frame its grasp grounded on:
+    /// the confidence it had on the frame of now, where the hand and the lifted cloth hide
+    /// the object, and that frame's id.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    before_grasp: Option<Value>,
     timings_ms: Value,
 }
 
@@ -357,6 +363,8 @@ impl<'a> Planner<'a> {
         let plan_folds = plan.folds_by_step();
         // The frame that showed the previous step's result: the next step grounds on it.
         let mut carried: Option<(Frame, Option<Capture>)> = None;
+        // The frames that grasps a later step continues were grounded on, by step.
+        let mut grasp_frames: BTreeMap<&StepId, Frame> = BTreeMap::new();
         for step in &plan.steps {
             let base = |attempt, frame, decision, reason: Option<String>| StepEvent {
                 plan: &plan.id,
@@ -376,6 +384,7 @@ impl<'a> Planner<'a> {
                 reason,
                 capture: None,
                 view: turns_view(step).then_some("turned_cw"),
+                before_grasp: None,
                 timings_ms: json!({}),
             };
             if let Some(held) = step.continues.as_ref().filter(|c| skipped.contains(c)) {
@@ -408,6 +417,12 @@ impl<'a> Planner<'a> {
                     Ok(g) => g,
                     Err(e) => return Ok(PlanEnd::Failed(format!("step `{}`: {e}", step.id))),
                 };
+                let (frame, grounding, before_grasp) = match step.continues.as_ref().and_then(|c| grasp_frames.get(c)) {
+                    Some(before) if grounding.confidence < step.min_confidence => {
+                        self.ground_before_grasp(before, step, &expected, frame, grounding)
+                    }
+                    _ => (frame, grounding, None),
+                };
                 let ground_ms = ms(t_ground);
                 let heatmap_file = self.save_heatmap(step, attempt, &grounding)?;
                 let low = grounding.confidence < step.min_confidence;
@@ -425,6 +440,7 @@ impl<'a> Planner<'a> {
                 ev.confidence = Some(round4(grounding.confidence));
                 ev.timings_ms = json!({"frame": frame_ms, "ground": ground_ms});
                 ev.capture = capture;
+                ev.before_grasp = before_grasp;
                 record.emit("step", ev)?;
                 let conf = Some(round4(grounding.confidence));
                 let (decision, reason) = if decision == Decision::Proceed {
@@ -482,6 +498,9 @@ impl<'a> Planner<'a> {
                             )?;
                             summary.steps.push(report(plan, step, conf, "done", detail, ground_ms + exec_ms));
                             folds_done.extend(plan_folds.get(&step.id).into_iter().flatten().cloned());
+                            if plan.steps.iter().any(|s| s.continues.as_ref() == Some(&step.id)) {
+                                grasp_frames.insert(&step.id, frame);
+                            }
                             break;
                         }
                         Ok(StepOutcome::Infeasible { reason, detail }) => {
@@ -546,6 +565,39 @@ impl<'a> Planner<'a> {
             }
         }
         Ok(PlanEnd::Completed)
+    }
+
+    /// A step that puts held cloth down and grounds below its confidence on the frame of now
+    /// (the hand and the lifted cloth hide the object) grounds on `before`, the frame its
+    /// grasp was grounded on: where the object lay, and the table around it, before it was
+    /// taken, as a pick and its place are planned from one view. The frame of now is kept
+    /// where `before` grounds no better. Returns the frame and grounding the step goes on
+    /// with, and what the record says of the switch.
+    fn ground_before_grasp(
+        &self,
+        before: &Frame,
+        step: &Step,
+        expected: &Expectation,
+        now: Frame,
+        grounding: Grounding,
+    ) -> (Frame, Grounding, Option<Value>) {
+        match self.ground_one(before, step, expected) {
+            Ok(g) if g.confidence >= step.min_confidence && g.confidence > grounding.confidence => {
+                tracing::info!(
+                    step = %step.id,
+                    now = grounding.confidence,
+                    before = g.confidence,
+                    "the held cloth hides the object: grounded on the frame before the grasp"
+                );
+                let why = json!({"frame": now.id, "confidence": round4(grounding.confidence)});
+                (before.clone(), g, Some(why))
+            }
+            Ok(_) => (now, grounding, None),
+            Err(e) => {
+                tracing::warn!(step = %step.id, error = %e, "grounding on the frame before the grasp failed");
+                (now, grounding, None)
+            }
+        }
     }
 
     fn ground_one(&self, frame: &Frame, step: &Step, expected: &Expectation) -> Result<Grounding, GroundingError> {

@@ -540,13 +540,11 @@ impl<'a> OrganizeExecutor<'a> {
             (StepAction::Pull, _) => {
                 let centre = centre();
                 out.extend(m.take(&f, &takes));
-                // Far enough that the object's trailing edge passes where the hand took it (a
-                // sheet comes wholly out of its box), at least the nominal pull.
                 let pulls: Vec<_> = takes
                     .iter()
                     .map(|&(a, p, z, y)| {
-                        let far = s.outline.as_deref().map(|o| trailing_extent(o, [p[0], p[1]], centre)).unwrap_or(0.0);
-                        let distance = (far + PULL_MARGIN).clamp(m.pull_distance, MAX_PULL);
+                        let outline = s.outline.as_deref().filter(|_| s.keeps_holding);
+                        let distance = pull_distance(outline, [p[0], p[1]], centre, m.pull_distance);
                         (a, [p[0], p[1], z + m.lift], centre, y, distance)
                     })
                     .collect();
@@ -880,6 +878,16 @@ fn fold_ends(m: &MotionParams, folds: &[crate::organize::motions::Fold]) -> Vec<
 
 /// How far the object reaches behind `grasp`, seen from the direction a pull draws it (away
 /// from `centre`): the distance its trailing edge must travel to pass the grasp point.
+/// How far a pull draws the object from the grasp at `grasp`. A pull that hands the object on
+/// to a later step (`outline` given) draws it out: far enough that its trailing edge passes
+/// where the hand took it (a sheet comes wholly out of its box), at least `nominal`, at most
+/// [`MAX_PULL`]. One that lets go (no outline) straightens the object by `nominal`, and leaves
+/// it where the camera still sees it whole.
+fn pull_distance(outline: Option<&[[f64; 2]]>, grasp: [f64; 2], centre: [f64; 2], nominal: f64) -> f64 {
+    let far = outline.map(|o| trailing_extent(o, grasp, centre)).unwrap_or(0.0);
+    (far + PULL_MARGIN).clamp(nominal, MAX_PULL)
+}
+
 fn trailing_extent(outline: &[[f64; 2]], grasp: [f64; 2], centre: [f64; 2]) -> f64 {
     let (dx, dy) = (grasp[0] - centre[0], grasp[1] - centre[1]);
     let n = dx.hypot(dy);
@@ -997,5 +1005,28 @@ impl OrganizeExecutor<'_> {
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_pull_draws_a_held_object_out_and_only_straightens_one_it_lets_go() {
+        // A 0.6 m sheet centred at the origin, taken 0.05 m in from its near edge (-x).
+        let sheet = [[-0.3, -0.2], [0.3, -0.2], [0.3, 0.2], [-0.3, 0.2]];
+        let (grasp, centre) = ([-0.25, 0.0], [0.0, 0.0]);
+        // Handed on: its trailing edge (0.55 m behind the grasp) is to pass it; the longest
+        // pull caps that.
+        assert_eq!(pull_distance(Some(&sheet), grasp, centre, 0.08), MAX_PULL);
+        let short = [[-0.3, -0.02], [-0.27, -0.02], [-0.27, 0.02], [-0.3, 0.02]];
+        let d = pull_distance(Some(&short), [-0.29, 0.0], [-0.285, 0.0], 0.08);
+        assert!((d - 0.08).abs() < 1e-12, "at least the nominal pull: {d}");
+        let tab = [[-0.3, -0.1], [-0.1, -0.1], [-0.1, 0.1], [-0.3, 0.1]];
+        let d = pull_distance(Some(&tab), [-0.29, 0.0], [-0.2, 0.0], 0.08);
+        assert!((d - (0.19 + PULL_MARGIN)).abs() < 1e-12, "past its trailing edge: {d}");
+        // Let go: the nominal straightening pull, however large the object.
+        assert_eq!(pull_distance(None, grasp, centre, 0.08), 0.08);
     }
 }

@@ -379,8 +379,13 @@ fn beanie<R: rand::Rng>(s: &mut Sizer<'_, R>) -> ObjectTemplate {
         outline.push([hw * t.cos(), top + hw - hw * t.sin()]);
     }
     outline.push([hw, top + hw]);
+    // Folded in half by both arms: the right edge taken at the cuff's corner and where the
+    // crown's curve begins, laid on the same points of the left edge.
+    let inset = 0.03;
     let mut points = pair("grasp_hat", [hw * 0.5, bot - cuff / 2.0]).to_vec();
-    points.extend([("pick", [hw - 0.04, 0.0]), ("place", [-hw + 0.04, 0.0])]);
+    for y in [bot - inset, top + hw] {
+        points.extend([("pick", [hw - inset, y]), ("place", [-hw + inset, y])]);
+    }
     ObjectTemplate {
         category: "cloth_hat",
         parts: vec![

@@ -167,7 +167,8 @@ struct RunOutcome {
 }
 
 /// What a run did to recover, by kind, from its record: a drag of the object towards the
-/// arms, a missed grasp taken again on a new frame, a failed step grounded again, a plan
+/// arms, a missed grasp taken again on a new frame, a failed step grounded again, a place
+/// grounded on the frame its grasp was grounded on (the held cloth hid the object), a plan
 /// taken over by the next one from the state the abandoned one left.
 fn recoveries(events: &[Value]) -> BTreeMap<String, usize> {
     let mut out: BTreeMap<String, usize> = BTreeMap::new();
@@ -179,6 +180,7 @@ fn recoveries(events: &[Value]) -> BTreeMap<String, usize> {
                 if reason.contains("grasp missed") { "grasp retried" } else { "step grounded again" }
             }
             (Some("plan_abandoned"), _) => "plan taken over",
+            (Some("step"), _) if !e["before_grasp"].is_null() => "placed from the view before its grasp",
             _ => continue,
         };
         *out.entry(kind.to_owned()).or_default() += 1;
@@ -612,6 +614,8 @@ mod tests {
             json!({"event": "step_executed", "outcome": "infeasible", "decision": "abandon_plan", "reason": "Infeasible"}),
             json!({"event": "plan_abandoned", "plan": "a"}),
             json!({"event": "plan_started", "plan": "b"}),
+            json!({"event": "step", "step": "pick", "decision": "proceed"}),
+            json!({"event": "step", "step": "place", "decision": "proceed", "before_grasp": {"frame": 4, "confidence": 0.1}}),
             json!({"event": "plan_abandoned", "plan": "b"}),
         ]
         .into();
@@ -619,6 +623,7 @@ mod tests {
         assert_eq!(r.get("grasp retried"), Some(&1));
         assert_eq!(r.get("dragged within reach"), Some(&1));
         assert_eq!(r.get("plan taken over"), Some(&1), "the last abandoned plan hands over to none: {r:?}");
-        assert_eq!(r.len(), 3, "{r:?}");
+        assert_eq!(r.get("placed from the view before its grasp"), Some(&1));
+        assert_eq!(r.len(), 4, "{r:?}");
     }
 }
