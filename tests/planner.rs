@@ -12,10 +12,16 @@ use serde_json::Value;
 
 fn replay(category: &str, script: &str) -> (RunSummary, Vec<Value>) {
     let plugin = ScriptedPlugin::from_file(&repo(&format!("tests/scripts/{script}.yaml"))).unwrap();
+    run_with(&plugin, category, 64)
+}
+
+/// The embedded strategy of `category` grounded by `plugin` on a still black frame of `side`
+/// pixels, nothing executed.
+fn run_with(plugin: &dyn GroundingPlugin, category: &str, side: u32) -> (RunSummary, Vec<Value>) {
     let strategy = StrategySource::Embedded.load(category).unwrap();
-    let mut frames = StaticFrames::new(Frame::rgb_only(0, image::RgbImage::new(64, 64)));
+    let mut frames = StaticFrames::new(Frame::rgb_only(0, image::RgbImage::new(side, side)));
     let mut rec = RunRecorder::in_memory();
-    let summary = Planner::new(&plugin).run(&strategy, &mut frames, &mut GroundOnly, &mut rec).unwrap();
+    let summary = Planner::new(plugin).run(&strategy, &mut frames, &mut GroundOnly, &mut rec).unwrap();
     (summary, rec.events().to_vec())
 }
 
@@ -197,17 +203,9 @@ impl GroundingPlugin for HiddenWhileHeld {
     }
 }
 
-fn run_with(plugin: &dyn GroundingPlugin, category: &str) -> (RunSummary, Vec<Value>) {
-    let strategy = StrategySource::Embedded.load(category).unwrap();
-    let mut frames = StaticFrames::new(Frame::rgb_only(0, image::RgbImage::new(16, 16)));
-    let mut rec = RunRecorder::in_memory();
-    let summary = Planner::new(plugin).run(&strategy, &mut frames, &mut GroundOnly, &mut rec).unwrap();
-    (summary, rec.events().to_vec())
-}
-
 #[test]
 fn a_place_hidden_by_the_held_cloth_grounds_on_the_frame_of_its_grasp() {
-    let (summary, events) = run_with(&HiddenWhileHeld::new(false), "cloth_hat");
+    let (summary, events) = run_with(&HiddenWhileHeld::new(false), "cloth_hat", 16);
     assert_eq!(summary.outcome, RunOutcome::Succeeded);
     assert_eq!(summary.plan.as_deref(), Some("fold_half"), "no plan is abandoned: {:?}", decisions(&events));
     let steps: Vec<&Value> = events.iter().filter(|e| e["event"] == "step").collect();
@@ -224,7 +222,7 @@ fn a_place_hidden_by_the_held_cloth_grounds_on_the_frame_of_its_grasp() {
 
 #[test]
 fn a_place_found_nowhere_is_still_abandoned() {
-    let (summary, events) = run_with(&HiddenWhileHeld::new(true), "cloth_hat");
+    let (summary, events) = run_with(&HiddenWhileHeld::new(true), "cloth_hat", 16);
     assert_eq!(summary.outcome, RunOutcome::Failed);
     let places: Vec<&Value> = events.iter().filter(|e| e["event"] == "step" && e["prompt"] == "place").collect();
     assert!(!places.is_empty());

@@ -186,9 +186,10 @@ pub fn run(args: GridArgs) -> Result<ExitCode> {
     rows.sort_by_key(|r| r.0);
     let labels: Vec<String> = specs.iter().map(|(l, _)| l.clone()).collect();
     let md = markdown(&labels, &reports, &args.data.display().to_string());
-    let grid_bytes = match rows.is_empty() {
-        true => Vec::new(),
-        false => jpeg(&stacked(&rows.iter().map(|r| r.1.clone()).collect::<Vec<_>>()))?,
+    let grid_bytes = if rows.is_empty() {
+        Vec::new()
+    } else {
+        jpeg(&stacked(&rows.iter().map(|r| r.1.clone()).collect::<Vec<_>>()))?
     };
     let captions: Vec<String> = rows.iter().map(|r| r.2.clone()).collect();
     let json = serde_json::json!({

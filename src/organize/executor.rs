@@ -876,8 +876,6 @@ fn fold_ends(m: &MotionParams, folds: &[crate::organize::motions::Fold]) -> Vec<
     folds.iter().map(|&(a, _, _, t, y)| (a, y, [t[0], t[1], t[2] + m.release_height])).collect()
 }
 
-/// How far the object reaches behind `grasp`, seen from the direction a pull draws it (away
-/// from `centre`): the distance its trailing edge must travel to pass the grasp point.
 /// How far a pull draws the object from the grasp at `grasp`. A pull that hands the object on
 /// to a later step (`outline` given) draws it out: far enough that its trailing edge passes
 /// where the hand took it (a sheet comes wholly out of its box), at least `nominal`, at most
@@ -888,6 +886,8 @@ fn pull_distance(outline: Option<&[[f64; 2]]>, grasp: [f64; 2], centre: [f64; 2]
     (far + PULL_MARGIN).clamp(nominal, MAX_PULL)
 }
 
+/// How far the object reaches behind `grasp`, seen from the direction a pull draws it (away
+/// from `centre`): the distance its trailing edge must travel to pass the grasp point.
 fn trailing_extent(outline: &[[f64; 2]], grasp: [f64; 2], centre: [f64; 2]) -> f64 {
     let (dx, dy) = (grasp[0] - centre[0], grasp[1] - centre[1]);
     let n = dx.hypot(dy);
