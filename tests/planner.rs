@@ -151,21 +151,23 @@ fn plan_command_writes_record_and_heatmaps() {
     assert_eq!((h.width(), h.height()), (224, 224));
 }
 
-/// Answers every prompt confidently except `place`, which it finds only on the frame the last
-/// `pick` was grounded on (later frames show the hand and the lifted cloth over the object),
-/// or nowhere.
+/// Answers every prompt confidently except `place`, which it grounds at `place_before` on the
+/// frame the last grasp (`pick`, or the tissue's `pull_out`) was grounded on, and at
+/// `place_now` on later frames (they show the hand and the lifted cloth over the object).
 struct HiddenWhileHeld {
     vocabulary: Vec<agdo_core::Affordance>,
-    pick_frame: std::sync::Mutex<Option<u64>>,
-    place_anywhere: bool,
+    grasp_frame: std::sync::Mutex<Option<u64>>,
+    place_before: f32,
+    place_now: f32,
 }
 
 impl HiddenWhileHeld {
-    fn new(place_anywhere: bool) -> Self {
+    fn new(place_before: f32, place_now: f32) -> Self {
         Self {
             vocabulary: agdo_core::vocab::agddo15_affordances(),
-            pick_frame: std::sync::Mutex::new(None),
-            place_anywhere,
+            grasp_frame: std::sync::Mutex::new(None),
+            place_before,
+            place_now,
         }
     }
 }
@@ -182,18 +184,17 @@ impl GroundingPlugin for HiddenWhileHeld {
         frame: &Frame,
         prompts: &[agdo_core::Affordance],
     ) -> Result<Vec<agdo_core::Grounding>, agdo_core::GroundingError> {
-        let mut pick_frame = self.pick_frame.lock().unwrap();
+        let mut grasp_frame = self.grasp_frame.lock().unwrap();
         Ok(prompts
             .iter()
             .map(|p| {
                 let confidence = match p.as_str() {
-                    "pick" => {
-                        *pick_frame = Some(frame.id);
+                    "pick" | "pull_out" => {
+                        *grasp_frame = Some(frame.id);
                         0.9
                     }
-                    "place" if self.place_anywhere => 0.0,
-                    "place" if *pick_frame == Some(frame.id) => 0.8,
-                    "place" => 0.05,
+                    "place" if *grasp_frame == Some(frame.id) => self.place_before,
+                    "place" => self.place_now,
                     _ => 0.9,
                 };
                 let heatmap = agdo_core::Heatmap::from_fn(16, 16, |x, y| if (x, y) == (4, 8) { 1.0 } else { 0.0 });
@@ -203,9 +204,16 @@ impl GroundingPlugin for HiddenWhileHeld {
     }
 }
 
+/// The `step` events of a run, and the one of `prompt` (the last).
+fn step_of<'e>(events: &'e [Value], prompt: &str) -> (Vec<&'e Value>, &'e Value) {
+    let steps: Vec<&Value> = events.iter().filter(|e| e["event"] == "step").collect();
+    let last = *steps.iter().rfind(|e| e["prompt"] == prompt).unwrap();
+    (steps, last)
+}
+
 #[test]
 fn a_place_hidden_by_the_held_cloth_grounds_on_the_frame_of_its_grasp() {
-    let (summary, events) = run_with(&HiddenWhileHeld::new(false), "cloth_hat", 16);
+    let (summary, events) = run_with(&HiddenWhileHeld::new(0.8, 0.05), "cloth_hat", 16);
     assert_eq!(summary.outcome, RunOutcome::Succeeded);
     assert_eq!(summary.plan.as_deref(), Some("fold_half"), "no plan is abandoned: {:?}", decisions(&events));
     let steps: Vec<&Value> = events.iter().filter(|e| e["event"] == "step").collect();
@@ -221,8 +229,38 @@ fn a_place_hidden_by_the_held_cloth_grounds_on_the_frame_of_its_grasp() {
 }
 
 #[test]
+fn a_place_after_a_grasp_takes_the_clearer_view_even_where_the_frame_of_now_would_do() {
+    // The grasp lifted the hat where it was taken; the rest lies as in the grasp's frame,
+    // which shows it without the hand.
+    let (summary, events) = run_with(&HiddenWhileHeld::new(0.8, 0.5), "cloth_hat", 16);
+    assert_eq!(summary.outcome, RunOutcome::Succeeded);
+    let (steps, place) = step_of(&events, "place");
+    assert_eq!(place["frame"], steps[0]["frame"], "{place}");
+    assert_eq!(place["confidence"], 0.8);
+    assert_eq!(place["before_grasp"]["confidence"], 0.5);
+    // And where the frame of now grounds better, it stays.
+    let (_, events) = run_with(&HiddenWhileHeld::new(0.5, 0.8), "cloth_hat", 16);
+    let (steps, place) = step_of(&events, "place");
+    assert_ne!(place["frame"], steps[0]["frame"], "{place}");
+    assert_eq!(place["confidence"], 0.8);
+    assert!(place["before_grasp"].is_null(), "{place}");
+}
+
+#[test]
+fn a_place_after_a_pull_grounds_on_the_frame_of_now_where_it_can() {
+    // The pull drew the sheet out of its box: the frame before it shows the sheet in the box.
+    let (summary, events) = run_with(&HiddenWhileHeld::new(0.8, 0.5), "tissue", 16);
+    assert_eq!(summary.outcome, RunOutcome::Succeeded);
+    let (steps, place) = step_of(&events, "place");
+    assert_eq!(steps[0]["prompt"], "pull_out");
+    assert_ne!(place["frame"], steps[0]["frame"], "{place}");
+    assert_eq!(place["confidence"], 0.5);
+    assert!(place["before_grasp"].is_null(), "{place}");
+}
+
+#[test]
 fn a_place_found_nowhere_is_still_abandoned() {
-    let (summary, events) = run_with(&HiddenWhileHeld::new(true), "cloth_hat", 16);
+    let (summary, events) = run_with(&HiddenWhileHeld::new(0.0, 0.0), "cloth_hat", 16);
     assert_eq!(summary.outcome, RunOutcome::Failed);
     let places: Vec<&Value> = events.iter().filter(|e| e["event"] == "step" && e["prompt"] == "place").collect();
     assert!(!places.is_empty());

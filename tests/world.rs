@@ -289,7 +289,9 @@ fn shorts_are_folded_through_the_franky_sim_rig() {
 /// A long T-shirt, seeded scene 1: the sleeves fold in; the folded shirt is grounded against
 /// the template folded the same way (the flat one fits it at 0.26, under the step's 0.3), so
 /// the shoulders are found; they lie beyond the arms' motions, and the record says so per arm
-/// and candidate before anything moves.
+/// and candidate before anything moves. Then the shoulders are folded onto the hem as seen
+/// before they were taken (the hands over the collar put a fit of the frame of now off), and,
+/// the hem lying beside the arms' bases, short of it: the shirt is folded in half.
 #[test]
 fn a_long_t_shirt_with_its_sleeves_in_is_grounded_folded_and_its_reach_explained() {
     let dir = tempfile::tempdir().unwrap();
@@ -307,6 +309,50 @@ fn a_long_t_shirt_with_its_sleeves_in_is_grounded_folded_and_its_reach_explained
         let candidates = first["detail"]["candidates"].as_array().unwrap();
         assert!(candidates.iter().any(|c| c["unreachable"].is_object()), "{candidates:?}");
     }
+    let hem = events.iter().rfind(|e| e["event"] == "step" && e["step"] == "shoulders_to_hem").unwrap();
+    let shoulders = events.iter().rfind(|e| e["event"] == "step" && e["step"] == "grasp_shoulders").unwrap();
+    assert_eq!(hem["frame"], shoulders["frame"], "the hem grounded on the view before the grasp: {hem}");
+    assert!(hem["before_grasp"]["confidence"].as_f64().unwrap() < hem["confidence"].as_f64().unwrap(), "{hem}");
+    let fold = done(&events, "shoulders_to_hem");
+    assert!(fold["detail"]["place_inset"].as_f64().unwrap() > 0.05, "folded short of the hem: {fold}");
+    let s = scored(&events);
+    assert_eq!(s["success"], true, "{s}");
+}
+
+/// A dress, seeded scene 1001: with its sleeves folded in, a fingertip comes down on the
+/// folded sleeve beside a shoulder and the fingers close above the single layer between them.
+/// The grasp is tried again with the hand turned a quarter turn, so that the tips come down
+/// along the fold, and the dress is folded in half.
+#[test]
+fn a_missed_grasp_is_tried_again_with_the_hand_turned_a_quarter_turn() {
+    let dir = tempfile::tempdir().unwrap();
+    let (events, log) = organize_world(dir.path(), "dress", &["--randomise", "--seed", "1001"]);
+    let shoulders = executed(&events, "grasp_shoulders");
+    let missed = shoulders.iter().position(|e| e["reason"].as_str().is_some_and(|r| r.starts_with("grasp missed")));
+    let missed = missed.unwrap_or_else(|| panic!("no missed grasp to retry: {log}"));
+    let retried = shoulders[missed + 1..].iter().find(|e| e["outcome"] == "done").unwrap_or_else(|| panic!("{log}"));
+    let turn = retried["detail"]["turned"].as_f64().unwrap();
+    assert!((turn - std::f64::consts::FRAC_PI_2).abs() < 1e-9, "{retried}");
+    // Each arm's yaw is a quarter turn (or three) from the yaw it missed with.
+    let yaws = |e: &Value| -> Vec<f64> {
+        e["detail"]["commands"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|c| c["phase"] == "descend")
+            .map(|c| {
+                let q = &c["action"]["pose"]["orientation"];
+                let (x, y) = (q[0].as_f64().unwrap(), q[1].as_f64().unwrap());
+                2.0 * y.atan2(x)
+            })
+            .collect()
+    };
+    for (a, b) in yaws(shoulders[missed]).iter().zip(yaws(retried)) {
+        let d = (b - a).rem_euclid(std::f64::consts::PI);
+        assert!((d - std::f64::consts::FRAC_PI_2).abs() < 1e-6, "turned by {d} rad: {retried}");
+    }
+    let s = scored(&events);
+    assert_eq!(s["success"], true, "{s}");
 }
 
 /// Busy loops for as long as the guard lives: the machine loaded beside a run. They run at

@@ -4,7 +4,7 @@
 //! one), hands proceeding steps to a [`StepExecutor`], and records every decision.
 
 use crate::record::{RecordError, RunRecorder};
-use crate::strategy::{Plan, Step, Strategy, StrategyError, arms_name};
+use crate::strategy::{Action, Plan, Step, Strategy, StrategyError, arms_name};
 use crate::{Expectation, Frame, Grounding, GroundingError, GroundingPlugin, HeatmapSummary, StepId};
 use serde::Serialize;
 use serde_json::{Value, json};
@@ -364,7 +364,9 @@ impl<'a> Planner<'a> {
         // The frame that showed the previous step's result: the next step grounds on it.
         let mut carried: Option<(Frame, Option<Capture>)> = None;
         // The frames that grasps a later step continues were grounded on, by step.
-        let mut grasp_frames: BTreeMap<&StepId, Frame> = BTreeMap::new();
+        // The frame each held grasp was grounded on, and whether the grasp only lifted the
+        // object where it was taken (a grasp; a pull draws the whole object away).
+        let mut grasp_frames: BTreeMap<&StepId, (Frame, bool)> = BTreeMap::new();
         for step in &plan.steps {
             let base = |attempt, frame, decision, reason: Option<String>| StepEvent {
                 plan: &plan.id,
@@ -418,7 +420,7 @@ impl<'a> Planner<'a> {
                     Err(e) => return Ok(PlanEnd::Failed(format!("step `{}`: {e}", step.id))),
                 };
                 let (frame, grounding, before_grasp) = match step.continues.as_ref().and_then(|c| grasp_frames.get(c)) {
-                    Some(before) if grounding.confidence < step.min_confidence => {
+                    Some((before, lifted_only)) if *lifted_only || grounding.confidence < step.min_confidence => {
                         self.ground_before_grasp(before, step, &expected, frame, grounding)
                     }
                     _ => (frame, grounding, None),
@@ -499,7 +501,7 @@ impl<'a> Planner<'a> {
                             summary.steps.push(report(plan, step, conf, "done", detail, ground_ms + exec_ms));
                             folds_done.extend(plan_folds.get(&step.id).into_iter().flatten().cloned());
                             if plan.steps.iter().any(|s| s.continues.as_ref() == Some(&step.id)) {
-                                grasp_frames.insert(&step.id, frame);
+                                grasp_frames.insert(&step.id, (frame, step.action == Action::Grasp));
                             }
                             break;
                         }
@@ -567,12 +569,15 @@ impl<'a> Planner<'a> {
         Ok(PlanEnd::Completed)
     }
 
-    /// A step that puts held cloth down and grounds below its confidence on the frame of now
-    /// (the hand and the lifted cloth hide the object) grounds on `before`, the frame its
-    /// grasp was grounded on: where the object lay, and the table around it, before it was
-    /// taken, as a pick and its place are planned from one view. The frame of now is kept
-    /// where `before` grounds no better. Returns the frame and grounding the step goes on
-    /// with, and what the record says of the switch.
+    /// A step that puts held cloth down grounds on `before` too, the frame its grasp was
+    /// grounded on: where the object lay, and the table around it, before it was taken, as a
+    /// pick and its place are planned from one view. In the frame of now the hands and the
+    /// lifted cloth hide part of the object, and a fit that takes the hands for cloth puts
+    /// the place off. This is asked where the grasp only lifted the object where it was taken
+    /// (the rest lies as it did), or where the frame of now grounds below the step's
+    /// confidence. The frame of now is kept where `before` grounds no better, or below the
+    /// step's confidence. Returns the frame and grounding the step goes on with, and what the
+    /// record says of the switch.
     fn ground_before_grasp(
         &self,
         before: &Frame,

@@ -23,7 +23,7 @@ use agdo_core::{Arm, Frame, StepId};
 use agdo_robots::{Command, CommandId, SafetyEnvelope};
 use nalgebra::Point3;
 use serde_json::{Value, json};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::f64::consts::{FRAC_PI_2, PI};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -50,6 +50,10 @@ const DRAG_INSETS: [f64; 3] = [0.02, 0.08, 0.15];
 /// How far a fold may end short of its target, towards where the cloth was taken (m): within
 /// the shift the assignment allows a region.
 const PLACE_INSET: f64 = 0.03;
+/// How far short a fold may end where its target lies too near the arm's base for a top-down
+/// hand (m): a long garment's hem beside the bases is folded onto a little above it, as a
+/// person folds a shirt in half short of its hem.
+const NEAR_BASE_PLACE_INSET: f64 = 0.08;
 /// How far past the object's trailing edge a pull draws it, and the longest pull (m).
 const PULL_MARGIN: f64 = 0.03;
 const MAX_PULL: f64 = 0.3;
@@ -117,6 +121,8 @@ pub struct OrganizeExecutor<'a> {
     pub commands_planned: u64,
     /// Recovery drags towards the arms made so far.
     drags: u32,
+    /// Steps whose last grasp missed: their next attempt turns the hand a quarter turn first.
+    missed: BTreeSet<StepId>,
 }
 
 /// One planned command with its phase name.
@@ -169,6 +175,7 @@ impl<'a> OrganizeExecutor<'a> {
             first_motion_ms: None,
             commands_planned: 0,
             drags: 0,
+            missed: BTreeSet::new(),
         }
     }
 
@@ -733,17 +740,31 @@ impl StepExecutor for OrganizeExecutor<'_> {
         } else {
             vec![vec![]]
         };
-        let tries: Vec<(Vec<Arm>, (f64, f64))> =
-            arcs.iter().flat_map(|&a| flips.iter().map(move |f| (f.clone(), a))).collect();
+        // A grasp tried again after a miss turns the hand a quarter turn first: a fingertip
+        // that lands on a fold or a seam beside the point stops the guarded descent with the
+        // layer between the pads still below them; turned, the tips come down along the fold.
+        let turns: &[f64] = if takes_cloth && self.missed.contains(&ctx.step.id) {
+            &[std::f64::consts::FRAC_PI_2, 0.0]
+        } else {
+            &[0.0]
+        };
+        let mut tries: Vec<(f64, Vec<Arm>, (f64, f64))> = Vec::new();
+        for &t in turns {
+            tries.extend(arcs.iter().flat_map(|&a| flips.iter().map(move |f| (t, f.clone(), a))));
+        }
         let mut built = Err(String::new());
         let mut used_yaws = BTreeMap::new();
         let mut used_motion = (1.0, 0.0);
-        for (flip, motion) in tries {
+        let mut used_turn = 0.0;
+        for (turn, flip, motion) in tries {
             let m = MotionParams { arc_height: motion.0, place_inset: motion.1, ..self.motion.clone() };
             let yaws: BTreeMap<Arm, f64> = plan
                 .grasps
                 .iter()
-                .map(|(a, g)| (*a, if flip.contains(a) { flip_half_turn(g.pose.yaw) } else { g.pose.yaw }))
+                .map(|(a, g)| {
+                    let yaw = turned(g.pose.yaw, turn);
+                    (*a, if flip.contains(a) { flip_half_turn(yaw) } else { yaw })
+                })
                 .collect();
             let grips: BTreeMap<Arm, Grip> = plan
                 .grasps
@@ -759,6 +780,7 @@ impl StepExecutor for OrganizeExecutor<'_> {
                     built = Ok(b);
                     used_yaws = yaws;
                     used_motion = motion;
+                    used_turn = turn;
                     break;
                 }
                 Err(e) if first => built = Err(e),
@@ -782,6 +804,7 @@ impl StepExecutor for OrganizeExecutor<'_> {
             Err(e) if e.detail.get("grasp_check").is_some() => {
                 // A missed grasp: open, lift and park, then let the planner retry or switch.
                 tracing::warn!(step = %ctx.step.id, reason = %e.reason, "grasp missed");
+                self.missed.insert(ctx.step.id.clone());
                 self.refresh_tcp(&plan);
                 let f = Frames { calibration: self.calibration };
                 let arms: Vec<(Arm, f64, [f64; 3])> = plan
@@ -808,6 +831,7 @@ impl StepExecutor for OrganizeExecutor<'_> {
             }
         };
         self.refresh_tcp(&plan);
+        self.missed.remove(&ctx.step.id);
         if let Some(c) = &ctx.step.continues {
             self.held.remove(c);
         }
@@ -827,7 +851,7 @@ impl StepExecutor for OrganizeExecutor<'_> {
                 "overlay": overlay, "grasps": grasps_json, "candidates": candidates,
                 "solver_status": plan.status, "solution": plan.solution, "grasp_check": check,
                 "yaw": used_yaws.iter().map(|(a, y)| (a.to_string(), *y)).collect::<BTreeMap<_, _>>(),
-                "arc_height": used_motion.0, "place_inset": used_motion.1,
+                "arc_height": used_motion.0, "place_inset": used_motion.1, "turned": used_turn,
                 "commands": commands, "dry_run": self.link.is_none(),
                 "timings_ms": {"grasp_plan": plan_ms, "motion": sha_ms(t_exec), "grasp": plan.timings_ms},
             }),
@@ -899,7 +923,12 @@ fn trailing_extent(outline: &[[f64; 2]], grasp: [f64; 2], centre: [f64; 2]) -> f
 
 /// The same top-down grasp with the hand turned by half a turn, in (-pi, pi].
 fn flip_half_turn(yaw: f64) -> f64 {
-    let y = yaw + std::f64::consts::PI;
+    turned(yaw, std::f64::consts::PI)
+}
+
+/// `yaw` turned by `turn`, in (-pi, pi].
+fn turned(yaw: f64, turn: f64) -> f64 {
+    let y = (yaw + turn).rem_euclid(std::f64::consts::TAU);
     if y > std::f64::consts::PI { y - std::f64::consts::TAU } else { y }
 }
 
@@ -950,9 +979,16 @@ fn variants(action: StepAction) -> (bool, &'static [(f64, f64)]) {
     // (arc height, place inset): the full arc first, flatter ones, then the same ending a
     // little short of the target (within the region the solver may shift it by).
     let motions: &'static [(f64, f64)] = match action {
-        StepAction::Place => {
-            &[(1.0, 0.0), (0.75, 0.0), (0.55, 0.0), (1.0, PLACE_INSET), (0.75, PLACE_INSET), (0.55, PLACE_INSET)]
-        }
+        StepAction::Place => &[
+            (1.0, 0.0),
+            (0.75, 0.0),
+            (0.55, 0.0),
+            (1.0, PLACE_INSET),
+            (0.75, PLACE_INSET),
+            (0.55, PLACE_INSET),
+            (0.75, NEAR_BASE_PLACE_INSET),
+            (0.55, NEAR_BASE_PLACE_INSET),
+        ],
         StepAction::Roll => &[(1.0, 0.0), (0.75, 0.0), (0.55, 0.0)],
         _ => &[(1.0, 0.0)],
     };
@@ -1028,5 +1064,16 @@ mod tests {
         assert!((d - (0.19 + PULL_MARGIN)).abs() < 1e-12, "past its trailing edge: {d}");
         // Let go: the nominal straightening pull, however large the object.
         assert_eq!(pull_distance(None, grasp, centre, 0.08), 0.08);
+    }
+
+    #[test]
+    fn a_turned_yaw_stays_within_a_half_turn_either_way() {
+        use std::f64::consts::{FRAC_PI_2, PI};
+        assert!((turned(0.0, FRAC_PI_2) - FRAC_PI_2).abs() < 1e-12);
+        assert!((turned(3.0, FRAC_PI_2) - (3.0 + FRAC_PI_2 - 2.0 * PI)).abs() < 1e-12);
+        assert!((turned(-3.0, -FRAC_PI_2) - (-3.0 - FRAC_PI_2 + 2.0 * PI)).abs() < 1e-12);
+        assert!((flip_half_turn(-FRAC_PI_2) - FRAC_PI_2).abs() < 1e-12);
+        assert!((flip_half_turn(FRAC_PI_2) + FRAC_PI_2).abs() < 1e-12, "in (-pi, pi]");
+        assert!((turned(0.0, PI) - PI).abs() < 1e-12, "pi itself is kept");
     }
 }
