@@ -363,9 +363,8 @@ impl<'a> Planner<'a> {
         let plan_folds = plan.folds_by_step();
         // The frame that showed the previous step's result: the next step grounds on it.
         let mut carried: Option<(Frame, Option<Capture>)> = None;
-        // The frames that grasps a later step continues were grounded on, by step.
-        // The frame each held grasp was grounded on, and whether the grasp only lifted the
-        // object where it was taken (a grasp; a pull draws the whole object away).
+        // By step, the frame each grasp a later step continues was grounded on, and whether it
+        // only lifted the object where it was taken (a grasp; a pull draws the whole object away).
         let mut grasp_frames: BTreeMap<&StepId, (Frame, bool)> = BTreeMap::new();
         for step in &plan.steps {
             let base = |attempt, frame, decision, reason: Option<String>| StepEvent {

@@ -24,7 +24,7 @@ use agdo_robots::{Command, CommandId, SafetyEnvelope};
 use nalgebra::Point3;
 use serde_json::{Value, json};
 use std::collections::{BTreeMap, BTreeSet};
-use std::f64::consts::{FRAC_PI_2, PI};
+use std::f64::consts::{FRAC_PI_2, PI, TAU};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -743,11 +743,7 @@ impl StepExecutor for OrganizeExecutor<'_> {
         // A grasp tried again after a miss turns the hand a quarter turn first: a fingertip
         // that lands on a fold or a seam beside the point stops the guarded descent with the
         // layer between the pads still below them; turned, the tips come down along the fold.
-        let turns: &[f64] = if takes_cloth && self.missed.contains(&ctx.step.id) {
-            &[std::f64::consts::FRAC_PI_2, 0.0]
-        } else {
-            &[0.0]
-        };
+        let turns: &[f64] = if takes_cloth && self.missed.contains(&ctx.step.id) { &[FRAC_PI_2, 0.0] } else { &[0.0] };
         let mut tries: Vec<(f64, Vec<Arm>, (f64, f64))> = Vec::new();
         for &t in turns {
             tries.extend(arcs.iter().flat_map(|&a| flips.iter().map(move |f| (t, f.clone(), a))));
@@ -923,13 +919,13 @@ fn trailing_extent(outline: &[[f64; 2]], grasp: [f64; 2], centre: [f64; 2]) -> f
 
 /// The same top-down grasp with the hand turned by half a turn, in (-pi, pi].
 fn flip_half_turn(yaw: f64) -> f64 {
-    turned(yaw, std::f64::consts::PI)
+    turned(yaw, PI)
 }
 
 /// `yaw` turned by `turn`, in (-pi, pi].
 fn turned(yaw: f64, turn: f64) -> f64 {
-    let y = (yaw + turn).rem_euclid(std::f64::consts::TAU);
-    if y > std::f64::consts::PI { y - std::f64::consts::TAU } else { y }
+    let y = (yaw + turn).rem_euclid(TAU);
+    if y > PI { y - TAU } else { y }
 }
 
 /// Check one planned command against the safety envelope (its inverse kinematics included),
@@ -977,7 +973,8 @@ fn check_stages(envelope: &SafetyEnvelope, stages: Vec<Stage>, link: Option<&Rob
 fn variants(action: StepAction) -> (bool, &'static [(f64, f64)]) {
     let takes_cloth = matches!(action, StepAction::Grasp | StepAction::Pull | StepAction::Roll);
     // (arc height, place inset): the full arc first, flatter ones, then the same ending a
-    // little short of the target (within the region the solver may shift it by).
+    // little short of the target (within the region the solver may shift it by), and last
+    // the flatter ones ending well short of a target beside the arm's base.
     let motions: &'static [(f64, f64)] = match action {
         StepAction::Place => &[
             (1.0, 0.0),
@@ -1068,7 +1065,6 @@ mod tests {
 
     #[test]
     fn a_turned_yaw_stays_within_a_half_turn_either_way() {
-        use std::f64::consts::{FRAC_PI_2, PI};
         assert!((turned(0.0, FRAC_PI_2) - FRAC_PI_2).abs() < 1e-12);
         assert!((turned(3.0, FRAC_PI_2) - (3.0 + FRAC_PI_2 - 2.0 * PI)).abs() < 1e-12);
         assert!((turned(-3.0, -FRAC_PI_2) - (-3.0 - FRAC_PI_2 + 2.0 * PI)).abs() < 1e-12);
