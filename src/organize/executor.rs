@@ -63,11 +63,14 @@ const MAX_DRAGS: u32 = 2;
 /// How long one command may take.
 const COMMAND_TIMEOUT: Duration = Duration::from_secs(90);
 
-/// Cloth an arm holds: where it took it (world) and the yaw it closed at (base frame).
+/// Cloth an arm holds: where it took it (world), the yaw it closed at (base frame), and how
+/// far the cloth reached from there as it lay on the table (metres; what hangs from the hand
+/// when it is lifted, 0 where it was not measured).
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Held {
     grasped_world: [f64; 3],
     yaw: f64,
+    hanging: f64,
 }
 
 /// Where one arm takes (or puts) cloth in a step: the grasp point and the measured surface
@@ -247,6 +250,8 @@ impl<'a> OrganizeExecutor<'a> {
     ) -> Result<(Vec<Value>, Vec<Option<Vec<Command>>>), String> {
         let mut records = Vec::new();
         let mut batches = Vec::new();
+        let envelope = self.envelope.clone();
+        let mut seeds = SeededCheck::new(&envelope, self.link);
         for stage in stages {
             let phase = match stage {
                 Stage::CheckGrasp => {
@@ -266,8 +271,7 @@ impl<'a> OrganizeExecutor<'a> {
                     action: p.action,
                     planner: None,
                 };
-                let state = self.link.and_then(|l| l.arm_state(p.arm));
-                check_command(&self.envelope, &cmd, p.phase, state.as_ref())?;
+                seeds.check(&cmd, p.phase)?;
                 records.push(json!({
                     "command_id": id.to_string(), "arm": p.arm, "phase": p.phase, "kind": cmd.action.name(),
                     "action": cmd.action, "outcome": "not_sent",
@@ -357,9 +361,11 @@ impl<'a> OrganizeExecutor<'a> {
             }
             if let Some((arm, e)) = failed {
                 self.motion_ended_ms = Some(link.now_ms());
+                // A refusal before sending left the arm where the batch before it ended.
+                let refused = matches!(e, agdo_robots::ClientError::Refused(..));
                 return Err(ExecError::with_detail(
                     format!("step `{step}`, {arm} arm: {e}"),
-                    json!({"commands": records, "fatal": true}),
+                    json!({"commands": records, "fatal": true, "refused_before_sending": refused}),
                 ));
             }
             index += n;
@@ -400,6 +406,47 @@ impl<'a> OrganizeExecutor<'a> {
             }
         }
         (!out.is_empty()).then_some(out)
+    }
+
+    /// For a grasp a place to one side of the object continues: that place, with the
+    /// object's centre on the table and the direction across it towards that side (from the
+    /// camera's image axes, as the step's side is meant).
+    fn place_ahead(&self, ctx: &StepContext<'_>) -> Option<PlaceAhead> {
+        use agdo_core::strategy::Side;
+        if ctx.step.action != StepAction::Grasp {
+            return None;
+        }
+        let place = ctx
+            .plan
+            .steps
+            .iter()
+            .find(|s| s.continues.as_ref() == Some(&ctx.step.id) && s.action == StepAction::Place)?;
+        // Image direction towards the side the cloth is laid on.
+        let (du, dv) = match place.side? {
+            Side::Left => (-1.0, 0.0),
+            Side::Right => (1.0, 0.0),
+            Side::Top => (0.0, -1.0),
+            Side::Bottom => (0.0, 1.0),
+            Side::Center => return None,
+        };
+        let intrinsics = ctx.frame.intrinsics.as_ref()?;
+        let table = self.calibration.cell.table_z;
+        let on_table = |u: f64, v: f64| {
+            let near = self.calibration.deproject_to_world(intrinsics, u, v, 1.0);
+            let far = self.calibration.deproject_to_world(intrinsics, u, v, 2.0);
+            let t = (table - near.z) / (far.z - near.z);
+            [near.x + t * (far.x - near.x), near.y + t * (far.y - near.y)]
+        };
+        let (cu, cv) = (intrinsics.ppx, intrinsics.ppy);
+        let (a, b) = (on_table(cu, cv), on_table(cu + 100.0 * du, cv + 100.0 * dv));
+        let n = (b[0] - a[0]).hypot(b[1] - a[1]);
+        if !(n.is_finite() && n > 1e-9) {
+            return None;
+        }
+        let pts = self.object_on_table(ctx.frame)?;
+        let k = pts.len() as f64;
+        let centre = [pts.iter().map(|p| p[0]).sum::<f64>() / k, pts.iter().map(|p| p[1]).sum::<f64>() / k];
+        Some(PlaceAhead { step: place.id.clone(), centre, across: [(b[0] - a[0]) / n, (b[1] - a[1]) / n] })
     }
 
     /// Recovery when nothing on the object is within the arms' motions: both arms take the
@@ -486,8 +533,13 @@ impl<'a> OrganizeExecutor<'a> {
                 "recovery: nothing on the object was within the arms' motions; dragged it {distance:.2} m towards \
                  the arms, taken {inset:.2} m in from its near edge ({arms})"
             ),
-            Err(e) if e.detail.get("grasp_check").is_some() => {
-                // The drag's grasp missed: open, lift and park, and look again.
+            Err(e)
+                if e.detail.get("grasp_check").is_some()
+                    || e.detail.get("refused_before_sending") == Some(&Value::Bool(true)) =>
+            {
+                // The drag's grasp missed, or a motion of it was refused before it was sent
+                // (the arms stand where the motion before it ended): open, lift and park, and
+                // look again.
                 self.refresh_tcp(plan);
                 let now: Vec<(Arm, f64, [f64; 3])> = grips.keys().map(|a| (*a, 0.0, *self.tcp.get(*a))).collect();
                 let stages = self.motion.let_go(&f, &now);
@@ -498,7 +550,8 @@ impl<'a> OrganizeExecutor<'a> {
                 if let Err(e) = done {
                     return Some(Err(e));
                 }
-                format!("recovery: a drag towards the arms missed its grasp ({})", e.reason)
+                let what = if e.detail.get("grasp_check").is_some() { "missed its grasp" } else { "was refused" };
+                format!("recovery: a drag towards the arms {what} ({})", e.reason)
             }
             Err(e) => return Some(Err(e)),
         };
@@ -532,13 +585,14 @@ impl<'a> OrganizeExecutor<'a> {
                 out.extend(m.fold(&f, &folds));
                 out.extend(m.let_go(&f, &fold_ends(m, &folds)));
             }
-            (StepAction::Hang | StepAction::Clip, Some(_)) => {
+            (StepAction::Hang | StepAction::Clip, Some(held)) => {
                 let mut ends = Vec::new();
                 for &(a, y) in &arms {
                     let now = *self.tcp.get(a);
                     let rail = nearest_rail(&self.calibration.cell.rails, self.calibration, a, now)
                         .ok_or("the cell has no rail to hang on (calibration `cell.rails`)")?;
-                    let (stages, end) = m.drape(&f, a, now, &rail, held_yaw(a, y));
+                    let hanging = held.get(&a).map_or(0.0, |h| h.hanging);
+                    let (stages, end) = m.drape(&f, a, now, &rail, held_yaw(a, y), hanging);
                     out.extend(stages);
                     ends.push((a, held_yaw(a, y), end));
                 }
@@ -619,10 +673,23 @@ impl StepExecutor for OrganizeExecutor<'_> {
             .then(|| self.object_on_table(ctx.frame))
             .flatten();
         let setting = StepSetting { ctx, held: held.as_ref(), keeps_holding, outline };
-        // Each candidate's whole motion per arm is checked before the solver picks.
-        let check = StepMotionCheck { exec: self, setting: &setting };
-        request.motion_check = Some(&check);
-        let plan = grasp::plan_step(&request).map_err(|e| ExecError::new(e.to_string()))?;
+        // Each candidate's whole motion per arm is checked before the solver picks. A place of
+        // cloth both hands hold may not turn it end for end: an assignment that would is ruled
+        // out, pair by pair, and the solver asked again.
+        let ahead = self.place_ahead(ctx);
+        let mut swapping = BTreeSet::new();
+        let plan = loop {
+            let check = StepMotionCheck { exec: self, setting: &setting, swapping: &swapping, ahead: ahead.as_ref() };
+            let request = GraspRequest { motion_check: Some(&check), ..request };
+            let plan = grasp::plan_step(&request).map_err(|e| ExecError::new(e.to_string()))?;
+            match &held {
+                Some(h) if plan.solution.is_solved() && swaps_held_ends(h, &plan.grasps) && swapping.len() < 8 => {
+                    tracing::info!(step = %ctx.step.id, "the assignment would turn the held cloth end for end");
+                    swapping.extend(plan.grasps.iter().map(|(a, g)| (*a, g.candidate)));
+                }
+                _ => break plan,
+            }
+        };
         let plan_ms = sha_ms(t_plan);
         let overlay = self.overlay(ctx, &plan);
         let candidates = serde_json::to_value(&plan.candidates).unwrap_or(Value::Null);
@@ -832,12 +899,21 @@ impl StepExecutor for OrganizeExecutor<'_> {
             self.held.remove(c);
         }
         if keeps_holding && matches!(ctx.step.action, StepAction::Grasp | StepAction::Pull) {
+            // Cloth to be hung: how far it reaches from each grasp, on the frame it was taken on.
+            let hangs = ctx.plan.steps.iter().any(|s| {
+                s.continues.as_ref() == Some(&ctx.step.id) && matches!(s.action, StepAction::Hang | StepAction::Clip)
+            });
+            let outline = if hangs { self.object_on_table(ctx.frame) } else { None };
+            let reach = |p: [f64; 3]| {
+                outline.as_ref().map_or(0.0, |o| o.iter().map(|q| (q[0] - p[0]).hypot(q[1] - p[1])).fold(0.0, f64::max))
+            };
             let held = plan
                 .grasps
                 .iter()
                 .map(|(a, g)| {
                     let yaw = used_yaws.get(a).copied().unwrap_or(g.pose.yaw);
-                    (*a, Held { grasped_world: [g.point_world[0], g.point_world[1], Self::surface(&plan, g)], yaw })
+                    let grasped_world = [g.point_world[0], g.point_world[1], Self::surface(&plan, g)];
+                    (*a, Held { grasped_world, yaw, hanging: reach(g.point_world) })
                 })
                 .collect();
             self.held.insert(ctx.step.id.clone(), held);
@@ -928,26 +1004,48 @@ fn turned(yaw: f64, turn: f64) -> f64 {
     if y > PI { y - TAU } else { y }
 }
 
-/// Check one planned command against the safety envelope (its inverse kinematics included),
-/// seeded at the arm's joints as its state stream reports them, as the client and the driver
-/// will seed it. Relative motions are checked by the drivers against the live state.
-fn check_command(
-    envelope: &SafetyEnvelope,
-    cmd: &Command,
-    phase: &str,
-    state: Option<&agdo_robots::plane::ArmState>,
-) -> Result<(), String> {
-    if matches!(&cmd.action, agdo_robots::Action::MoveCartesian { reference: agdo_robots::Reference::Relative, .. }) {
-        return Ok(());
-    }
-    envelope
-        .check_at(cmd, state, agdo_robots::Clock::Wall.now_ms())
-        .map(|_| ())
-        .map_err(|refusal| format!("{} arm, {phase} motion: refused by the safety envelope: {refusal}", cmd.arm))
+/// The arms as a stage sequence leaves them, for checking it before anything is sent: each
+/// command is checked seeded at the joints the commands before it ended on, as the client
+/// and the driver will seed it when it is sent (they check against the live state, which by
+/// then is where the previous motion ended). Relative motions (the guarded descents and the
+/// lifts) are checked by the drivers against the live state and leave the seed as it was.
+struct SeededCheck<'e> {
+    envelope: &'e SafetyEnvelope,
+    states: BTreeMap<Arm, agdo_robots::plane::ArmState>,
 }
 
-/// Every command of the stages against the envelope, nothing recorded or sent.
+impl<'e> SeededCheck<'e> {
+    /// Seeded at the arms' joints as their state streams report them now (the envelope's
+    /// start pose without a link).
+    fn new(envelope: &'e SafetyEnvelope, link: Option<&RobotLink>) -> Self {
+        let states = Arm::BOTH.into_iter().filter_map(|a| Some((a, link?.arm_state(a)?))).collect();
+        SeededCheck { envelope, states }
+    }
+
+    /// Check one planned command (its inverse kinematics included) and move the seed to
+    /// where it ends.
+    fn check(&mut self, cmd: &Command, phase: &str) -> Result<(), String> {
+        if matches!(&cmd.action, agdo_robots::Action::MoveCartesian { reference: agdo_robots::Reference::Relative, .. })
+        {
+            return Ok(());
+        }
+        let state = self.states.get_mut(&cmd.arm);
+        let goals = self
+            .envelope
+            .check_at(cmd, state.as_deref(), agdo_robots::Clock::Wall.now_ms())
+            .map_err(|refusal| format!("{} arm, {phase} motion: refused by the safety envelope: {refusal}", cmd.arm))?;
+        if let (Some(state), Some(q)) = (state, goals.last()) {
+            state.q = *q;
+            state.tcp = agdo_robots::plane::Pose::from_isometry(&self.envelope.kinematics().forward(q));
+        }
+        Ok(())
+    }
+}
+
+/// Every command of the stages against the envelope, each seeded where the ones before it
+/// end; nothing recorded or sent.
 fn check_stages(envelope: &SafetyEnvelope, stages: Vec<Stage>, link: Option<&RobotLink>) -> Result<(), String> {
+    let mut seeds = SeededCheck::new(envelope, link);
     for stage in stages {
         let Stage::Motion(phase) = stage else { continue };
         for (arm, action) in phase.moves {
@@ -959,8 +1057,7 @@ fn check_stages(envelope: &SafetyEnvelope, stages: Vec<Stage>, link: Option<&Rob
                 action,
                 planner: None,
             };
-            let state = link.and_then(|l| l.arm_state(arm));
-            check_command(envelope, &cmd, phase.name, state.as_ref())?;
+            seeds.check(&cmd, phase.name)?;
         }
     }
     Ok(())
@@ -968,8 +1065,9 @@ fn check_stages(envelope: &SafetyEnvelope, stages: Vec<Stage>, link: Option<&Rob
 
 /// The wrist turns and fold motions a step may use: a grasp may turn the hand by half a turn
 /// (the fingers are symmetric; held cloth keeps the turn it was taken with), a fold the
-/// wrist cannot follow over a full half circle may over a flatter arc, and a fold whose
-/// target lies next to the arm's base may end [`PLACE_INSET`] short of it.
+/// wrist cannot follow over a full half circle may over a flatter arc, a fold whose target
+/// lies next to the arm's base may end [`PLACE_INSET`] short of it, and a drape the arm
+/// cannot carry high enough to clear the table may carry lower.
 fn variants(action: StepAction) -> (bool, &'static [(f64, f64)]) {
     let takes_cloth = matches!(action, StepAction::Grasp | StepAction::Pull | StepAction::Roll);
     // (arc height, place inset): the full arc first, flatter ones, then the same ending a
@@ -987,19 +1085,114 @@ fn variants(action: StepAction) -> (bool, &'static [(f64, f64)]) {
             (0.55, NEAR_BASE_PLACE_INSET),
         ],
         StepAction::Roll => &[(1.0, 0.0), (0.75, 0.0), (0.55, 0.0)],
+        // A drape carries the cloth as high as clears what stands on the table, or, where
+        // the arm cannot reach that high, lower.
+        StepAction::Hang | StepAction::Clip => &[(1.0, 0.0), (0.66, 0.0), (0.33, 0.0), (0.0, 0.0)],
         _ => &[(1.0, 0.0)],
     };
     (takes_cloth, motions)
+}
+
+/// Whether a place by both hands of the cloth both hold would turn it end for end: the
+/// targets lie in the reverse order of the points held (seen from above), so the cloth
+/// between the hands would be twisted round rather than folded or carried.
+fn swaps_held_ends(held: &BTreeMap<Arm, Held>, grasps: &BTreeMap<Arm, ArmGrasp>) -> bool {
+    let (Some(hl), Some(hr), Some(tl), Some(tr)) =
+        (held.get(&Arm::Left), held.get(&Arm::Right), grasps.get(&Arm::Left), grasps.get(&Arm::Right))
+    else {
+        return false;
+    };
+    reverses([hl.grasped_world, hr.grasped_world], [tl.point_world, tr.point_world])
+}
+
+/// Whether the segment from `to[0]` to `to[1]` points against the one from `from[0]` to
+/// `from[1]`, seen from above.
+fn reverses(from: [[f64; 3]; 2], to: [[f64; 3]; 2]) -> bool {
+    let (h, t) = (from[0], from[1]);
+    let (a, b) = (to[0], to[1]);
+    (a[0] - b[0]) * (h[0] - t[0]) + (a[1] - b[1]) * (h[1] - t[1]) < 0.0
+}
+
+/// The place that will continue a grasp, as far as the grasp can know it: the side of the
+/// object it lays the cloth on. The grasp's check folds each candidate across the object's
+/// middle to that side, so that an arm is not given cloth it cannot then lay down.
+#[derive(Debug, Clone)]
+struct PlaceAhead {
+    step: StepId,
+    /// The object's centre on the table (world).
+    centre: [f64; 2],
+    /// Unit direction (world, on the table) from the side the cloth is taken on to the side
+    /// it is laid on.
+    across: [f64; 2],
+}
+
+impl PlaceAhead {
+    /// Where a point taken at `p` is laid: its mirror across the object's middle.
+    fn target(&self, p: [f64; 3]) -> [f64; 3] {
+        let d = (p[0] - self.centre[0]) * self.across[0] + (p[1] - self.centre[1]) * self.across[1];
+        [p[0] - 2.0 * d * self.across[0], p[1] - 2.0 * d * self.across[1], p[2]]
+    }
 }
 
 /// The planner's check of each arm's whole motion from a candidate, before the assignment.
 struct StepMotionCheck<'x, 's> {
     exec: &'x OrganizeExecutor<'x>,
     setting: &'x StepSetting<'s>,
+    /// (arm, candidate) pairs of assignments that would turn held cloth end for end.
+    swapping: &'x BTreeSet<(Arm, usize)>,
+    /// For a grasp a place to one side continues: that place.
+    ahead: Option<&'x PlaceAhead>,
+}
+
+impl StepMotionCheck<'_, '_> {
+    /// Whether the arm, having taken cloth at `g` with `yaw` (the take's stages `take`), can
+    /// fold it to where the place ahead lays it, over any of a place's arcs and insets.
+    fn place_ahead(
+        &self,
+        ahead: &PlaceAhead,
+        arm: Arm,
+        g: &ArmGrasp,
+        surface_z: f64,
+        yaw: f64,
+        take: &[Stage],
+    ) -> Result<(), String> {
+        let f = Frames { calibration: self.exec.calibration };
+        let grasped = [g.point_world[0], g.point_world[1], surface_z];
+        let target = ahead.target(grasped);
+        let mut first = None;
+        for &(arc, inset) in variants(StepAction::Place).1 {
+            let m = MotionParams { arc_height: arc, place_inset: inset, ..self.exec.motion.clone() };
+            let (dx, dy) = (grasped[0] - target[0], grasped[1] - target[1]);
+            let k = (m.place_inset / dx.hypot(dy).max(1e-9)).min(0.5);
+            let end = [target[0] + k * dx, target[1] + k * dy, target[2]];
+            let now = [grasped[0], grasped[1], grasped[2] + m.lift];
+            let fold = [(arm, now, grasped, end, yaw)];
+            let mut stages = take.to_vec();
+            stages.extend(m.fold(&f, &fold));
+            match check_stages(&self.exec.envelope, stages, self.exec.link) {
+                Ok(()) => return Ok(()),
+                Err(e) => {
+                    first.get_or_insert(e);
+                }
+            }
+        }
+        Err(format!(
+            "{arm} arm: the place that follows (`{}`) could not lay this point at ({:.3}, {:.3}): {}",
+            ahead.step,
+            target[0],
+            target[1],
+            first.unwrap_or_default()
+        ))
+    }
 }
 
 impl grasp::MotionCheck for StepMotionCheck<'_, '_> {
     fn check(&self, arm: Arm, g: &ArmGrasp, surface_z: f64) -> Result<(), String> {
+        if self.swapping.contains(&(arm, g.candidate)) {
+            return Err(format!(
+                "{arm} arm: placing the cloth it holds here would turn the cloth both hands hold end for end"
+            ));
+        }
         let (takes_cloth, arcs) = variants(self.setting.ctx.step.action);
         let yaws: &[f64] = if takes_cloth { &[g.pose.yaw, flip_half_turn(g.pose.yaw)] } else { &[g.pose.yaw] };
         let mut first = None;
@@ -1007,11 +1200,15 @@ impl grasp::MotionCheck for StepMotionCheck<'_, '_> {
             let m = MotionParams { arc_height: arc, place_inset: inset, ..self.exec.motion.clone() };
             for &yaw in yaws {
                 let grips = BTreeMap::from([(arm, Grip { point_world: g.point_world, surface: surface_z, yaw })]);
-                match self
-                    .exec
-                    .stages(self.setting, &m, &grips)
-                    .and_then(|s| check_stages(&self.exec.envelope, s, self.exec.link))
-                {
+                let stages = self.exec.stages(self.setting, &m, &grips);
+                let checked = stages.and_then(|s| {
+                    check_stages(&self.exec.envelope, s.clone(), self.exec.link)?;
+                    match self.ahead {
+                        Some(ahead) => self.place_ahead(ahead, arm, g, surface_z, yaw, &s),
+                        None => Ok(()),
+                    }
+                });
+                match checked {
                     Ok(()) => return Ok(()),
                     Err(e) => {
                         first.get_or_insert(e);
@@ -1044,6 +1241,32 @@ impl OrganizeExecutor<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_place_ahead_lays_a_point_across_the_objects_middle() {
+        // Curtains centred at (0.43, 0.0), folded right (-y) onto left (+y).
+        let ahead = PlaceAhead { step: StepId::new("place_left").unwrap(), centre: [0.43, 0.0], across: [0.0, 1.0] };
+        let far_right = ahead.target([0.625, -0.32, 0.002]);
+        assert!((far_right[0] - 0.625).abs() < 1e-12 && (far_right[1] - 0.32).abs() < 1e-12 && far_right[2] == 0.002);
+        // Top (+x) onto bottom: mirrored in x about the centre.
+        let down = PlaceAhead { across: [-1.0, 0.0], ..ahead };
+        let t = down.target([0.68, 0.237, 0.0]);
+        assert!((t[0] - 0.18).abs() < 1e-12 && (t[1] - 0.237).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_place_that_turns_the_held_cloth_end_for_end_is_told_from_a_fold_and_a_carry() {
+        // Long trousers held at the waist (near) and the hem (far) of the right leg.
+        let held = [[0.25, -0.09, 0.0], [0.78, -0.10, 0.0]];
+        // Folded onto the left leg, each hand on its own end: no reversal.
+        assert!(!reverses(held, [[0.25, 0.10, 0.0], [0.78, 0.10, 0.0]]));
+        // Carried 0.3 m to the left: none either.
+        assert!(!reverses(held, [[0.25, 0.21, 0.0], [0.78, 0.20, 0.0]]));
+        // The waist's hand at the hem and the hem's at the waist: reversed.
+        assert!(reverses(held, [[0.78, 0.10, 0.0], [0.25, 0.10, 0.0]]));
+        // Sleeves brought in to the middle from either side keep their order.
+        assert!(!reverses([[0.4, 0.375, 0.0], [0.4, -0.375, 0.0]], [[0.58, 0.079, 0.0], [0.58, -0.079, 0.0]]));
+    }
 
     #[test]
     fn a_pull_draws_a_held_object_out_and_only_straightens_one_it_lets_go() {

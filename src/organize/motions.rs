@@ -21,6 +21,13 @@ use agdo_robots::{Action, Dynamics, ForceAxis, ForceGuard, Pose, Reference};
 use nalgebra::Point3;
 use std::f64::consts::PI;
 
+/// How far above what stands on the table (a mug, a box, up to this high) cloth carried to a
+/// rail hangs from the hand, metres.
+pub const CARRY_CLEARANCE: f64 = 0.15;
+/// How far above the bar a drape crosses it, metres: just above, so that the cloth hanging
+/// from the hand is laid over the bar rather than swung over it.
+pub const DRAPE_CROSSING: f64 = 0.03;
+
 /// Motion constants of the organizing actions.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct MotionParams {
@@ -47,7 +54,8 @@ pub struct MotionParams {
     /// Narrowest gripper width that counts as holding cloth (m): cloth is 1 to 3 mm thick
     /// per layer, fingers closed on nothing read about 0.
     pub grasp_min_width: f64,
-    /// Height of a fold's arc over its radius: 1 is a half circle.
+    /// Height of a fold's arc over its radius: 1 is a half circle. For a drape, the share of
+    /// the lift that carries the hanging cloth clear of the table's clutter it makes.
     pub arc_height: f64,
     /// How far a fold's target is drawn back towards where the cloth was taken (m): a fold
     /// that ends at the edge of the arm's reach (next to its base) still ends within the
@@ -222,23 +230,54 @@ impl MotionParams {
         vec![Stage::Motion(Phase { name: "fold", moves })]
     }
 
-    /// Drape held cloth over `rail`: up beside it, over, down its far side. Also returns
-    /// where the hand ends, world frame.
-    pub fn drape(&self, f: &Frames<'_>, arm: Arm, now: [f64; 3], rail: &RailSpec, yaw: f64) -> (Vec<Stage>, [f64; 3]) {
+    /// Drape held cloth over `rail`: up until the cloth hanging from the hand (`hanging`
+    /// long) clears what stands on the table, across to beside the rail, down to just above
+    /// the bar, over it, and down its far side by half the hanging length, so that about as
+    /// much cloth hangs on either side and neither pulls the other off. Also returns where the
+    /// hand ends, world frame.
+    pub fn drape(
+        &self,
+        f: &Frames<'_>,
+        arm: Arm,
+        now: [f64; 3],
+        rail: &RailSpec,
+        yaw: f64,
+        hanging: f64,
+    ) -> (Vec<Stage>, [f64; 3]) {
         // The far side is away from the arm's base across the rail, in y.
         let base_y = f.calibration.world_from_base.get(arm).translation.vector.y;
-        let side = if rail.y >= base_y { 1.0 } else { -1.0 };
-        let x = now[0].clamp(rail.x - rail.length / 2.0 + 0.05, rail.x + rail.length / 2.0 - 0.05);
-        let over = rail.z + rail.radius + 0.08;
-        let pts = [
-            [now[0], now[1], over],
-            [x, rail.y - side * 0.06, over],
-            [x, rail.y + side * 0.05, over],
-            [x, rail.y + side * 0.05, rail.z - 0.03],
-        ];
+        let far_side = if rail.y >= base_y { 1.0 } else { -1.0 };
+        let pts = self.drape_points(now, rail, far_side, f.calibration.cell.table_z, hanging);
         let end = pts[pts.len() - 1];
         let pts: Vec<[f64; 3]> = pts.iter().map(|p| f.to_base(arm, *p)).collect();
         (vec![Stage::Motion(Phase { name: "drape", moves: vec![(arm, self.path(&pts, yaw))] })], end)
+    }
+
+    /// The waypoints of a drape (world): up to the carry height, across to beside the rail,
+    /// down to just above the bar, over it, and down its far side (`far_side` is +1 where
+    /// that lies towards +y). The carry height clears the table's clutter under cloth
+    /// `hanging` long by the share `arc_height` of the lift that takes; the descent on the far
+    /// side is half the hanging length, above the table and below the bar.
+    pub fn drape_points(
+        &self,
+        now: [f64; 3],
+        rail: &RailSpec,
+        far_side: f64,
+        table: f64,
+        hanging: f64,
+    ) -> [[f64; 3]; 5] {
+        let x = now[0].clamp(rail.x - rail.length / 2.0 + 0.05, rail.x + rail.length / 2.0 - 0.05);
+        let over = rail.z + rail.radius + DRAPE_CROSSING;
+        let clear = table + hanging + CARRY_CLEARANCE;
+        let carry = over.max(over + self.arc_height.clamp(0.0, 1.0) * (clear - over));
+        let down = (over - hanging / 2.0).clamp(table + 0.05, rail.z - 0.03);
+        [
+            [now[0], now[1], carry],
+            [x, rail.y - far_side * 0.06, carry],
+            [x, rail.y - far_side * 0.06, over],
+            [x, rail.y + far_side * 0.05, over],
+            [x, rail.y + far_side * 0.05, down],
+        ]
     }
 
     /// Draw held cloth away from `centre` along the table, each arm by its distance; `lift`
@@ -309,6 +348,28 @@ pub fn nearest_rail(rails: &[RailSpec], calibration: &Calibration, arm: Arm, p: 
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_drape_carries_the_cloth_clear_of_the_table_and_leaves_half_on_either_side() {
+        let m = MotionParams::default();
+        let rail = RailSpec { x: 0.45, y: -0.64, z: 0.26, length: 0.36, radius: 0.012 };
+        // A bag 0.45 m long from its strap, taken at (0.68, -0.02).
+        let pts = m.drape_points([0.68, -0.02, 0.04], &rail, -1.0, 0.0, 0.45);
+        let over = 0.26 + 0.012 + DRAPE_CROSSING;
+        // Carried with its lowest point 15 cm above the table, to beside the rail's near side.
+        assert!((pts[0][2] - 0.60).abs() < 1e-9 && pts[1][2] == pts[0][2], "{pts:?}");
+        assert!((pts[1][1] - (-0.58)).abs() < 1e-9 && (pts[1][0] - 0.58).abs() < 1e-9, "{pts:?}");
+        // Down to just above the bar, over it, and down its far side by half the length.
+        assert_eq!((pts[2][2], pts[3][2]), (over, over));
+        assert!((pts[3][1] - (-0.69)).abs() < 1e-9);
+        assert!((pts[4][2] - (over - 0.225)).abs() < 1e-9, "{pts:?}");
+        // Without the share of the lift, the carry is at the crossing height; a short cloth
+        // ends just below the bar, a long one 5 cm above the table.
+        let low = MotionParams { arc_height: 0.0, ..m.clone() };
+        assert_eq!(low.drape_points([0.68, -0.02, 0.04], &rail, -1.0, 0.0, 0.45)[0][2], over);
+        assert_eq!(m.drape_points([0.5, 0.0, 0.04], &rail, -1.0, 0.0, 0.05)[4][2], 0.26 - 0.03);
+        assert_eq!(m.drape_points([0.5, 0.0, 0.04], &rail, -1.0, 0.0, 0.9)[4][2], 0.05);
+    }
 
     #[test]
     fn a_fold_arc_turns_about_the_midline_and_ends_above_the_target() {

@@ -45,6 +45,9 @@ pub enum Moving {
 
 /// A fold line: one of the template's named lines, or a line across the object's bounds at a
 /// fraction of its width (`vertical_at`, 0 = left edge) or height (`horizontal_at`, 0 = top).
+/// With `carry`, the moving side is not turned over but carried across the line and laid the
+/// right way up onto the other side (a sock onto its pair): its extent across the line is
+/// mirrored, its shape is not.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct FoldSpec {
@@ -55,6 +58,8 @@ pub struct FoldSpec {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub horizontal_at: Option<f64>,
     pub moving: Moving,
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub carry: bool,
 }
 
 /// Thresholds a run must meet; each one named is checked.
@@ -206,13 +211,16 @@ pub struct Score {
     pub failure: Option<String>,
 }
 
-/// One fold as a reflection: points on the moving side of the line go to their mirror image.
+/// One fold as a reflection: points on the moving side of the line go to their mirror image
+/// (or, for a carry, are shifted across the line by `shift`, against the normal).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Reflection {
     /// A point of the fold line.
     pub origin: [f64; 2],
     /// Unit normal of the line, pointing to the moving side.
     pub normal: [f64; 2],
+    /// For a carry: how far the moving side is shifted across the line.
+    pub shift: Option<f64>,
 }
 
 impl Reflection {
@@ -227,9 +235,38 @@ impl Reflection {
         [p[0] - 2.0 * s * self.normal[0], p[1] - 2.0 * s * self.normal[1]]
     }
 
-    /// Where `p` lies after the fold: mirrored when on the moving side.
+    /// Where `p` lies after the fold: mirrored (or shifted across, for a carry) when on the
+    /// moving side.
     pub fn apply(&self, p: [f64; 2]) -> [f64; 2] {
-        if self.side(p) > 0.0 { self.mirror(p) } else { p }
+        match (self.side(p) > 0.0, self.shift) {
+            (false, _) => p,
+            (true, None) => self.mirror(p),
+            (true, Some(d)) => [p[0] - d * self.normal[0], p[1] - d * self.normal[1]],
+        }
+    }
+
+    /// Where a point the fold laid at `p` (on the side that stays) came from.
+    pub fn source(&self, p: [f64; 2]) -> [f64; 2] {
+        match self.shift {
+            None => self.mirror(p),
+            Some(d) => [p[0] + d * self.normal[0], p[1] + d * self.normal[1]],
+        }
+    }
+
+    /// The carry of the object whose points (before this fold) are `pts`: the moving side is
+    /// shifted so that its far edge lands where its near edge's mirror is, and its near edge
+    /// where its far edge's mirror is (the span it covers across the line, mirrored). Left as
+    /// it is when nothing lies on the moving side.
+    pub fn carrying(mut self, pts: impl IntoIterator<Item = [f64; 2]>) -> Self {
+        let (near, far) = pts
+            .into_iter()
+            .map(|p| self.side(p))
+            .filter(|&s| s > 0.0)
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), s| (a.min(s), b.max(s)));
+        if near.is_finite() && far.is_finite() {
+            self.shift = Some(near + far);
+        }
+        self
     }
 }
 
@@ -272,7 +309,7 @@ impl FoldSpec {
         if flip {
             n = [-n[0], -n[1]];
         }
-        Ok(Reflection { origin: a, normal: n })
+        Ok(Reflection { origin: a, normal: n, shift: None })
     }
 }
 
@@ -286,6 +323,7 @@ pub fn ideal_fold(goal: &Goal, t: &PlacedTemplate<'_>) -> Result<Vec<[f64; 2]>, 
             |name| t.lines.get(name).copied(),
             || t.lines.keys().cloned().collect::<Vec<_>>().join(", "),
         )?;
+        let r = if f.carry { r.carrying(pts.iter().copied()) } else { r };
         for p in &mut pts {
             *p = r.apply(*p);
         }
@@ -506,6 +544,36 @@ mod tests {
         assert!(!s.success);
         assert!((s.measures["coverage"] - 0.5).abs() < 0.05);
         assert_eq!(s.measures["layers_median"], 2.0);
+    }
+
+    #[test]
+    fn a_carry_lays_the_moving_side_across_the_right_way_up() {
+        // Two strips of the grid (every 2 cm from -0.2): x in [-0.2, -0.06] and [0.06, 0.2].
+        // The right one carried onto the left one lands on it point for point (shifted by
+        // 0.06 + 0.2), where a fold would mirror it.
+        let (rest, tris) = sheet();
+        let lines = lines();
+        let t = placed(&rest, &tris, &lines);
+        let strips: Vec<[f64; 2]> = rest.iter().copied().filter(|p| p[0].abs() >= 0.05).collect();
+        let goal: Goal =
+            serde_yaml::from_str("ideal: [{line: vertical_centre, moving: right, carry: true}]\nsuccess: {}\n")
+                .unwrap();
+        let r = goal.ideal[0].reflection(0, t.bounds, |n| lines.get(n).copied(), String::new).unwrap();
+        let carry = r.carrying(strips.iter().copied());
+        assert!((carry.shift.unwrap() - 0.26).abs() < 1e-9, "{carry:?}");
+        let close = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).abs() < 1e-9 && (a[1] - b[1]).abs() < 1e-9;
+        assert!(close(carry.apply([0.06, 0.1]), [-0.2, 0.1]));
+        assert!(close(carry.apply([0.2, 0.1]), [-0.06, 0.1]));
+        assert!(close(r.apply([0.06, 0.1]), [-0.06, 0.1]), "a fold mirrors");
+        // Where a point of the staying side came from.
+        assert!(close(carry.source([-0.2, 0.1]), [0.06, 0.1]));
+        assert_eq!(carry.apply([-0.1, 0.0]), [-0.1, 0.0], "the staying side stays");
+        // On the whole sheet the right half (x from 0.02 to 0.2) shifts by 0.22, unturned.
+        let folded = ideal_fold(&goal, &t).unwrap();
+        for (p, q) in rest.iter().zip(&folded) {
+            let want = if p[0] > 0.0 { [p[0] - 0.22, p[1]] } else { *p };
+            assert!(close(*q, want), "{p:?} went to {q:?}");
+        }
     }
 
     #[test]

@@ -407,8 +407,10 @@ fn mask<R: rand::Rng>(s: &mut Sizer<'_, R>) -> ObjectTemplate {
         })
         .collect();
     let loop_left = loop_right.iter().map(|&p| m(p)).collect();
+    // Laid flat elsewhere by both straps: each strap 12 cm towards the bottom edge.
     let mut points = pair("grasp_strap", [hw - 0.005 + reach, 0.0]).to_vec();
-    points.extend([("place", [0.0, 0.0]), ("hang", [0.0, -hh + 0.015])]);
+    points.extend(pair("place", [hw - 0.005 + reach, 0.12]));
+    points.push(("hang", [0.0, -hh + 0.015]));
     ObjectTemplate {
         category: "mask",
         parts: vec![
@@ -441,11 +443,11 @@ fn socks<R: rand::Rng>(s: &mut Sizer<'_, R>) -> ObjectTemplate {
         parts.push(accent(rect(x0, top, x0 + tw, top + 0.04), 0.006));
         let toe = [x0 + tw + foot - 0.03, top + leg + tw * 0.5];
         points.push(("roll", toe));
-        if k == 1 {
-            points.push(("pick", [x0 + tw / 2.0, top + 0.03]));
-        } else {
-            points.push(("place", [x0 + tw / 2.0, top + 0.6 * leg]));
-        }
+        // The right sock is carried by both arms, at its cuff and its heel, and laid on the
+        // same points of the left one (held at one end, the other end dangles and lands
+        // askew; held at the cuff and the toe, the heel sags and the leg lands diagonally).
+        let prompt = if k == 1 { "pick" } else { "place" };
+        points.extend([(prompt, [x0 + tw / 2.0, top + 0.03]), (prompt, [x0 + tw / 2.0, top + leg + tw / 2.0])]);
     }
     ObjectTemplate { category: "socks", parts, points, lines: Vec::new() }
 }

@@ -46,12 +46,52 @@ pub struct CategoryModel {
 }
 
 /// Whether the template, folded along `folds` in order, covers `p`: a point on the side a
-/// fold keeps is covered when it was before the fold, or its mirror image was.
+/// fold keeps is covered when it was before the fold, or the point of the moving side the
+/// fold laid there (its mirror image, or for a carry the point it was shifted from) was.
 pub(super) fn folded_covers(t: &ObjectTemplate, folds: &[Reflection], p: [f64; 2]) -> bool {
     match folds.split_last() {
         None => t.part_at(p).is_some(),
-        Some((r, before)) => r.side(p) <= 0.0 && (folded_covers(t, before, p) || folded_covers(t, before, r.mirror(p))),
+        Some((r, before)) => {
+            let src = r.source(p);
+            r.side(p) <= 0.0
+                && (folded_covers(t, before, p)
+                    || ((r.shift.is_none() || r.side(src) > 0.0) && folded_covers(t, before, src)))
+        }
     }
+}
+
+/// Where a template with flat bounds `flat` may lie once folded: a fold off the middle may
+/// lay cloth beyond the flat bounds.
+fn fold_region(flat: [f64; 4]) -> [f64; 4] {
+    let (w, h) = (flat[2] - flat[0], flat[3] - flat[1]);
+    [flat[0] - w / 2.0, flat[1] - h / 2.0, flat[2] + w / 2.0, flat[3] + h / 2.0]
+}
+
+/// The folds of a goal model on a template, in order, as reflections in template
+/// coordinates; a carry shifts by the span the cloth covers on its moving side as the folds
+/// before it left it. `None` when a fold names a line the template does not have.
+pub(super) fn reflections(t: &ObjectTemplate, folds: &[FoldSpec]) -> Option<Vec<Reflection>> {
+    let flat = t.bounds();
+    let mut out = Vec::with_capacity(folds.len());
+    for (i, f) in folds.iter().enumerate() {
+        let r = f.reflection(i, flat, |name| t.fold_line(name), String::new).ok()?;
+        let r = if f.carry {
+            r.carrying(covered_points(|p| folded_covers(t, &out, p), fold_region(flat), FINE))
+        } else {
+            r
+        };
+        out.push(r);
+    }
+    Some(out)
+}
+
+/// The centres of the cells of an n x n grid over `region` that `covers`.
+fn covered_points(covers: impl Fn([f64; 2]) -> bool, region: [f64; 4], n: usize) -> Vec<[f64; 2]> {
+    let (dx, dy) = ((region[2] - region[0]) / n as f64, (region[3] - region[1]) / n as f64);
+    (0..n * n)
+        .map(|k| [region[0] + ((k % n) as f64 + 0.5) * dx, region[1] + ((k / n) as f64 + 0.5) * dy])
+        .filter(|&p| covers(p))
+        .collect()
 }
 
 /// Occupancy of a shape over an n x n grid of bounds `b`, holes filled.
@@ -135,15 +175,10 @@ impl CategoryModel {
     pub fn folded(&self, folds: &[FoldSpec]) -> Option<Self> {
         let t = &self.template;
         let flat = t.bounds();
-        let reflections = folds
-            .iter()
-            .enumerate()
-            .map(|(i, f)| f.reflection(i, flat, |name| t.fold_line(name), String::new).ok())
-            .collect::<Option<Vec<_>>>()?;
-        let covers = |p| folded_covers(t, &reflections, p);
-        // A fold off the middle may lay cloth beyond the flat bounds: look around them.
         let (w, h) = (flat[2] - flat[0], flat[3] - flat[1]);
-        let region = [flat[0] - w / 2.0, flat[1] - h / 2.0, flat[2] + w / 2.0, flat[3] + h / 2.0];
+        let region = fold_region(flat);
+        let reflections = reflections(t, folds)?;
+        let covers = |p| folded_covers(t, &reflections, p);
         let bounds = covered_bounds(covers, region, 2 * FINE)?;
         // A point the folds leave on or next to a crease (a shoulder once the sleeve is in)
         // moves in from it, onto the layers: fingers closing on the crease itself close on
@@ -154,7 +189,8 @@ impl CategoryModel {
             .iter()
             .map(|&(a, p)| {
                 let mut q = reflections.iter().fold(p, |p, r| r.apply(p));
-                for r in &reflections {
+                // A carry makes no crease.
+                for r in reflections.iter().filter(|r| r.shift.is_none()) {
                     let d = r.side(q);
                     if d > -inset {
                         q = [q[0] - (inset + d) * r.normal[0], q[1] - (inset + d) * r.normal[1]];

@@ -1,7 +1,8 @@
 //! Object-from-table segmentation for the heuristic plugin, with OpenCV: colour distance to
 //! the table (median Lab colour of the image border, Otsu threshold), height above the table
 //! plane where an aligned depth image exists (plane fitted to the border in inverse depth,
-//! which is linear in the pixel for a plane), morphological clean-up, external contours filled,
+//! which is linear in the pixel for a plane), morphological clean-up (closed wider where what
+//! stands out is a lattice of pieces: a pattern half the table's colour), external contours filled,
 //! and ORB keypoints (as OS-AGDO's OEKFM uses them) kept where they lie along the contour.
 
 use agdo_core::Frame;
@@ -26,6 +27,10 @@ pub const MIN_COMPONENT_RATIO: f64 = 0.15;
 /// is not trusted either (pixels): its sides, its shadow on the table and the depth camera's
 /// occlusion band beside it.
 pub const ABOVE_MARGIN_PX: i32 = 20;
+/// The share of what stands out from the table that its largest piece must hold for the
+/// pieces to be taken as they are (a pair of socks: each about a half); below it, they are
+/// closed at a wider scale (a pattern whose second colour matches the table's).
+pub const MIN_PIECE_SHARE: f64 = 0.4;
 /// ORB settings: the paper's best keypoint count, scale factor 1.2, 8 levels.
 pub const ORB_FEATURES: i32 = 400;
 
@@ -192,6 +197,12 @@ fn solve3(a: [[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
 
 /// Segment the object; `None` when nothing object-sized stands out from the table.
 pub fn segment(frame: &Frame) -> opencv::Result<Option<Segmentation>> {
+    let scales: &[i32] = if frame.rgb.width() >= 480 { &[7, 15, 27] } else { &[5, 11, 19] };
+    segment_closing(frame, scales)
+}
+
+/// [`segment`] with the closing's scales (pixels, smallest first) given.
+pub fn segment_closing(frame: &Frame, scales: &[i32]) -> opencv::Result<Option<Segmentation>> {
     let (w, h) = (frame.rgb.width() as usize, frame.rgb.height() as usize);
     let border = border_indices(w, h);
     let mut fg = colour_foreground(frame, &border)?;
@@ -218,17 +229,23 @@ pub fn segment(frame: &Frame) -> opencv::Result<Option<Segmentation>> {
     let fg: Vec<u8> = fg.into_iter().map(|v| v * 255).collect();
     let src = Mat::new_rows_cols_with_data(h as i32, w as i32, &fg)?;
     let small = imgproc::get_structuring_element_def(imgproc::MORPH_ELLIPSE, Size::new(3, 3))?;
-    let k = if w >= 480 { 7 } else { 5 };
-    let big = imgproc::get_structuring_element_def(imgproc::MORPH_ELLIPSE, Size::new(k, k))?;
     let mut opened = Mat::default();
     imgproc::morphology_ex_def(&src, &mut opened, imgproc::MORPH_OPEN, &small)?;
-    let mut closed = Mat::default();
-    imgproc::morphology_ex_def(&opened, &mut closed, imgproc::MORPH_CLOSE, &big)?;
-    let mut contours: Vector<Vector<Point>> = Vector::new();
-    imgproc::find_contours_def(&closed, &mut contours, imgproc::RETR_EXTERNAL, imgproc::CHAIN_APPROX_NONE)?;
-    let mut areas = Vec::new();
-    for c in contours.iter() {
-        areas.push(imgproc::contour_area(&c, false)?);
+    // Closed at the smallest scale that leaves one piece holding a good share of what stands
+    // out: a patterned cloth whose second colour is close to the table's stands out as a
+    // lattice of squares, stripes or dots, which a wider closing joins into the cloth.
+    let (mut contours, mut areas): (Vector<Vector<Point>>, Vec<f64>) = (Vector::new(), Vec::new());
+    for &k in scales {
+        let big = imgproc::get_structuring_element_def(imgproc::MORPH_ELLIPSE, Size::new(k, k))?;
+        let mut closed = Mat::default();
+        imgproc::morphology_ex_def(&opened, &mut closed, imgproc::MORPH_CLOSE, &big)?;
+        contours = Vector::new();
+        imgproc::find_contours_def(&closed, &mut contours, imgproc::RETR_EXTERNAL, imgproc::CHAIN_APPROX_NONE)?;
+        areas = contours.iter().map(|c| imgproc::contour_area(&c, false)).collect::<opencv::Result<_>>()?;
+        let (largest, total) = (areas.iter().copied().fold(0.0, f64::max), areas.iter().sum::<f64>());
+        if largest >= MIN_PIECE_SHARE * total {
+            break;
+        }
     }
     let largest = areas.iter().copied().fold(0.0, f64::max);
     if largest < MIN_OBJECT_FRACTION * (w * h) as f64 {

@@ -162,8 +162,7 @@ fn colour_only_frames_work_too() {
 fn folded_view(category: &str, folds: &[FoldSpec]) -> (Frame, impl Fn([f64; 2]) -> [f64; 2]) {
     let t = agdo_core::synth::templates::nominal(category).unwrap();
     let b = t.bounds();
-    let rs: Vec<_> =
-        folds.iter().enumerate().map(|(i, f)| f.reflection(i, b, |n| t.fold_line(n), String::new).unwrap()).collect();
+    let rs = fit::reflections(&t, folds).unwrap();
     let (w, h) = (320u32, 240u32);
     let s = 180.0 / (b[2] - b[0]).max(b[3] - b[1]);
     let c = [0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3])];
@@ -185,7 +184,7 @@ fn folded_view(category: &str, folds: &[FoldSpec]) -> (Frame, impl Fn([f64; 2]) 
 }
 
 fn fold(line: &str, moving: agdo_core::score::Moving) -> FoldSpec {
-    FoldSpec { line: Some(line.into()), vertical_at: None, horizontal_at: None, moving }
+    FoldSpec { line: Some(line.into()), vertical_at: None, horizontal_at: None, moving, carry: false }
 }
 
 #[test]
@@ -239,4 +238,73 @@ fn a_towel_folded_in_half_is_fitted_as_folded_and_its_corners_found() {
     for (a, q) in &analysis.landmarks {
         assert!(q[0] <= middle, "{a} at {q:?} lies where the folded half is not");
     }
+}
+
+#[test]
+fn socks_carried_onto_their_pair_are_fitted_as_one_sock_and_their_toes_found_together() {
+    use agdo_core::score::Moving;
+    let carry = [FoldSpec { carry: true, ..fold("vertical_centre", Moving::Right) }];
+    let (frame, to_px) = folded_view("socks", &carry);
+    let p = plugin(Some("socks"));
+    let prompt = [Affordance::new("roll").unwrap()];
+    let expected = Expectation { folds: carry.to_vec(), min_confidence: 0.9 };
+    let carried = p.ground_expecting(&frame, &prompt, &expected).unwrap().remove(0);
+    // The same sock turned over (mirrored) is not what lies there.
+    let turned = [fold("vertical_centre", Moving::Right)];
+    let mirrored = p.ground_expecting(&frame, &prompt, &Expectation { folds: turned.to_vec(), min_confidence: 0.9 });
+    let mirrored = mirrored.unwrap().remove(0);
+    assert!(carried.confidence > 0.7, "the carried pair fits at {}", carried.confidence);
+    assert!(
+        carried.confidence > mirrored.confidence + 0.2,
+        "carried {}, mirrored {}",
+        carried.confidence,
+        mirrored.confidence
+    );
+    // Both toes lie on the left sock's toe: one peak, there.
+    let t = agdo_core::synth::templates::nominal("socks").unwrap();
+    let left_toe = t
+        .points
+        .iter()
+        .filter(|(a, _)| *a == "roll")
+        .map(|(_, q)| *q)
+        .fold([f64::INFINITY, 0.0], |a, q| if q[0] < a[0] { q } else { a });
+    let sigma = SIGMA_FRACTION * 180.0;
+    let found = peaks(&carried.heatmap, sigma.round() as usize);
+    let e = nearest(to_px(left_toe), &found);
+    assert!(e <= TOLERANCE_SIGMAS * sigma, "left toe {left_toe:?}: nearest peak {e:.1} px away ({found:?})");
+}
+
+#[test]
+fn a_patterned_towel_half_the_tables_colour_is_segmented_whole() {
+    // 640 x 480, a 300 x 200 px towel whose pattern's second colour is the table's own: what
+    // stands out by colour is a lattice of 14 px squares 10 px apart.
+    let (w, h) = (640u32, 480u32);
+    let table = image::Rgb([200, 150, 140]);
+    let mut rgb = image::RgbImage::from_pixel(w, h, table);
+    let (x0, y0, tw, th) = (170u32, 140u32, 300u32, 200u32);
+    for v in y0..y0 + th {
+        for u in x0..x0 + tw {
+            if (u - x0) % 24 < 14 && (v - y0) % 24 < 14 {
+                rgb.put_pixel(u, v, image::Rgb([60, 110, 40]));
+            }
+        }
+    }
+    let frame = Frame { id: 1, rgb, depth: None, intrinsics: None };
+    let seg = segment::segment(&frame).unwrap().unwrap();
+    let area = f64::from(tw * th);
+    assert!((seg.area - area).abs() < 0.1 * area, "segmented {} px of a {area} px towel", seg.area);
+    assert_eq!(seg.contours.len(), 1, "one piece");
+    // Closed at the finest scale only, the squares stay apart: none is object-sized.
+    assert!(segment::segment_closing(&frame, &[7]).unwrap().is_none());
+    // A pair of separate solid socks 20 px apart stays a pair: each piece holds half.
+    let mut rgb = image::RgbImage::from_pixel(w, h, table);
+    for (a, b) in [(200u32, 300u32), (320, 420)] {
+        for v in 150..350 {
+            for u in a..b {
+                rgb.put_pixel(u, v, image::Rgb([60, 110, 40]));
+            }
+        }
+    }
+    let seg = segment::segment(&Frame { id: 2, rgb, depth: None, intrinsics: None }).unwrap().unwrap();
+    assert_eq!(seg.contours.len(), 2, "two socks");
 }
