@@ -391,21 +391,23 @@ impl<'a> OrganizeExecutor<'a> {
     fn object_on_table(&self, frame: &Frame) -> Option<Vec<[f64; 2]>> {
         let intrinsics = frame.intrinsics.as_ref()?;
         let seg = agdo_plugins::heuristic::segment::segment(frame).ok().flatten()?;
-        let table = self.calibration.cell.table_z;
-        let mut out = Vec::new();
-        for (i, &m) in seg.mask.iter().enumerate() {
-            if m == 0 || i % 3 != 0 {
-                continue;
-            }
-            let (u, v) = ((i % seg.width) as f64, (i / seg.width) as f64);
-            let near = self.calibration.deproject_to_world(intrinsics, u, v, 1.0);
-            let far = self.calibration.deproject_to_world(intrinsics, u, v, 2.0);
-            let t = (table - near.z) / (far.z - near.z);
-            if t.is_finite() {
-                out.push([near.x + t * (far.x - near.x), near.y + t * (far.y - near.y)]);
-            }
-        }
+        let out: Vec<[f64; 2]> = seg
+            .mask
+            .iter()
+            .enumerate()
+            .filter(|&(i, &m)| m != 0 && i % 3 == 0)
+            .filter_map(|(i, _)| self.on_table(intrinsics, (i % seg.width) as f64, (i / seg.width) as f64))
+            .collect();
         (!out.is_empty()).then_some(out)
+    }
+
+    /// Where the camera's ray through pixel (u, v) meets the table (world x, y).
+    fn on_table(&self, intrinsics: &agdo_core::Intrinsics, u: f64, v: f64) -> Option<[f64; 2]> {
+        let table = self.calibration.cell.table_z;
+        let near = self.calibration.deproject_to_world(intrinsics, u, v, 1.0);
+        let far = self.calibration.deproject_to_world(intrinsics, u, v, 2.0);
+        let t = (table - near.z) / (far.z - near.z);
+        t.is_finite().then(|| [near.x + t * (far.x - near.x), near.y + t * (far.y - near.y)])
     }
 
     /// For a grasp a place to one side of the object continues: that place, with the
@@ -430,15 +432,8 @@ impl<'a> OrganizeExecutor<'a> {
             Side::Center => return None,
         };
         let intrinsics = ctx.frame.intrinsics.as_ref()?;
-        let table = self.calibration.cell.table_z;
-        let on_table = |u: f64, v: f64| {
-            let near = self.calibration.deproject_to_world(intrinsics, u, v, 1.0);
-            let far = self.calibration.deproject_to_world(intrinsics, u, v, 2.0);
-            let t = (table - near.z) / (far.z - near.z);
-            [near.x + t * (far.x - near.x), near.y + t * (far.y - near.y)]
-        };
         let (cu, cv) = (intrinsics.ppx, intrinsics.ppy);
-        let (a, b) = (on_table(cu, cv), on_table(cu + 100.0 * du, cv + 100.0 * dv));
+        let (a, b) = (self.on_table(intrinsics, cu, cv)?, self.on_table(intrinsics, cu + 100.0 * du, cv + 100.0 * dv)?);
         let n = (b[0] - a[0]).hypot(b[1] - a[1]);
         if !(n.is_finite() && n > 1e-9) {
             return None;
@@ -446,7 +441,10 @@ impl<'a> OrganizeExecutor<'a> {
         let pts = self.object_on_table(ctx.frame)?;
         let k = pts.len() as f64;
         let centre = [pts.iter().map(|p| p[0]).sum::<f64>() / k, pts.iter().map(|p| p[1]).sum::<f64>() / k];
-        Some(PlaceAhead { step: place.id.clone(), centre, across: [(b[0] - a[0]) / n, (b[1] - a[1]) / n] })
+        let across = [(b[0] - a[0]) / n, (b[1] - a[1]) / n];
+        let extent =
+            pts.iter().map(|p| (p[0] - centre[0]) * across[0] + (p[1] - centre[1]) * across[1]).fold(0.0, f64::max);
+        Some(PlaceAhead { step: place.id.clone(), centre, across, extent })
     }
 
     /// Recovery when nothing on the object is within the arms' motions: both arms take the
@@ -1124,13 +1122,17 @@ struct PlaceAhead {
     /// Unit direction (world, on the table) from the side the cloth is taken on to the side
     /// it is laid on.
     across: [f64; 2],
+    /// How far the object reaches from its centre towards that side (m).
+    extent: f64,
 }
 
 impl PlaceAhead {
-    /// Where a point taken at `p` is laid: its mirror across the object's middle.
+    /// Where a point taken at `p` is laid: its mirror across the object's middle, on the
+    /// object (no farther towards the side than the object reaches).
     fn target(&self, p: [f64; 3]) -> [f64; 3] {
         let d = (p[0] - self.centre[0]) * self.across[0] + (p[1] - self.centre[1]) * self.across[1];
-        [p[0] - 2.0 * d * self.across[0], p[1] - 2.0 * d * self.across[1], p[2]]
+        let shift = (-d).min(self.extent) - d;
+        [p[0] + shift * self.across[0], p[1] + shift * self.across[1], p[2]]
     }
 }
 
@@ -1245,11 +1247,15 @@ mod tests {
     #[test]
     fn the_place_ahead_lays_a_point_across_the_objects_middle() {
         // Curtains centred at (0.43, 0.0), folded right (-y) onto left (+y).
-        let ahead = PlaceAhead { step: StepId::new("place_left").unwrap(), centre: [0.43, 0.0], across: [0.0, 1.0] };
+        let step = StepId::new("place_left").unwrap();
+        let ahead = PlaceAhead { step, centre: [0.43, 0.0], across: [0.0, 1.0], extent: 0.33 };
         let far_right = ahead.target([0.625, -0.32, 0.002]);
         assert!((far_right[0] - 0.625).abs() < 1e-12 && (far_right[1] - 0.32).abs() < 1e-12 && far_right[2] == 0.002);
+        // A point beyond the object's far side is laid no farther than the object reaches.
+        let beyond = ahead.target([0.625, -0.5, 0.002]);
+        assert!((beyond[1] - 0.33).abs() < 1e-12, "{beyond:?}");
         // Top (+x) onto bottom: mirrored in x about the centre.
-        let down = PlaceAhead { across: [-1.0, 0.0], ..ahead };
+        let down = PlaceAhead { across: [-1.0, 0.0], extent: 0.3, ..ahead };
         let t = down.target([0.68, 0.237, 0.0]);
         assert!((t[0] - 0.18).abs() < 1e-12 && (t[1] - 0.237).abs() < 1e-12);
     }

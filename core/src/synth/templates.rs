@@ -407,10 +407,8 @@ fn mask<R: rand::Rng>(s: &mut Sizer<'_, R>) -> ObjectTemplate {
         })
         .collect();
     let loop_left = loop_right.iter().map(|&p| m(p)).collect();
-    // Laid flat elsewhere by both straps: each strap 12 cm towards the bottom edge.
     let mut points = pair("grasp_strap", [hw - 0.005 + reach, 0.0]).to_vec();
-    points.extend(pair("place", [hw - 0.005 + reach, 0.12]));
-    points.push(("hang", [0.0, -hh + 0.015]));
+    points.extend([("place", [0.0, 0.0]), ("hang", [0.0, -hh + 0.015])]);
     ObjectTemplate {
         category: "mask",
         parts: vec![
