@@ -574,9 +574,8 @@ impl<'a> OrganizeExecutor<'a> {
                     .iter()
                     .filter_map(|(a, g)| {
                         let h = held.get(a)?;
-                        let (dx, dy) = (h.grasped_world[0] - g.point_world[0], h.grasped_world[1] - g.point_world[1]);
-                        let k = (m.place_inset / dx.hypot(dy).max(1e-9)).min(0.5);
-                        let target = [g.point_world[0] + k * dx, g.point_world[1] + k * dy, g.surface];
+                        let target =
+                            drawn_back([g.point_world[0], g.point_world[1], g.surface], h.grasped_world, m.place_inset);
                         Some((*a, *self.tcp.get(*a), h.grasped_world, target, h.yaw))
                     })
                     .collect();
@@ -1091,6 +1090,14 @@ fn variants(action: StepAction) -> (bool, &'static [(f64, f64)]) {
     (takes_cloth, motions)
 }
 
+/// A fold's `target` drawn `inset` back towards where the cloth was taken (`from`), at most
+/// half way, at the target's height.
+fn drawn_back(target: [f64; 3], from: [f64; 3], inset: f64) -> [f64; 3] {
+    let (dx, dy) = (from[0] - target[0], from[1] - target[1]);
+    let k = (inset / dx.hypot(dy).max(1e-9)).min(0.5);
+    [target[0] + k * dx, target[1] + k * dy, target[2]]
+}
+
 /// Whether a place by both hands of the cloth both hold would turn it end for end: the
 /// targets lie in the reverse order of the points held (seen from above), so the cloth
 /// between the hands would be twisted round rather than folded or carried.
@@ -1164,9 +1171,7 @@ impl StepMotionCheck<'_, '_> {
         let mut first = None;
         for &(arc, inset) in variants(StepAction::Place).1 {
             let m = MotionParams { arc_height: arc, place_inset: inset, ..self.exec.motion.clone() };
-            let (dx, dy) = (grasped[0] - target[0], grasped[1] - target[1]);
-            let k = (m.place_inset / dx.hypot(dy).max(1e-9)).min(0.5);
-            let end = [target[0] + k * dx, target[1] + k * dy, target[2]];
+            let end = drawn_back(target, grasped, m.place_inset);
             let now = [grasped[0], grasped[1], grasped[2] + m.lift];
             let fold = [(arm, now, grasped, end, yaw)];
             let mut stages = take.to_vec();
