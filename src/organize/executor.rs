@@ -54,6 +54,24 @@ const PLACE_INSET: f64 = 0.03;
 /// hand (m): a long garment's hem beside the bases is folded onto a little above it, as a
 /// person folds a shirt in half short of its hem.
 const NEAR_BASE_PLACE_INSET: f64 = 0.08;
+/// The share of the way from a rolled tip to the object's far end that the tip travels.
+const ROLL_SHARE: f64 = 0.6;
+
+/// Where a roll lays the tip it took at `tip`. A roll is approximated by folding the tip over
+/// onto the body, towards the object's far end: the tip travels `ROLL_SHARE` of its distance
+/// to the point of the object (`outline`, on the table) farthest from it, a fold at 0.3 of the
+/// length from the tip. On a straight object that is past its middle; on a bent one (a sock's
+/// foot) it rolls the tip towards the cuff, where a fold towards the middle would lay the foot
+/// back onto itself. Without an outline the far end is taken as far beyond `centre` as the
+/// tip lies before it.
+fn roll_target(outline: Option<&[[f64; 2]]>, tip: [f64; 2], centre: [f64; 2]) -> [f64; 2] {
+    let d = |q: &[f64; 2]| (q[0] - tip[0]).hypot(q[1] - tip[1]);
+    let end = outline
+        .and_then(|o| o.iter().copied().max_by(|a, b| d(a).total_cmp(&d(b))))
+        .unwrap_or([2.0 * centre[0] - tip[0], 2.0 * centre[1] - tip[1]]);
+    [tip[0] + ROLL_SHARE * (end[0] - tip[0]), tip[1] + ROLL_SHARE * (end[1] - tip[1])]
+}
+
 /// How far past the object's trailing edge a pull draws it, and the longest pull (m).
 const PULL_MARGIN: f64 = 0.03;
 const MAX_PULL: f64 = 0.3;
@@ -613,16 +631,13 @@ impl<'a> OrganizeExecutor<'a> {
                 }
             }
             (StepAction::Roll, _) => {
-                // A roll is approximated by folding the tip over onto the body, past its middle:
-                // the tip travels 1.2 times its distance to the middle (a fold at 0.3 of the
-                // length from the tip).
                 let centre = centre();
                 out.extend(m.take(&f, &takes));
                 let folds: Vec<_> = takes
                     .iter()
-                    .map(|&(a, p, s, y)| {
-                        let target = [p[0] + 1.2 * (centre[0] - p[0]), p[1] + 1.2 * (centre[1] - p[1]), s];
-                        (a, [p[0], p[1], s + m.lift], [p[0], p[1], s], target, y)
+                    .map(|&(a, p, z, y)| {
+                        let t = roll_target(s.outline.as_deref(), [p[0], p[1]], centre);
+                        (a, [p[0], p[1], z + m.lift], [p[0], p[1], z], [t[0], t[1], z], y)
                     })
                     .collect();
                 out.extend(m.fold(&f, &folds));
@@ -1277,6 +1292,41 @@ mod tests {
         assert!(reverses(held, [[0.78, 0.10, 0.0], [0.25, 0.10, 0.0]]));
         // Sleeves brought in to the middle from either side keep their order.
         assert!(!reverses([[0.4, 0.375, 0.0], [0.4, -0.375, 0.0]], [[0.58, 0.079, 0.0], [0.58, -0.079, 0.0]]));
+    }
+
+    #[test]
+    fn a_roll_lays_the_tip_towards_the_far_end_not_back_onto_a_bent_object() {
+        // A sock lying as an L: the leg along x from the heel (x = 0.3) up to the cuff
+        // (x = 0.6), the foot along -y from the heel to the toe (y = -0.2), 6 cm wide.
+        let mut sock = Vec::new();
+        for i in 0..=30 {
+            for j in 0..=6 {
+                sock.push([0.3 + 0.01 * f64::from(i), 0.03 - 0.01 * f64::from(j)]);
+            }
+        }
+        for i in 0..=6 {
+            for j in 0..=17 {
+                sock.push([0.3 + 0.01 * f64::from(i), -0.03 - 0.01 * f64::from(j)]);
+            }
+        }
+        let n = sock.len() as f64;
+        let centre = [sock.iter().map(|p| p[0]).sum::<f64>() / n, sock.iter().map(|p| p[1]).sum::<f64>() / n];
+        let toe = [0.33, -0.19];
+        let t = roll_target(Some(&sock), toe, centre);
+        // Towards the cuff's far corner (0.6, 0.03): up onto the leg, not along the foot
+        // onto the heel as a fold towards the centre would.
+        let far = [0.6, 0.03];
+        for k in 0..2 {
+            assert!((t[k] - (toe[k] + ROLL_SHARE * (far[k] - toe[k]))).abs() < 1e-9, "{t:?}");
+        }
+        assert!(t[0] > 0.45, "the tip rolls up onto the leg: {t:?}");
+        // A straight tie: 0.6 of the way to its far end is past its middle; with no outline
+        // the far end mirrors the tip across the centre.
+        let tie: Vec<[f64; 2]> = (0..=50).map(|i| [0.2 + 0.01 * f64::from(i), 0.0]).collect();
+        let t = roll_target(Some(&tie), [0.2, 0.0], [0.45, 0.0]);
+        assert!((t[0] - 0.5).abs() < 1e-9 && t[1].abs() < 1e-12, "{t:?}");
+        let t = roll_target(None, [0.2, 0.0], [0.45, 0.0]);
+        assert!((t[0] - 0.5).abs() < 1e-9 && t[1].abs() < 1e-12, "{t:?}");
     }
 
     #[test]

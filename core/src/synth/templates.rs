@@ -265,7 +265,12 @@ fn trousers<R: rand::Rng>(s: &mut Sizer<'_, R>, category: &'static str, short: b
     let mut points = Vec::new();
     points.extend(pair("grasp_pantswaist", [hw - 0.05, top + 0.03]));
     points.extend(pair("put_pantslegs", [leg_centre, bot - 0.04]));
-    for p in [[hw - 0.06, top + 0.1], [leg_centre, bot - 0.05]] {
+    // A long leg is narrow: it is picked at its outer hem corner, 4 cm in, as a towel is.
+    // Picked at the hem's middle, its outer half hung free as it was carried and landed
+    // bunched under. A short leg is picked at the hem's middle: at its outer corner, wider and
+    // farther out, the arms could not lay it down on the other leg.
+    let hem = if short { leg_centre } else { hw + fl - 0.04 };
+    for p in [[hw - 0.06, top + 0.1], [hem, bot - 0.05]] {
         points.push(("pick", p));
         points.push(("place", m(p)));
     }
@@ -540,6 +545,19 @@ mod tests {
                 assert!(t.part_at(*p).is_some(), "{c}: {a} at {p:?} is off the object");
             }
         }
+    }
+
+    #[test]
+    fn a_long_trouser_leg_is_picked_near_its_outer_hem_corner_on_the_cloth() {
+        let t = nominal("pants").unwrap();
+        let b = t.bounds();
+        // The pick nearest the hem (largest y): within 5 cm of the outer side, at the hem, and
+        // on the leg.
+        let hem = t.points.iter().filter(|(a, _)| *a == "pick").map(|(_, p)| *p).max_by(|p, q| p[1].total_cmp(&q[1]));
+        let hem = hem.unwrap();
+        assert!(b[2] - hem[0] <= 0.05, "the hem's pick at {hem:?} is {:.3} m in from the outer side", b[2] - hem[0]);
+        assert!(b[3] - hem[1] <= 0.055, "{hem:?}");
+        assert!(t.part_at(hem).is_some(), "{hem:?} is off the leg");
     }
 
     #[test]

@@ -395,9 +395,11 @@ class ClothWorld:
             else:
                 answer["reason"] = "no cloth between the fingers"
             return answer
-        # The vertices nearest the closing line are pinched first.
+        # The pads squeeze every layer between them: the slots are shared out layer by layer
+        # (the vertices nearest the closing line of each layer first), so that a stack is
+        # pinched whole and not only in the layer whose vertices happen to lie nearest.
         order = ids[np.argsort(np.abs(along_x[ids]) + 0.25 * np.abs(along_y[ids]))]
-        chosen = [int(i) for i in order[: len(self.slots[arm])]]
+        chosen = [int(i) for i in self._by_layers(order, verts[order, 2], len(self.slots[arm]))]
         layers = self._layers(verts[chosen, 2])
         m, d = self.model, self.data
         for slot, v in zip(self.slots[arm], chosen):
@@ -419,6 +421,21 @@ class ClothWorld:
         if self.tucked and self.tuck_origin is None:
             self.tuck_origin = g.pos.copy()
         return {"width": g.caught_width, "vertices": len(chosen), "layers": layers, "force": g.force}
+
+    def _by_layers(self, order, zs, n: int) -> list:
+        """Up to `n` of the vertices `order` (at heights `zs`, best first), taken in turn from
+        each layer (heights a layer apart), each layer's in the order given."""
+        thickness = self.scene["cloth"]["material"]["thickness"]
+        rank = np.argsort(zs, kind="stable")
+        layer = np.empty(len(zs), dtype=int)
+        layer[rank] = np.concatenate([[0], np.cumsum(np.diff(np.asarray(zs)[rank]) > 0.6 * thickness)])
+        queues = [[int(v) for v, l in zip(order, layer) if l == k] for k in range(int(layer.max()) + 1)]
+        chosen = []
+        while len(chosen) < n and any(queues):
+            for q in queues:
+                if q and len(chosen) < n:
+                    chosen.append(q.pop(0))
+        return chosen
 
     def _layers(self, zs) -> int:
         """Cloth layers among vertices at heights `zs`: distinct heights a layer apart."""

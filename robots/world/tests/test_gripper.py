@@ -1,11 +1,12 @@
 """Unit tests of the mirrored hand: when a hand asked to close is ready to (still, and where the
-arm says it is). The cloth itself is exercised by the workspace's tests/cell.rs and tests/world.rs."""
+arm says it is), and how its pads share their hold among stacked layers. The cloth itself is
+exercised by the workspace's tests/cell.rs and tests/world.rs."""
 
 import unittest
 
 import numpy as np
 
-from agdo_world.physics import CAUGHT_UP_M, STILL_AFTER_S, Gripper
+from agdo_world.physics import CAUGHT_UP_M, STILL_AFTER_S, ClothWorld, Gripper
 
 TOP_DOWN = [1.0, 0.0, 0.0, 0.0]
 
@@ -55,3 +56,25 @@ class ReadyToClose(unittest.TestCase):
 
 if __name__ == "__main__":
     unittest.main()
+
+
+class PinchedLayers(unittest.TestCase):
+    """The pads squeeze every layer between them: the hold slots are shared out by layer."""
+
+    def setUp(self):
+        self.world = ClothWorld.__new__(ClothWorld)
+        self.world.scene = {"cloth": {"material": {"thickness": 0.003}}}
+
+    def test_a_stack_is_pinched_in_every_layer_even_where_one_lies_nearer_the_closing_line(self):
+        # Vertices best first: the top layer's (4.5 mm) all nearer the closing line than the
+        # layer under it (1.5 mm). Four slots: two of each layer, each layer's best first.
+        order = np.array([10, 11, 12, 13, 20, 21])
+        zs = np.array([0.0045, 0.0046, 0.0044, 0.0045, 0.0015, 0.0016])
+        chosen = self.world._by_layers(order, zs, 4)
+        self.assertEqual(sorted(chosen), [10, 11, 20, 21])
+        self.assertEqual(self.world._layers(zs[[0, 1, 4, 5]]), 2)
+
+    def test_one_layer_takes_the_best_vertices_in_order(self):
+        order = np.array([3, 1, 2])
+        self.assertEqual(self.world._by_layers(order, np.array([0.0015, 0.0016, 0.0014]), 2), [3, 1])
+        self.assertEqual(self.world._by_layers(order, np.array([0.0015, 0.0016, 0.0014]), 8), [3, 1, 2])
