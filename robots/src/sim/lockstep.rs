@@ -40,6 +40,10 @@ pub struct FrameNote {
     pub stamp_ms: u64,
     pub settled: bool,
     pub arms_still: bool,
+    /// The 98th percentile of the cloth's vertex speeds when the frame was taken (m/s): what
+    /// the world's settle rule compares with `settle_speed`.
+    #[serde(default)]
+    pub settling_speed_mps: f64,
 }
 
 #[derive(Debug, Deserialize)]
@@ -173,18 +177,25 @@ impl Lockstep {
     /// settled and the arms still (at most `limit` of simulated time); that frame's note.
     pub async fn run_until_frame(&mut self, not_before_ms: u64, limit: Duration) -> Result<FrameNote, LockstepError> {
         let end = self.clock.now_ms() + limit.as_millis() as u64;
+        let mut newest = None;
         loop {
             let outcome = self.tick().await?;
-            if let Some(f) = outcome.frame
-                && f.stamp_ms > not_before_ms
-                && f.settled
-                && f.arms_still
-            {
-                return Ok(f);
+            if let Some(f) = outcome.frame {
+                if f.stamp_ms > not_before_ms && f.settled && f.arms_still {
+                    return Ok(f);
+                }
+                newest = Some(f);
             }
             if outcome.t_ms >= end {
+                let seen = match newest {
+                    Some(f) => format!(
+                        " (newest frame seq {} stamped {}: settled {}, arms still {}, cloth speed {:.3} m/s at the 98th percentile)",
+                        f.seq, f.stamp_ms, f.settled, f.arms_still, f.settling_speed_mps
+                    ),
+                    None => " (no frame published)".into(),
+                };
                 return Err(LockstepError::Timeout {
-                    what: format!("a settled frame after {not_before_ms}"),
+                    what: format!("a settled frame after {not_before_ms}{seen}"),
                     sim_ms: limit.as_millis() as u64,
                 });
             }

@@ -37,7 +37,13 @@ The world pauses physics when nothing holds the cloth and it has settled (its fa
 slower than `settle_speed` for `settle_time`): nothing else can move it, since the grippers
 do not collide. Settled means the 98th percentile of the vertex speeds stayed below
 `settle_speed` for `settle_time` (below `HELD_SETTLE_FACTOR` times that while a hand holds
-cloth: held cloth sways)."""
+cloth: held cloth sways), or, for cloth nobody holds, that the 98th percentile of how far the
+vertices moved over the last `REST_WINDOW_S` stayed below `settle_speed` times `settle_time`
+(2 mm): a stack whose contacts chatter (vertex speeds of centimetres a second that never die
+out, while the cloth stays where it is) is at rest to a camera, as it is to a real one, and
+cloth that creeps or slides off a rail is not. Only the speed rule pauses physics: cloth at
+rest by its displacement alone goes on moving as it would, and a slow slide that the window
+did not see still happens."""
 
 from __future__ import annotations
 
@@ -60,6 +66,9 @@ CAUGHT_UP_M = 0.002
 # Cloth held by a hand sways and may never come to rest the way cloth on the table does; it
 # counts as settled below this many times `settle_speed` (0.1 m/s: 3 mm in a 30 ms exposure).
 HELD_SETTLE_FACTOR = 10.0
+# Cloth nobody holds whose vertices moved less than `settle_speed * settle_time` over this
+# long is at rest (simulated seconds).
+REST_WINDOW_S = 1.0
 # The pull on a held vertex is averaged over this long before it is compared with what the
 # grip's friction holds: a real pinch slips over milliseconds, not on one solver step's spike.
 SLIP_AVERAGE_S = 0.02
@@ -193,6 +202,10 @@ class ClothWorld:
         self.settle_steps = max(1, int(round(ph["settle_time"] / self.dt)))
         self.carry_speed = ph["carry_speed"]
         self.quiet_steps = 0
+        # Where the vertices were at the start of the window the displacement rule measures
+        # over (simulated time, positions), and whether the last full window was at rest.
+        self.rest_from: tuple[float, np.ndarray] | None = None
+        self.resting = False
         self.frozen = False
         self.sim_time = 0.0
         self.steps = 0
@@ -250,7 +263,36 @@ class ClothWorld:
 
     @property
     def settled(self) -> bool:
+        """At rest to the camera: by the vertex speeds, or by how far the vertices moved."""
+        return self.quiet or self.resting
+
+    @property
+    def quiet(self) -> bool:
+        """At rest by the vertex speeds: nothing in the cloth moves, physics may pause."""
         return self.quiet_steps >= self.settle_steps
+
+    def _unsettle(self):
+        """Something moved the cloth (a grasp, a release): both rules start again."""
+        self.quiet_steps = 0
+        self.rest_from = None
+        self.resting = False
+
+    def _track_rest(self):
+        """The displacement rule, once per `REST_WINDOW_S` of simulated time."""
+        if self.holding():
+            self.rest_from, self.resting = None, False
+            return
+        x = self.vertices()
+        if self.rest_from is None:
+            self.rest_from = (self.sim_time, x)
+            return
+        t0, x0 = self.rest_from
+        window = self.sim_time - t0
+        if window + 0.5 * self.dt < REST_WINDOW_S:
+            return
+        moved = np.linalg.norm(x - x0, axis=1) if len(x) else np.zeros(1)
+        self.resting = float(np.percentile(moved, 98)) < self.settle_speed * self.settle_steps * self.dt
+        self.rest_from = (self.sim_time, x)
 
     def holding(self) -> bool:
         return any(g.holding for g in self.grippers.values()) or bool(self.tucked and self.tuck_origin is not None)
@@ -260,7 +302,7 @@ class ClothWorld:
 
     def busy(self) -> bool:
         """Whether physics must run: something holds the cloth, it moves, or a held path is queued."""
-        return self.holding() or not self.settled or any(g.path and g.holding for g in self.grippers.values())
+        return self.holding() or not self.quiet or any(g.path and g.holding for g in self.grippers.values())
 
     # -- grippers ------------------------------------------------------------------------
     def _place_gripper(self, arm: str, pos, yaw: float, width: float):
@@ -417,7 +459,7 @@ class ClothWorld:
         g.caught_width = self._held_width(g)
         g.narrowest = g.width
         self.frozen = False
-        self.quiet_steps = 0
+        self._unsettle()
         if self.tucked and self.tuck_origin is None:
             self.tuck_origin = g.pos.copy()
         return {"width": g.caught_width, "vertices": len(chosen), "layers": layers, "force": g.force}
@@ -507,7 +549,7 @@ class ClothWorld:
         for slot in self.slots[arm]:
             self.data.eq_active[slot] = 0
         if g.held:
-            self.quiet_steps = 0
+            self._unsettle()
             self.frozen = False
         g.held = []
         g.caught_width = 0.0
@@ -541,6 +583,7 @@ class ClothWorld:
                     self.quiet_steps += 1
                 else:
                     self.quiet_steps = 0
+            self._track_rest()
         except mujoco.FatalError as e:
             self.error = f"physics failed at t = {self.sim_time:.3f} s: {e}"
             return
@@ -564,7 +607,7 @@ class ClothWorld:
 
     def settle(self, max_time: float = 3.0) -> bool:
         """Step until the cloth has settled (at most `max_time` simulated seconds)."""
-        self.quiet_steps = 0
+        self._unsettle()
         end = self.sim_time + max_time
         while self.sim_time < end and not self.error:
             self.step(10)

@@ -93,7 +93,14 @@ class WorldNode:
         self.queryables.append(session.declare_queryable(f"{base}/world/state", self._on_query("state", None)))
         if lockstep_start_ms is not None:
             self.queryables.append(session.declare_queryable(f"{base}/world/step", self._on_query("step", None)))
-        self.publisher = session.declare_publisher(keys["camera"], encoding=f"application/octet-stream;{RGBD_SCHEMA}")
+        # On the one clock every frame is one the planner waits for, and the cell stands still
+        # until it has it: a frame dropped under congestion (what a put does by default) is
+        # never sent again. There the publisher blocks instead; on the wall clock the camera
+        # streams, and the next frame stands in for a dropped one.
+        congestion = zenoh.CongestionControl.BLOCK if lockstep_start_ms is not None else zenoh.CongestionControl.DROP
+        self.publisher = session.declare_publisher(
+            keys["camera"], encoding=f"application/octet-stream;{RGBD_SCHEMA}", congestion_control=congestion
+        )
         self.token = session.liveliness().declare_token(f"{base}/world/alive")
         self.last_frame = -1e9
         self.last_state = None
@@ -247,7 +254,14 @@ class WorldNode:
         self.seq += 1
         self.publisher.put(encode_frame(rgb, depth, self.scene["intrinsics"], self.seq, stamp, state))
         self.last_frame = self.world.now()
-        return {"seq": self.seq, "stamp_ms": stamp, "settled": state["settled"], "arms_still": state["arms_still"]}
+        return {
+            "seq": self.seq,
+            "stamp_ms": stamp,
+            "settled": state["settled"],
+            "arms_still": state["arms_still"],
+            # What the settle rule reads: the 98th percentile of the vertex speeds.
+            "settling_speed_mps": round(self.world.settling_speed(), 5),
+        }
 
     def run(self):
         if self.lockstep_start_ms is not None:

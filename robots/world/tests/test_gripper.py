@@ -6,7 +6,7 @@ import unittest
 
 import numpy as np
 
-from agdo_world.physics import CAUGHT_UP_M, STILL_AFTER_S, ClothWorld, Gripper
+from agdo_world.physics import CAUGHT_UP_M, REST_WINDOW_S, STILL_AFTER_S, ClothWorld, Gripper
 
 TOP_DOWN = [1.0, 0.0, 0.0, 0.0]
 
@@ -54,9 +54,6 @@ class ReadyToClose(unittest.TestCase):
         np.testing.assert_allclose(self.g.latest[0], [0.5, 0.3, 0.1])
 
 
-if __name__ == "__main__":
-    unittest.main()
-
 
 class PinchedLayers(unittest.TestCase):
     """The pads squeeze every layer between them: the hold slots are shared out by layer."""
@@ -78,3 +75,54 @@ class PinchedLayers(unittest.TestCase):
         order = np.array([3, 1, 2])
         self.assertEqual(self.world._by_layers(order, np.array([0.0015, 0.0016, 0.0014]), 2), [3, 1])
         self.assertEqual(self.world._by_layers(order, np.array([0.0015, 0.0016, 0.0014]), 8), [3, 1, 2])
+
+
+class AtRest(unittest.TestCase):
+    """Cloth nobody holds is at rest when its vertices stay where they are over
+    `REST_WINDOW_S`, whatever their speeds say (contacts that chatter), and not while it
+    creeps; only the speed rule pauses physics."""
+
+    def setUp(self):
+        w = ClothWorld.__new__(ClothWorld)
+        w.dt, w.settle_speed, w.settle_steps = 0.002, 0.01, 100  # 2 mm allowed in a window
+        w.sim_time, w.quiet_steps, w.rest_from, w.resting = 0.0, 0, None, False
+        w.grippers, w.tucked, w.tuck_origin = {}, [], None
+        self.world = w
+        self.base = np.random.default_rng(3).uniform(-0.2, 0.2, (500, 3))
+
+    def run_for(self, seconds, where):
+        """Step the clock 20 ms at a time, the vertices where `where(t)` puts them."""
+        w = self.world
+        for _ in range(int(round(seconds / 0.02))):
+            w.sim_time += 0.02
+            w.vertices = lambda: where(w.sim_time)
+            w._track_rest()
+
+    def test_chattering_cloth_that_stays_in_place_is_at_rest_and_physics_goes_on(self):
+        rng = np.random.default_rng(1)
+        self.run_for(2.5 * REST_WINDOW_S, lambda t: self.base + rng.normal(0, 2e-4, self.base.shape))
+        self.assertTrue(self.world.settled)
+        self.assertFalse(self.world.quiet)
+        self.assertTrue(self.world.busy())
+
+    def test_cloth_that_creeps_slower_than_the_speed_rule_sees_is_not_at_rest(self):
+        # 5 mm/s: 1 mm in the speed rule's 0.2 s, 5 mm over the window where 2 mm is allowed.
+        self.run_for(2.5 * REST_WINDOW_S, lambda t: self.base + np.array([0.005 * t, 0.0, 0.0]))
+        self.assertFalse(self.world.settled)
+
+    def test_a_grasp_starts_the_window_again(self):
+        self.run_for(2.5 * REST_WINDOW_S, lambda t: self.base)
+        self.assertTrue(self.world.settled)
+        self.world._unsettle()
+        self.assertFalse(self.world.settled)
+        self.run_for(0.5 * REST_WINDOW_S, lambda t: self.base)
+        self.assertFalse(self.world.settled)
+
+    def test_held_cloth_is_judged_by_its_speed_alone(self):
+        self.world.holding = lambda: True
+        self.run_for(2.5 * REST_WINDOW_S, lambda t: self.base)
+        self.assertFalse(self.world.settled)
+
+
+if __name__ == "__main__":
+    unittest.main()
