@@ -290,7 +290,7 @@ class ClothWorld:
         window = self.sim_time - t0
         if window + 0.5 * self.dt < REST_WINDOW_S:
             return
-        moved = np.linalg.norm(x - x0, axis=1) if len(x) else np.zeros(1)
+        moved = np.linalg.norm(x - x0, axis=1)
         self.resting = float(np.percentile(moved, 98)) < self.settle_speed * self.settle_steps * self.dt
         self.rest_from = (self.sim_time, x)
 
@@ -467,10 +467,7 @@ class ClothWorld:
     def _by_layers(self, order, zs, n: int) -> list:
         """Up to `n` of the vertices `order` (at heights `zs`, best first), taken in turn from
         each layer (heights a layer apart), each layer's in the order given."""
-        thickness = self.scene["cloth"]["material"]["thickness"]
-        rank = np.argsort(zs, kind="stable")
-        layer = np.empty(len(zs), dtype=int)
-        layer[rank] = np.concatenate([[0], np.cumsum(np.diff(np.asarray(zs)[rank]) > 0.6 * thickness)])
+        layer = self._layer_of(zs)
         queues = [[int(v) for v, l in zip(order, layer) if l == k] for k in range(int(layer.max()) + 1)]
         chosen = []
         while len(chosen) < n and any(queues):
@@ -479,10 +476,19 @@ class ClothWorld:
                     chosen.append(q.pop(0))
         return chosen
 
+    def _layer_of(self, zs) -> np.ndarray:
+        """The layer of each vertex at heights `zs`, from 0 at the bottom: a new layer starts
+        wherever the sorted heights step by more than 0.6 of the cloth's thickness."""
+        thickness = self.scene["cloth"]["material"]["thickness"]
+        zs = np.asarray(zs)
+        rank = np.argsort(zs, kind="stable")
+        layer = np.empty(len(zs), dtype=int)
+        layer[rank] = np.concatenate([[0], np.cumsum(np.diff(zs[rank]) > 0.6 * thickness)])
+        return layer
+
     def _layers(self, zs) -> int:
         """Cloth layers among vertices at heights `zs`: distinct heights a layer apart."""
-        thickness = self.scene["cloth"]["material"]["thickness"]
-        return 1 + int(np.sum(np.diff(np.sort(zs)) > 0.6 * thickness))
+        return 1 + int(self._layer_of(zs).max(initial=0))
 
     def _held_width(self, g: Gripper) -> float:
         """Width of the layers a gripper holds (distinct heights of its held vertices)."""

@@ -54,7 +54,6 @@ class ReadyToClose(unittest.TestCase):
         np.testing.assert_allclose(self.g.latest[0], [0.5, 0.3, 0.1])
 
 
-
 class PinchedLayers(unittest.TestCase):
     """The pads squeeze every layer between them: the hold slots are shared out by layer."""
 
