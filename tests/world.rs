@@ -112,6 +112,27 @@ fn a_short_t_shirt_gets_its_sleeves_in_and_is_folded_in_half() {
     assert!(m["area_change"].as_f64().unwrap() < 0.05, "{m}");
 }
 
+/// A bag, seeded scene 1001: taken at the top of its strap, where the camera sees the table
+/// through the loop, and threaded on the cell's hook; once the hand let go and parked, it
+/// hangs from the peg by the strap.
+#[test]
+fn a_bag_taken_by_its_strap_is_threaded_on_the_hook_and_hangs_from_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let (events, log) = organize_world(dir.path(), "bag", &["--randomise", "--seed", "1001"]);
+    assert_eq!(events.iter().find(|e| e["event"] == "run_finished").unwrap()["outcome"], "succeeded", "{log}");
+    assert_grounded_at_rest(&events);
+    let hang = done(&events, "hang_bag");
+    let phases: Vec<&str> =
+        hang["detail"]["commands"].as_array().unwrap().iter().filter_map(|c| c["phase"].as_str()).collect();
+    assert!(phases.contains(&"thread") && !phases.contains(&"drape"), "{phases:?}");
+    let m = &scored(&events)["measures"];
+    assert_eq!(scored(&events)["success"], true, "{m}");
+    assert!(m["lifted"].as_f64().unwrap() >= 0.5, "{m}");
+    // The strap lies over the peg (0.46 m up, 8 mm thick); no hand holds it.
+    let top = m["height_max"].as_f64().unwrap();
+    assert!((0.46..0.50).contains(&top), "the highest cloth at {top} m: {m}");
+}
+
 /// A strategy of one towel fold with two plans: plan A retries its grasp once, then plan B.
 const MISS_STRATEGY: &str = r#"
 category: towel

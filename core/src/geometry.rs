@@ -99,6 +99,25 @@ pub struct RailSpec {
     pub radius: f64,
 }
 
+/// A wall hook of the cell that cloth with a loop is hung on (`hang` of a bag by its strap, a
+/// mask by an ear loop): a horizontal peg along world x, from its free tip at `x` towards
+/// the wall `length` further on (+x, away from the arms), its tip turned up by `tip_rise`
+/// so that a loop threaded on it stays on.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct HookSpec {
+    /// The peg's tip in the world (m).
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    /// From the tip to the wall along +x (m).
+    pub length: f64,
+    /// Radius of the peg (m).
+    pub radius: f64,
+    /// How far the tip turns up (m).
+    pub tip_rise: f64,
+}
+
 /// What the cell holds besides the arms and the camera (optional block `cell:`).
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -109,6 +128,9 @@ pub struct CellSpec {
     /// Rails to hang things on.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub rails: Vec<RailSpec>,
+    /// Hooks to hang cloth on by a loop.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub hooks: Vec<HookSpec>,
 }
 
 /// The calibration file (YAML) as written on disk.
@@ -205,6 +227,17 @@ impl Calibration {
                 return Err(invalid(
                     &format!("cell.rails[{i}]"),
                     format!("needs a finite centre above the table and a positive length and radius, got {r:?}"),
+                ));
+            }
+        }
+        for (i, h) in cell.hooks.iter().enumerate() {
+            let finite = [h.x, h.y, h.z, h.length, h.radius, h.tip_rise].iter().all(|v| v.is_finite());
+            if !finite || h.length <= 0.0 || h.radius <= 0.0 || h.tip_rise < 0.0 || h.z <= cell.table_z {
+                return Err(invalid(
+                    &format!("cell.hooks[{i}]"),
+                    format!(
+                        "needs a finite tip above the table, a positive length and radius and a tip rise of at least 0, got {h:?}"
+                    ),
                 ));
             }
         }

@@ -13,7 +13,7 @@
 //! motion ever runs with an empty gripper.
 
 use super::link::RobotLink;
-use super::motions::{Frames, MotionParams, Stage, nearest_rail};
+use super::motions::{Frames, MotionParams, Stage, nearest_hook, nearest_rail, thread_yaw};
 use agdo_core::geometry::{Calibration, PerArm};
 use agdo_core::grasp::{self, ArmGrasp, GraspParams, GraspPlan, GraspRequest};
 use agdo_core::overlay::{self, Marker, MarkerShape};
@@ -57,6 +57,34 @@ const NEAR_BASE_PLACE_INSET: f64 = 0.08;
 /// The share of the way from a rolled tip to the object's far end that the tip travels.
 const ROLL_SHARE: f64 = 0.6;
 
+/// Table points of an object's cloth and of its holes.
+type ClothAndHoles = (Vec<[f64; 2]>, Vec<[f64; 2]>);
+
+/// How near a grasp a hole of the object must begin for the grasp to hold a loop's strand,
+/// and how far round it the hole is looked at (m).
+const LOOP_NEAR: f64 = 0.05;
+const LOOP_REACH: f64 = 0.10;
+/// The least share of the table points near a grasp that must be hole for a loop: a bag's
+/// strap encloses 100 cm^2 and more, a mask's ear loop 10 to 20 cm^2; a speck of table seen
+/// between two layers is no loop.
+const LOOP_SHARE: f64 = 0.04;
+
+/// Whether a grasp at `grasp` takes the strand of a loop, from where the object's cloth and
+/// its holes lie on the table (the same sampling of the image): the direction the strand
+/// runs there (a world angle), tangent to the hole it closes, across the way to its middle.
+fn loop_strand(cloth: &[[f64; 2]], holes: &[[f64; 2]], grasp: [f64; 2]) -> Option<f64> {
+    let dist = |q: &[f64; 2]| (q[0] - grasp[0]).hypot(q[1] - grasp[1]);
+    let near: Vec<&[f64; 2]> = holes.iter().filter(|q| dist(q) <= LOOP_REACH).collect();
+    let cloth_near = cloth.iter().filter(|q| dist(q) <= LOOP_REACH).count();
+    let closest = near.iter().map(|q| dist(q)).fold(f64::INFINITY, f64::min);
+    if closest > LOOP_NEAR || (near.len() as f64) < LOOP_SHARE * (near.len() + cloth_near) as f64 {
+        return None;
+    }
+    let n = near.len() as f64;
+    let (cx, cy) = near.iter().fold((0.0, 0.0), |(x, y), q| (x + q[0] / n, y + q[1] / n));
+    Some((cy - grasp[1]).atan2(cx - grasp[0]) + std::f64::consts::FRAC_PI_2)
+}
+
 /// Where a roll lays the tip it took at `tip`. A roll is approximated by folding the tip over
 /// onto the body, towards the object's far end: the tip travels `ROLL_SHARE` of its distance
 /// to the point of the object (`outline`, on the table) farthest from it, a fold at 0.3 of the
@@ -89,6 +117,9 @@ struct Held {
     grasped_world: [f64; 3],
     yaw: f64,
     hanging: f64,
+    /// Where the grasp took a loop's strand (the object has a hole next to it, on the frame
+    /// it was taken on): the strand's direction there, a world angle on the table.
+    strand: Option<f64>,
 }
 
 /// Where one arm takes (or puts) cloth in a step: the grasp point and the measured surface
@@ -419,6 +450,22 @@ impl<'a> OrganizeExecutor<'a> {
         (!out.is_empty()).then_some(out)
     }
 
+    /// Where the object's cloth and its holes lie on the table (world x, y; every second
+    /// pixel of each).
+    fn object_with_holes(&self, frame: &Frame) -> Option<ClothAndHoles> {
+        let intrinsics = frame.intrinsics.as_ref()?;
+        let seg = agdo_plugins::heuristic::segment::segment(frame).ok().flatten()?;
+        let on_table = |keep: &dyn Fn(usize) -> bool| -> Vec<[f64; 2]> {
+            (0..seg.mask.len())
+                .filter(|&i| (i % seg.width) % 2 == 0 && (i / seg.width) % 2 == 0 && keep(i))
+                .filter_map(|i| self.on_table(intrinsics, (i % seg.width) as f64, (i / seg.width) as f64))
+                .collect()
+        };
+        let cloth = on_table(&|i| seg.mask[i] != 0 && seg.holes[i] == 0);
+        let holes = on_table(&|i| seg.holes[i] != 0);
+        Some((cloth, holes))
+    }
+
     /// Where the camera's ray through pixel (u, v) meets the table (world x, y).
     fn on_table(&self, intrinsics: &agdo_core::Intrinsics, u: f64, v: f64) -> Option<[f64; 2]> {
         let table = self.calibration.cell.table_z;
@@ -604,12 +651,26 @@ impl<'a> OrganizeExecutor<'a> {
                 let mut ends = Vec::new();
                 for &(a, y) in &arms {
                     let now = *self.tcp.get(a);
-                    let rail = nearest_rail(&self.calibration.cell.rails, self.calibration, a, now)
-                        .ok_or("the cell has no rail to hang on (calibration `cell.rails`)")?;
-                    let hanging = held.get(&a).map_or(0.0, |h| h.hanging);
-                    let (stages, end) = m.drape(&f, a, now, &rail, held_yaw(a, y), hanging);
-                    out.extend(stages);
-                    ends.push((a, held_yaw(a, y), end));
+                    let h = held.get(&a);
+                    let hanging = h.map_or(0.0, |h| h.hanging);
+                    let (yaw, strand) = (held_yaw(a, y), h.and_then(|h| h.strand));
+                    let hook = nearest_hook(&self.calibration.cell.hooks, self.calibration, a, now);
+                    match (ctx.step.action, strand, hook) {
+                        // A loop is hung on a hook.
+                        (StepAction::Hang, Some(strand), Some(hook)) => {
+                            let turned = thread_yaw(yaw, strand);
+                            let (stages, end) = m.thread(&f, a, now, &hook, turned, hanging);
+                            out.extend(stages);
+                            ends.push((a, turned, end));
+                        }
+                        _ => {
+                            let rail = nearest_rail(&self.calibration.cell.rails, self.calibration, a, now)
+                                .ok_or("the cell has no rail to hang on (calibration `cell.rails`)")?;
+                            let (stages, end) = m.drape(&f, a, now, &rail, yaw, hanging);
+                            out.extend(stages);
+                            ends.push((a, yaw, end));
+                        }
+                    }
                 }
                 out.extend(m.let_go(&f, &ends));
             }
@@ -919,13 +980,22 @@ impl StepExecutor for OrganizeExecutor<'_> {
             let reach = |p: [f64; 3]| {
                 outline.as_ref().map_or(0.0, |o| o.iter().map(|q| (q[0] - p[0]).hypot(q[1] - p[1])).fold(0.0, f64::max))
             };
+            let looped = if hangs { self.object_with_holes(ctx.frame) } else { None };
             let held = plan
                 .grasps
                 .iter()
                 .map(|(a, g)| {
                     let yaw = used_yaws.get(a).copied().unwrap_or(g.pose.yaw);
                     let grasped_world = [g.point_world[0], g.point_world[1], Self::surface(&plan, g)];
-                    (*a, Held { grasped_world, yaw, hanging: reach(g.point_world) })
+                    let strand = looped
+                        .as_ref()
+                        .and_then(|(cloth, holes)| loop_strand(cloth, holes, [g.point_world[0], g.point_world[1]]));
+                    tracing::info!(
+                        step = %ctx.step.id, arm = %a, strand = ?strand,
+                        holes = looped.as_ref().map_or(0, |(_, h)| h.len()),
+                        "held cloth to hang: a loop's strand where the grasp took it, if any"
+                    );
+                    (*a, Held { grasped_world, yaw, hanging: reach(g.point_world), strand })
                 })
                 .collect();
             self.held.insert(ctx.step.id.clone(), held);
@@ -1292,6 +1362,37 @@ mod tests {
         assert!(reverses(held, [[0.78, 0.10, 0.0], [0.25, 0.10, 0.0]]));
         // Sleeves brought in to the middle from either side keep their order.
         assert!(!reverses([[0.4, 0.375, 0.0], [0.4, -0.375, 0.0]], [[0.58, 0.079, 0.0], [0.58, -0.079, 0.0]]));
+    }
+
+    #[test]
+    fn a_grasp_on_a_strap_above_a_hole_holds_a_loop_running_along_the_strap() {
+        // A bag seen from above: a body 0.3 m wide below y = 0.1 and a strap 4 cm wide round a
+        // window 0.16 x 0.10 m above it, sampled every 4 mm.
+        let (mut cloth, mut holes) = (Vec::new(), Vec::new());
+        for i in -50..=50 {
+            for j in -10..=60 {
+                let p = [f64::from(j) * 0.004, f64::from(i) * 0.004];
+                let window = p[0] >= 0.1 && p[0] < 0.2 && p[1].abs() < 0.08;
+                let strap = p[0] >= 0.1 && p[0] < 0.24 && p[1].abs() < 0.12;
+                if window {
+                    holes.push(p);
+                } else if p[0] < 0.1 && p[1].abs() <= 0.15 || strap {
+                    cloth.push(p);
+                }
+            }
+        }
+        // Taken at the middle of the strap's top: it runs along y, across the way to the window.
+        let s = loop_strand(&cloth, &holes, [0.22, 0.0]).unwrap();
+        assert!((s.sin().abs() - 1.0).abs() < 1e-6, "{s}");
+        // On a side of the strap, it runs along x.
+        let s = loop_strand(&cloth, &holes, [0.15, 0.10]).unwrap();
+        assert!(s.sin().abs() < 0.1, "{s}");
+        // Taken on the body far from the window, or on a bag without one, no loop.
+        assert_eq!(loop_strand(&cloth, &holes, [-0.05, 0.0]), None);
+        let solid: Vec<[f64; 2]> = cloth.iter().chain(&holes).copied().collect();
+        assert_eq!(loop_strand(&solid, &[], [0.22, 0.0]), None);
+        // A speck of table at the grasp is no loop.
+        assert_eq!(loop_strand(&solid, &[[0.22, 0.004]], [0.22, 0.0]), None);
     }
 
     #[test]

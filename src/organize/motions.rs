@@ -9,14 +9,17 @@
 //!   distance from that line, so the cloth turns over instead of being dragged; a straight
 //!   lift-move-lower path drags the cloth;
 //! - hanging (`hang`, `clip`): up beside the nearest rail, over it, down its far side, so the
-//!   cloth drapes over the bar;
+//!   cloth drapes over the bar; cloth held by a loop (a bag's strap, a mask's ear loop) is
+//!   instead threaded onto the nearest wall hook: the wrist turned so that the loop hangs
+//!   across the peg, in front of its tip with the peg at the height of the loop's opening,
+//!   along the peg, and down until the loop rests on it;
 //! - pulling (`pull`): the held point drawn away from the object's centre along the table,
 //!   far enough that the object's trailing edge passes where it was taken (at least
 //!   `pull_distance`; and up, when it stays held for a later step);
 //! - letting go: open, straight up, then to the arm's park pose out of the camera's view.
 
 use agdo_core::Arm;
-use agdo_core::geometry::{Calibration, PerArm, RailSpec};
+use agdo_core::geometry::{Calibration, HookSpec, PerArm, RailSpec};
 use agdo_robots::{Action, Dynamics, ForceAxis, ForceGuard, Pose, Reference};
 use nalgebra::Point3;
 use std::f64::consts::PI;
@@ -27,6 +30,15 @@ pub const CARRY_CLEARANCE: f64 = 0.15;
 /// How far above the bar a drape crosses it, metres: just above, so that the cloth hanging
 /// from the hand is laid over the bar rather than swung over it.
 pub const DRAPE_CROSSING: f64 = 0.03;
+
+/// How far below the hand a loop held at its top is threaded onto a hook's peg (m): below
+/// where the pinch draws the loop's strands together, above where a bag's strap (12 to 17 cm)
+/// or a mask's ear loop (4 to 6 cm, stretched to about 10 by the mask's weight) meets the body.
+pub const HOOK_DROP: f64 = 0.075;
+/// How far in front of a hook's tip the loop is lowered to the peg's height, and how far past
+/// the tip it is carried along the peg (m).
+pub const HOOK_LEAD: f64 = 0.08;
+pub const HOOK_ON: f64 = 0.10;
 
 /// Motion constants of the organizing actions.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -280,6 +292,64 @@ impl MotionParams {
         ]
     }
 
+    /// Thread a loop held at its top onto `hook`: up until the cloth hanging from the hand
+    /// (`hanging` long) clears what stands on the table, across to in front of the hook's tip
+    /// with the wrist turned to `thread_yaw` on the way (the loop then hangs across the peg),
+    /// down until the peg is [`HOOK_DROP`] below the hand, along the peg, and down until the
+    /// loop's top rests on it. Also returns where the hand ends, world frame.
+    pub fn thread(
+        &self,
+        f: &Frames<'_>,
+        arm: Arm,
+        now: [f64; 3],
+        hook: &HookSpec,
+        thread_yaw: f64,
+        hanging: f64,
+    ) -> (Vec<Stage>, [f64; 3]) {
+        let pts = self.thread_points(now, hook, f.calibration.cell.table_z, hanging);
+        let end = pts[pts.len() - 1];
+        let pts: Vec<[f64; 3]> = pts.iter().map(|p| f.to_base(arm, *p)).collect();
+        // The wrist turns on the way up, in free air; the rest keeps the loop across the peg.
+        let stages = vec![
+            Stage::Motion(Phase { name: "carry", moves: vec![(arm, self.mv(pts[0], thread_yaw, Vec::new()))] }),
+            Stage::Motion(Phase { name: "thread", moves: vec![(arm, self.path(&pts[1..], thread_yaw))] }),
+        ];
+        (stages, end)
+    }
+
+    /// The waypoints of a thread onto a hook (world): up to the carry height (as a drape's)
+    /// on the way (halfway across: straight above a far grasp, the wrist would be out of
+    /// reach that high), in front of the tip, down to the threading height, along the peg,
+    /// down onto it.
+    ///
+    /// The arms move from waypoint to waypoint in joint space, so the TCP strays from the
+    /// straight line between them: after the carry, the way is laid every 2 cm, so that the
+    /// loop, a few centimetres across, meets the peg where it is aimed and stays on it.
+    pub fn thread_points(&self, now: [f64; 3], hook: &HookSpec, table: f64, hanging: f64) -> Vec<[f64; 3]> {
+        let at = hook.z + HOOK_DROP;
+        let clear = table + hanging + CARRY_CLEARANCE;
+        let carry = at.max(at + self.arc_height.clamp(0.0, 1.0) * (clear - at));
+        let on = hook.x + HOOK_ON.min(hook.length - 0.05);
+        let front = hook.x - HOOK_LEAD;
+        let corners = [
+            [(now[0] + front) / 2.0, (now[1] + hook.y) / 2.0, carry],
+            [front, hook.y, carry],
+            [front, hook.y, at],
+            [on, hook.y, at],
+            [on, hook.y, hook.z + hook.radius + 0.01],
+        ];
+        let mut pts = vec![corners[0]];
+        for w in corners.windows(2) {
+            let d = ((w[1][0] - w[0][0]).powi(2) + (w[1][1] - w[0][1]).powi(2) + (w[1][2] - w[0][2]).powi(2)).sqrt();
+            let n = (d / 0.02).ceil().max(1.0) as usize;
+            pts.extend((1..=n).map(|k| {
+                let t = k as f64 / n as f64;
+                std::array::from_fn(|i| w[0][i] + (w[1][i] - w[0][i]) * t)
+            }));
+        }
+        pts
+    }
+
     /// Draw held cloth away from `centre` along the table, each arm by its distance; `lift`
     /// raises it as it goes. Also returns where each hand ends (arm, yaw, world position).
     #[allow(clippy::type_complexity)]
@@ -334,14 +404,40 @@ impl MotionParams {
 
 /// The rail nearest to `p` among those `arm` is closest to.
 pub fn nearest_rail(rails: &[RailSpec], calibration: &Calibration, arm: Arm, p: [f64; 3]) -> Option<RailSpec> {
+    nearest(rails, |r| [r.x, r.y], calibration, arm, p)
+}
+
+/// The hook an arm hangs on: as [`nearest_rail`], by where the peg is threaded.
+pub fn nearest_hook(hooks: &[HookSpec], calibration: &Calibration, arm: Arm, p: [f64; 3]) -> Option<HookSpec> {
+    nearest(hooks, |h| [h.x + HOOK_ON.min(h.length - 0.05), h.y], calibration, arm, p)
+}
+
+/// The fixture nearest the arm's base, ties broken by the hand's position `p`.
+fn nearest<T: Copy>(
+    items: &[T],
+    at: impl Fn(&T) -> [f64; 2],
+    calibration: &Calibration,
+    arm: Arm,
+    p: [f64; 3],
+) -> Option<T> {
     let base = calibration.world_from_base.get(arm).translation.vector;
-    rails
-        .iter()
-        .min_by(|a, b| {
-            let d = |r: &RailSpec| (r.x - base.x).hypot(r.y - base.y) + 0.2 * (r.x - p[0]).hypot(r.y - p[1]);
-            d(a).total_cmp(&d(b))
-        })
-        .copied()
+    let d = |t: &T| {
+        let q = at(t);
+        (q[0] - base.x).hypot(q[1] - base.y) + 0.2 * (q[0] - p[0]).hypot(q[1] - p[1])
+    };
+    items.iter().min_by(|a, b| d(a).total_cmp(&d(b))).copied()
+}
+
+/// The wrist yaw that turns a loop held at yaw `yaw`, whose strand at the grasp ran along the
+/// world angle `strand` on the table, to hang across a hook's peg (the peg along world x: the
+/// strand along world y, the loop's opening facing along the peg): the least turn, or the
+/// turn half a revolution the other way where that keeps the wrist nearer its middle.
+pub fn thread_yaw(yaw: f64, strand: f64) -> f64 {
+    let turn = (std::f64::consts::FRAC_PI_2 - strand).rem_euclid(PI);
+    let turn = if turn > std::f64::consts::FRAC_PI_2 { turn - PI } else { turn };
+    let a = yaw + turn;
+    let b = a - PI * a.signum();
+    if a.abs() > 2.0 && b.abs() < a.abs() { b } else { a }
 }
 
 #[cfg(test)]
@@ -369,6 +465,51 @@ mod tests {
         assert_eq!(low.drape_points([0.68, -0.02, 0.04], &rail, -1.0, 0.0, 0.45)[0][2], over);
         assert_eq!(m.drape_points([0.5, 0.0, 0.04], &rail, -1.0, 0.0, 0.05)[4][2], 0.26 - 0.03);
         assert_eq!(m.drape_points([0.5, 0.0, 0.04], &rail, -1.0, 0.0, 0.9)[4][2], 0.05);
+    }
+
+    #[test]
+    fn a_loop_is_threaded_onto_the_hook_from_its_tip_and_lowered_onto_the_peg() {
+        let m = MotionParams::default();
+        let hook = HookSpec { x: 0.5, y: 0.6, z: 0.42, length: 0.22, radius: 0.008, tip_rise: 0.03 };
+        // A bag 0.45 m long from its strap, taken at (0.68, -0.02).
+        let pts = m.thread_points([0.68, -0.02, 0.04], &hook, 0.0, 0.45);
+        // Lifted on the way until its lowest point is 15 cm above the table, then to in front
+        // of the tip.
+        assert!((pts[0][2] - 0.60).abs() < 1e-9 && pts[1][2] == pts[0][2], "{pts:?}");
+        assert!((pts[0][0] - 0.55).abs() < 1e-9 && (pts[0][1] - 0.29).abs() < 1e-9, "{pts:?}");
+        assert_eq!([pts[1][0], pts[1][1]], [0.5 - HOOK_LEAD, 0.6]);
+        // Every 2 cm at most after the carry.
+        let step = |w: &[[f64; 3]]| {
+            ((w[1][0] - w[0][0]).powi(2) + (w[1][1] - w[0][1]).powi(2) + (w[1][2] - w[0][2]).powi(2)).sqrt()
+        };
+        assert!(pts[1..].windows(2).all(|w| step(w) <= 0.02 + 1e-9), "{pts:?}");
+        // Down in front of the tip until the peg is at the loop's opening, along the peg at
+        // that height, down onto it.
+        let at = 0.42 + HOOK_DROP;
+        let along: Vec<&[f64; 3]> = pts.iter().filter(|p| (p[2] - at).abs() < 1e-9).collect();
+        assert!((along[0][0] - (0.5 - HOOK_LEAD)).abs() < 1e-9 && along.iter().all(|p| p[1] == 0.6), "{pts:?}");
+        let (on, last) = (along[along.len() - 1], pts[pts.len() - 1]);
+        assert!((on[0] - 0.6).abs() < 1e-9 && (last[0] - 0.6).abs() < 1e-9, "{pts:?}");
+        assert!(last[2] > 0.42 + 0.008 && last[2] < at - 0.05, "{pts:?}");
+        // A short hook is threaded no farther than 5 cm short of its wall.
+        let short = HookSpec { length: 0.1, ..hook };
+        let pts = m.thread_points([0.68, -0.02, 0.04], &short, 0.0, 0.45);
+        assert!((pts[pts.len() - 1][0] - 0.55).abs() < 1e-9, "{pts:?}");
+    }
+
+    #[test]
+    fn the_wrist_turns_a_held_loop_across_the_peg_by_the_least_turn() {
+        use std::f64::consts::FRAC_PI_2;
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-9;
+        // A strap that ran along world y already hangs across a peg along x.
+        assert!(close(thread_yaw(0.3, FRAC_PI_2), 0.3));
+        assert!(close(thread_yaw(0.3, -FRAC_PI_2), 0.3));
+        // An ear loop whose strand ran along x: a quarter turn, the nearer way.
+        assert!(close(thread_yaw(0.0, 0.0), FRAC_PI_2));
+        assert!(close(thread_yaw(0.0, 0.2), FRAC_PI_2 - 0.2));
+        assert!(close(thread_yaw(0.0, -0.2), -FRAC_PI_2 + 0.2));
+        // Near the wrist's end the other half turn does as well.
+        assert!(close(thread_yaw(2.2, 0.5), 2.2 + FRAC_PI_2 - 0.5 - PI));
     }
 
     #[test]

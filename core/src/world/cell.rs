@@ -10,7 +10,7 @@
 //! 0.65 m front to back are organized at full size. Longer ones (pants, dresses) exceed that front-to-back reach at full size; their
 //! scenes are scaled (see [`super::scene::full_size_fits`]).
 
-use crate::geometry::{CellSpec, RailSpec};
+use crate::geometry::{CellSpec, HookSpec, RailSpec};
 use crate::{Intrinsics, geometry::Calibration};
 use serde::{Deserialize, Serialize};
 
@@ -34,6 +34,9 @@ pub struct CellLayout {
     pub near_edge: f64,
     /// Rails to hang things on, one at each side of the table, each within reach of its arm.
     pub rails: Vec<RailSpec>,
+    /// Hooks to hang cloth on by a loop, one at each side, inside the rail and beyond its far
+    /// end, within reach of its arm at the height they hang from.
+    pub hooks: Vec<HookSpec>,
 }
 
 impl Default for CellLayout {
@@ -49,9 +52,14 @@ impl Default for CellLayout {
             object_centre: [0.46, 0.0],
             near_edge: 0.22,
             rails: vec![
-                RailSpec { x: 0.45, y: 0.64, z: 0.26, length: 0.36, radius: 0.012 },
-                RailSpec { x: 0.45, y: -0.64, z: 0.26, length: 0.36, radius: 0.012 },
+                RailSpec { x: 0.25, y: 0.64, z: 0.26, length: 0.20, radius: 0.012 },
+                RailSpec { x: 0.25, y: -0.64, z: 0.26, length: 0.20, radius: 0.012 },
             ],
+            // A loop threaded 10 cm onto the peg hangs across it, beyond the rail's end; the
+            // peg's wall is a rod from above, nothing on the table.
+            hooks: [0.42, -0.42]
+                .map(|y| HookSpec { x: 0.45, y, z: 0.46, length: 0.22, radius: 0.008, tip_rise: 0.03 })
+                .to_vec(),
         }
     }
 }
@@ -73,28 +81,28 @@ impl CellLayout {
         let [cx, cy, cz] = self.camera_position;
         let [lx, ly, lz] = self.left_base;
         let [rx, ry, rz] = self.right_base;
-        let rails: String = if self.rails.is_empty() {
-            String::new()
-        } else {
-            let list: Vec<String> = self
-                .rails
+        let rails = yaml_list(
+            "rails",
+            self.rails
                 .iter()
-                .map(|r| {
-                    format!(
-                        "    - {{x: {}, y: {}, z: {}, length: {}, radius: {}}}\n",
-                        r.x, r.y, r.z, r.length, r.radius
-                    )
-                })
-                .collect();
-            format!("  rails:\n{}", list.concat())
-        };
+                .map(|r| format!("x: {}, y: {}, z: {}, length: {}, radius: {}", r.x, r.y, r.z, r.length, r.radius)),
+        );
+        let hooks = yaml_list(
+            "hooks",
+            self.hooks.iter().map(|h| {
+                format!(
+                    "x: {}, y: {}, z: {}, length: {}, radius: {}, tip_rise: {}",
+                    h.x, h.y, h.z, h.length, h.radius, h.tip_rise
+                )
+            }),
+        );
         format!(
             "# The simulated cell: camera {h:.3} m above the table looking down, FR3 bases {sep:.2} m apart.\n\
              camera:\n  intrinsics: {{width: {}, height: {}, fx: {}, fy: {}, ppx: {}, ppy: {}}}\n  \
              T_world_camera: {{x: {cx}, y: {cy}, z: {cz}, qx: {qx}, qy: {qy}, qz: {qz}, qw: {qw}}}\n\
              arms:\n  left:\n    T_world_base: {{x: {lx}, y: {ly}, z: {lz}, qx: 0.0, qy: 0.0, qz: 0.0, qw: 1.0}}\n  \
              right:\n    T_world_base: {{x: {rx}, y: {ry}, z: {rz}, qx: 0.0, qy: 0.0, qz: 0.0, qw: 1.0}}\n\
-             cell:\n  table_z: {}\n{rails}",
+             cell:\n  table_z: {}\n{rails}{hooks}",
             i.width,
             i.height,
             i.fx,
@@ -114,7 +122,7 @@ impl CellLayout {
 
     /// The cell block of the calibration.
     pub fn cell_spec(&self) -> CellSpec {
-        CellSpec { table_z: self.table_z, rails: self.rails.clone() }
+        CellSpec { table_z: self.table_z, rails: self.rails.clone(), hooks: self.hooks.clone() }
     }
 
     /// World point of a pixel on the table plane (for placing things in view).
@@ -125,6 +133,12 @@ impl CellLayout {
         let (xr, yd) = ((u - i.ppx) * h / i.fx, (v - i.ppy) * h / i.fy);
         [self.camera_position[0] - yd, self.camera_position[1] - xr]
     }
+}
+
+/// A list of the `cell:` block in flow style, one item a line; nothing when it is empty.
+fn yaml_list(name: &str, items: impl Iterator<Item = String>) -> String {
+    let items: String = items.map(|i| format!("    - {{{i}}}\n")).collect();
+    if items.is_empty() { String::new() } else { format!("  {name}:\n{items}") }
 }
 
 /// Object coordinates (x right, y down in the image at yaw 0) to a world table point, for an
@@ -148,6 +162,8 @@ mod tests {
         let cal = cell.calibration().unwrap();
         assert_eq!(cal.cell.table_z, 0.0);
         assert_eq!(cal.cell.rails.len(), 2);
+        assert_eq!(cal.cell.hooks, cell.hooks, "the hooks go through the calibration file");
+        assert_eq!(cal.cell.hooks.len(), 2);
         // The principal point looks at the table right below the camera.
         let p = cal.deproject_to_world(&cell.intrinsics, cell.intrinsics.ppx, cell.intrinsics.ppy, 1.15);
         assert!((p.x - 0.46).abs() < 1e-9 && p.y.abs() < 1e-9 && p.z.abs() < 1e-9);

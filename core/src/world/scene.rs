@@ -8,7 +8,7 @@
 
 use super::cell::{CellLayout, object_to_world};
 use super::mesh::{ClothMesh, MeshError, triangulate};
-use crate::geometry::RailSpec;
+use crate::geometry::{HookSpec, RailSpec};
 use crate::synth::render::{self, Look};
 use crate::synth::templates::{self, ObjectTemplate, Role, Shape};
 use crate::{Intrinsics, vocab::AGDDO15_CATEGORIES};
@@ -331,6 +331,7 @@ pub struct WorldScene {
     pub right_base: [f64; 3],
     pub gripper: GripperScene,
     pub rails: Vec<RailSpec>,
+    pub hooks: Vec<HookSpec>,
     pub tissue_box: Option<BoxFixture>,
     /// Other things on the table (with `randomise`), away from the object.
     pub distractors: Vec<Distractor>,
@@ -636,6 +637,7 @@ pub fn build(
         right_base: layout.right_base,
         gripper: GripperScene::franka_hand(),
         rails: layout.rails.clone(),
+        hooks: layout.hooks.clone(),
         tissue_box,
         distractors,
         camera_look,

@@ -44,6 +44,9 @@ pub struct Segmentation {
     /// Outer contours of the kept components, pixel coordinates.
     pub contours: Vec<Vec<[f32; 2]>>,
     pub area: f64,
+    /// Row-major, 1 = a hole of the object: table seen through it inside its outer contour
+    /// (between a bag's strap and its body, inside a mask's ear loop).
+    pub holes: Vec<u8>,
     /// Whether depth took part.
     pub used_depth: bool,
 }
@@ -235,9 +238,10 @@ pub fn segment_closing(frame: &Frame, scales: &[i32]) -> opencv::Result<Option<S
     // out: a patterned cloth whose second colour is close to the table's stands out as a
     // lattice of squares, stripes or dots, which a wider closing joins into the cloth.
     let (mut contours, mut areas): (Vector<Vector<Point>>, Vec<f64>) = (Vector::new(), Vec::new());
+    let mut closed = Mat::default();
     for &k in scales {
         let big = imgproc::get_structuring_element_def(imgproc::MORPH_ELLIPSE, Size::new(k, k))?;
-        let mut closed = Mat::default();
+        closed = Mat::default();
         imgproc::morphology_ex_def(&opened, &mut closed, imgproc::MORPH_CLOSE, &big)?;
         contours = Vector::new();
         imgproc::find_contours_def(&closed, &mut contours, imgproc::RETR_EXTERNAL, imgproc::CHAIN_APPROX_NONE)?;
@@ -270,9 +274,10 @@ pub fn segment_closing(frame: &Frame, scales: &[i32]) -> opencv::Result<Option<S
         Point::new(0, 0),
     )?;
     let mask = filled.data_bytes()?.to_vec();
+    let holes = mask.iter().zip(closed.data_bytes()?).map(|(&m, &c)| u8::from(m != 0 && c == 0)).collect();
     let area = mask.iter().map(|&v| f64::from(v)).sum();
     let contours = kept.iter().map(|c| c.iter().map(|p| [p.x as f32, p.y as f32]).collect()).collect();
-    Ok(Some(Segmentation { width: w, height: h, mask, contours, area, used_depth }))
+    Ok(Some(Segmentation { width: w, height: h, mask, contours, area, holes, used_depth }))
 }
 
 /// ORB keypoints of the grey photo that lie within `band` pixels of the object's contour.

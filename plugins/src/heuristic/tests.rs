@@ -308,3 +308,31 @@ fn a_patterned_towel_half_the_tables_colour_is_segmented_whole() {
     let seg = segment::segment(&Frame { id: 2, rgb, depth: None, intrinsics: None }).unwrap().unwrap();
     assert_eq!(seg.contours.len(), 2, "two socks");
 }
+
+#[test]
+fn the_table_seen_through_a_bags_strap_is_a_hole_of_the_object() {
+    // A bag: a body 200 x 140 px and a strap 16 px wide above it, a loop round a 60 x 40 px
+    // window of table.
+    let (w, h) = (640u32, 480u32);
+    let table = image::Rgb([200, 150, 140]);
+    let cloth = image::Rgb([90, 30, 100]);
+    let mut rgb = image::RgbImage::from_pixel(w, h, table);
+    let inside = |u: u32, v: u32, (a, b, c, d): (u32, u32, u32, u32)| u >= a && u < b && v >= c && v < d;
+    let (body, strap, window) = ((220, 420, 240, 380), (274, 366, 184, 240), (290, 350, 200, 240));
+    for v in 0..h {
+        for u in 0..w {
+            if inside(u, v, body) || (inside(u, v, strap) && !inside(u, v, window)) {
+                rgb.put_pixel(u, v, cloth);
+            }
+        }
+    }
+    let seg = segment::segment(&Frame { id: 1, rgb, depth: None, intrinsics: None }).unwrap().unwrap();
+    let at = |u: usize, v: usize| seg.holes[v * seg.width + u];
+    assert_eq!(at(320, 220), 1, "the window under the strap");
+    assert_eq!(at(320, 300), 0, "the body");
+    assert_eq!(at(100, 100), 0, "the table outside the bag");
+    let hole: usize = seg.holes.iter().map(|&v| usize::from(v)).sum();
+    assert!((1800..=2600).contains(&hole), "a 60 x 40 px window, {hole} px");
+    // The mask is filled: the window counts as the object's area.
+    assert_eq!(seg.mask[220 * seg.width + 320], 1);
+}

@@ -16,8 +16,9 @@ Operations (a JSON list, run in order):
   meet the surface under them (the table, the box or the cloth), pressed in by force over
   stiffness;
 - `{"op": "catch", "arm": "left", "force": 20}`: close the fingers with that force;
-- `{"op": "move", "arm": "left", "to": [x, y, z], "speed": 0.1}`: carry the hand there in a
-  straight line at that speed (m/s), physics running;
+- `{"op": "move", "arm": "left", "to": [x, y, z], "speed": 0.1, "yaw": 0}`: carry the hand
+  there in a straight line at that speed (m/s), physics running, turning the wrist to `yaw`
+  on the way (at most 1 rad/s; it keeps its yaw when none is given);
 - `{"op": "open", "arm": "left"}`: open the fingers (let go) and step until the cloth rests;
 - `{"op": "wait", "s": 1.0}`: run physics for that long."""
 
@@ -66,11 +67,13 @@ def _run(world: physics.ClothWorld, ops: list) -> dict:
             if not g.holding:
                 world._place_gripper(arm, target, g.yaw, g.width)
                 continue
-            start = g.pos.copy()
+            start, yaw0 = g.pos.copy(), g.yaw
+            yaw1 = float(op.get("yaw", yaw0))
             dist = float(np.linalg.norm(target - start))
-            n = max(1, int(np.ceil(dist / (speed * world.dt))))
+            # The wrist turns at most 1 rad/s on the way.
+            n = max(1, int(np.ceil(dist / (speed * world.dt))), int(np.ceil(abs(yaw1 - yaw0) / world.dt)))
             for k in range(1, n + 1):
-                g.path.append((start + (target - start) * k / n, g.yaw, g.width, True))
+                g.path.append((start + (target - start) * k / n, yaw0 + (yaw1 - yaw0) * k / n, g.width, True))
                 world.step(1)
             while g.path and not world.error:
                 world.step(1)

@@ -2,13 +2,13 @@
 (`agdo_core::world::scene`, schema `agdo.world-scene/1`): the table with its painted texture,
 the cloth as a MuJoCo flex (`flexcomp` of type `direct`: the scene's vertices and triangles,
 texture coordinates, mass, thickness as contact radius, friction, self-collision, edge
-equality constraints for an inextensible cloth with damping), the rail and the tissue box as
-static geoms, the distractors on the table (mugs and boxes, which the cloth collides with),
-the room's key light (casting shadows, placed per seed) and a dim fill, the camera with the
-calibration's intrinsics, and per arm a kinematic Franka Hand (mocap bodies: the hand and its
-two fingers with the fingertip pads' real extent; see `physics.py` for how they meet the table
-and the cloth) with inactive `connect` slots that hold cloth vertices while the gripper is
-closed on them."""
+equality constraints for an inextensible cloth with damping), the rails, the hooks and the
+tissue box as static geoms, the distractors on the table (mugs and boxes, which the cloth
+collides with), the room's key light (casting shadows, placed per seed) and a dim fill, the
+camera with the calibration's intrinsics, and per arm a kinematic Franka Hand (mocap bodies:
+the hand and its two fingers with the fingertip pads' real extent; see `physics.py` for how
+they meet the table and the cloth) with inactive `connect` slots that hold cloth vertices
+while the gripper is closed on them."""
 
 from __future__ import annotations
 
@@ -53,6 +53,23 @@ def yaw_quat(yaw: float) -> list[float]:
     return [0.0, c, s, 0.0]
 
 
+def _hook_geoms(i: int, hook: dict, friction: float) -> list[str]:
+    """A hook (`agdo_core::geometry::HookSpec`): the peg along world x from its tip at `x` to
+    its mount `length` further on, its tip turned up by `tip_rise`, and the mount's rod from
+    above down to the peg (nothing stands on the table)."""
+    r, rise = hook["radius"], hook["tip_rise"]
+    tx, y, z = hook["x"], hook["y"], hook["z"]
+    bx = tx + hook["length"]
+    return [
+        f'<geom name="hook_{i}_mount" type="capsule" fromto="{_f([bx, y, z - r, bx, y, z + 0.5])}" size="0.012" '
+        f'rgba="0.6 0.6 0.62 1" friction="{friction}"/>',
+        f'<geom name="hook_{i}" type="capsule" fromto="{_f([bx, y, z, tx, y, z])}" size="{r}" '
+        f'rgba="0.75 0.75 0.78 1" friction="{friction}"/>',
+        f'<geom name="hook_{i}_tip" type="capsule" fromto="{_f([tx, y, z, tx, y, z + rise])}" size="{r}" '
+        f'rgba="0.75 0.75 0.78 1" friction="{friction}"/>',
+    ]
+
+
 def build_xml(scene: dict) -> str:
     """The MJCF text of the scene."""
     d = scene["dir"]
@@ -86,6 +103,8 @@ def build_xml(scene: dict) -> str:
                 f'<geom name="rail_{i}_post_{k}" type="cylinder" size="0.01 {(rail["z"] - tz) / 2}" '
                 f'pos="{_f([px, rail["y"], (rail["z"] + tz) / 2])}" rgba="0.6 0.6 0.62 1" contype="0" conaffinity="0"/>'
             )
+    for i, hook in enumerate(scene.get("hooks", [])):
+        fixtures.extend(_hook_geoms(i, hook, mat["friction"]))
     box = scene.get("tissue_box")
     if box:
         fixtures.append(
