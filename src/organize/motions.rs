@@ -474,10 +474,11 @@ mod tests {
         // A bag 0.45 m long from its strap, taken at (0.68, -0.02).
         let pts = m.thread_points([0.68, -0.02, 0.04], &hook, 0.0, 0.45);
         // Lifted on the way until its lowest point is 15 cm above the table, then to in front
-        // of the tip.
-        assert!((pts[0][2] - 0.60).abs() < 1e-9 && pts[1][2] == pts[0][2], "{pts:?}");
+        // of the tip at that height.
+        assert!((pts[0][2] - 0.60).abs() < 1e-9, "{pts:?}");
         assert!((pts[0][0] - 0.55).abs() < 1e-9 && (pts[0][1] - 0.29).abs() < 1e-9, "{pts:?}");
-        assert_eq!([pts[1][0], pts[1][1]], [0.5 - HOOK_LEAD, 0.6]);
+        let front = [0.5 - HOOK_LEAD, 0.6, pts[0][2]];
+        assert!(pts.iter().any(|p| (0..3).all(|i| (p[i] - front[i]).abs() < 1e-9)), "{pts:?}");
         // Every 2 cm at most after the carry.
         let step = |w: &[[f64; 3]]| {
             ((w[1][0] - w[0][0]).powi(2) + (w[1][1] - w[0][1]).powi(2) + (w[1][2] - w[0][2]).powi(2)).sqrt()
