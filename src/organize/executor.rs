@@ -20,6 +20,7 @@ use agdo_core::overlay::{self, Marker, MarkerShape};
 use agdo_core::planner::{ExecError, StepContext, StepExecutor, StepOutcome};
 use agdo_core::strategy::{Action as StepAction, Arms};
 use agdo_core::{Arm, Frame, StepId};
+use agdo_plugins::heuristic::segment::Segmentation;
 use agdo_robots::{Command, CommandId, SafetyEnvelope};
 use nalgebra::Point3;
 use serde_json::{Value, json};
@@ -438,8 +439,18 @@ impl<'a> OrganizeExecutor<'a> {
     /// y); `None` when nothing stands out. Its mean is the object's centre: depth alone,
     /// thresholded at a few millimetres, would take the noise of the bare table for cloth.
     fn object_on_table(&self, frame: &Frame) -> Option<Vec<[f64; 2]>> {
+        let (intrinsics, seg) = Self::segmented(frame)?;
+        self.outline_of(intrinsics, &seg)
+    }
+
+    /// The object segmented on `frame`, with the frame's intrinsics.
+    fn segmented(frame: &Frame) -> Option<(&agdo_core::Intrinsics, Segmentation)> {
         let intrinsics = frame.intrinsics.as_ref()?;
-        let seg = agdo_plugins::heuristic::segment::segment(frame).ok().flatten()?;
+        Some((intrinsics, agdo_plugins::heuristic::segment::segment(frame).ok().flatten()?))
+    }
+
+    /// [`Self::object_on_table`] of a segmentation already made.
+    fn outline_of(&self, intrinsics: &agdo_core::Intrinsics, seg: &Segmentation) -> Option<Vec<[f64; 2]>> {
         let out: Vec<[f64; 2]> = seg
             .mask
             .iter()
@@ -452,18 +463,16 @@ impl<'a> OrganizeExecutor<'a> {
 
     /// Where the object's cloth and its holes lie on the table (world x, y; every second
     /// pixel of each).
-    fn object_with_holes(&self, frame: &Frame) -> Option<ClothAndHoles> {
-        let intrinsics = frame.intrinsics.as_ref()?;
-        let seg = agdo_plugins::heuristic::segment::segment(frame).ok().flatten()?;
+    fn cloth_and_holes(&self, intrinsics: &agdo_core::Intrinsics, seg: &Segmentation) -> ClothAndHoles {
         let on_table = |keep: &dyn Fn(usize) -> bool| -> Vec<[f64; 2]> {
             (0..seg.mask.len())
-                .filter(|&i| (i % seg.width) % 2 == 0 && (i / seg.width) % 2 == 0 && keep(i))
+                .filter(|&i| (i % seg.width).is_multiple_of(2) && (i / seg.width).is_multiple_of(2) && keep(i))
                 .filter_map(|i| self.on_table(intrinsics, (i % seg.width) as f64, (i / seg.width) as f64))
                 .collect()
         };
         let cloth = on_table(&|i| seg.mask[i] != 0 && seg.holes[i] == 0);
         let holes = on_table(&|i| seg.holes[i] != 0);
-        Some((cloth, holes))
+        (cloth, holes)
     }
 
     /// Where the camera's ray through pixel (u, v) meets the table (world x, y).
@@ -976,11 +985,14 @@ impl StepExecutor for OrganizeExecutor<'_> {
             let hangs = ctx.plan.steps.iter().any(|s| {
                 s.continues.as_ref() == Some(&ctx.step.id) && matches!(s.action, StepAction::Hang | StepAction::Clip)
             });
-            let outline = if hangs { self.object_on_table(ctx.frame) } else { None };
+            // One segmentation of the frame it was taken on: how far the cloth reaches, and
+            // its holes.
+            let seg = if hangs { Self::segmented(ctx.frame) } else { None };
+            let outline = seg.as_ref().and_then(|(i, seg)| self.outline_of(i, seg));
             let reach = |p: [f64; 3]| {
                 outline.as_ref().map_or(0.0, |o| o.iter().map(|q| (q[0] - p[0]).hypot(q[1] - p[1])).fold(0.0, f64::max))
             };
-            let looped = if hangs { self.object_with_holes(ctx.frame) } else { None };
+            let looped = seg.as_ref().map(|(i, seg)| self.cloth_and_holes(i, seg));
             let held = plan
                 .grasps
                 .iter()

@@ -280,8 +280,7 @@ impl MotionParams {
     ) -> [[f64; 3]; 5] {
         let x = now[0].clamp(rail.x - rail.length / 2.0 + 0.05, rail.x + rail.length / 2.0 - 0.05);
         let over = rail.z + rail.radius + DRAPE_CROSSING;
-        let clear = table + hanging + CARRY_CLEARANCE;
-        let carry = over.max(over + self.arc_height.clamp(0.0, 1.0) * (clear - over));
+        let carry = self.carry_height(over, table, hanging);
         let down = (over - hanging / 2.0).clamp(table + 0.05, rail.z - 0.03);
         [
             [now[0], now[1], carry],
@@ -290,6 +289,13 @@ impl MotionParams {
             [x, rail.y + far_side * 0.05, over],
             [x, rail.y + far_side * 0.05, down],
         ]
+    }
+
+    /// How high held cloth `hanging` long is carried to a fixture crossed at `low`: no lower
+    /// than that, and up by the share `arc_height` of the lift that clears the table's clutter.
+    fn carry_height(&self, low: f64, table: f64, hanging: f64) -> f64 {
+        let clear = table + hanging + CARRY_CLEARANCE;
+        low.max(low + self.arc_height.clamp(0.0, 1.0) * (clear - low))
     }
 
     /// Thread a loop held at its top onto `hook`: up until the cloth hanging from the hand
@@ -327,9 +333,8 @@ impl MotionParams {
     /// loop, a few centimetres across, meets the peg where it is aimed and stays on it.
     pub fn thread_points(&self, now: [f64; 3], hook: &HookSpec, table: f64, hanging: f64) -> Vec<[f64; 3]> {
         let at = hook.z + HOOK_DROP;
-        let clear = table + hanging + CARRY_CLEARANCE;
-        let carry = at.max(at + self.arc_height.clamp(0.0, 1.0) * (clear - at));
-        let on = hook.x + HOOK_ON.min(hook.length - 0.05);
+        let carry = self.carry_height(at, table, hanging);
+        let on = threaded_x(hook);
         let front = hook.x - HOOK_LEAD;
         let corners = [
             [(now[0] + front) / 2.0, (now[1] + hook.y) / 2.0, carry],
@@ -409,7 +414,13 @@ pub fn nearest_rail(rails: &[RailSpec], calibration: &Calibration, arm: Arm, p: 
 
 /// The hook an arm hangs on: as [`nearest_rail`], by where the peg is threaded.
 pub fn nearest_hook(hooks: &[HookSpec], calibration: &Calibration, arm: Arm, p: [f64; 3]) -> Option<HookSpec> {
-    nearest(hooks, |h| [h.x + HOOK_ON.min(h.length - 0.05), h.y], calibration, arm, p)
+    nearest(hooks, |h| [threaded_x(h), h.y], calibration, arm, p)
+}
+
+/// Where along a hook's peg a loop is threaded to: [`HOOK_ON`] past the tip, at least 5 cm
+/// short of the mount.
+fn threaded_x(hook: &HookSpec) -> f64 {
+    hook.x + HOOK_ON.min(hook.length - 0.05)
 }
 
 /// The fixture nearest the arm's base, ties broken by the hand's position `p`.
