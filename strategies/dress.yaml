@@ -8,7 +8,9 @@ plans:
     steps:
       - { id: grasp_sleeves, prompt: grasp_sleeve, arms: both, regions: 2, action: grasp, optional: true, min_confidence: 0.4 }
       - { id: sleeves_to_center, prompt: put_center, arms: both, regions: 2, action: place, continues: grasp_sleeves }
-      - { id: grasp_shoulders, prompt: grasp_shoulder, arms: both, regions: 2, action: grasp, after: [sleeves_to_center], retries: 1 }
+      # The sleeves folded in bunch the cloth at the shoulders: a grasp there may miss twice,
+      # and is tried a third time further in.
+      - { id: grasp_shoulders, prompt: grasp_shoulder, arms: both, regions: 2, action: grasp, after: [sleeves_to_center], retries: 2 }
       - { id: shoulders_to_hem, prompt: put_hem, arms: both, regions: 2, action: place, continues: grasp_shoulders }
     goal:
       description: Sleeves on the body, then folded in half from the shoulders onto the hem.

@@ -55,6 +55,13 @@ const PLACE_INSET: f64 = 0.03;
 /// hand (m): a long garment's hem beside the bases is folded onto a little above it, as a
 /// person folds a shirt in half short of its hem.
 const NEAR_BASE_PLACE_INSET: f64 = 0.08;
+/// How much further in on the object (towards its centre) a grasp tried again after a miss
+/// comes down (m).
+const MISS_SHIFT: f64 = 0.03;
+/// How far from its grounded target a place may lay the cloth (m): the assignment may shift
+/// a place's region this far to keep it within the arm's reach sphere, as the place's
+/// motion may end up to [`NEAR_BASE_PLACE_INSET`] short of it.
+const PLACE_REGION: f64 = 0.06;
 /// The share of the way from a rolled tip to the object's far end that the tip travels.
 const ROLL_SHARE: f64 = 0.6;
 
@@ -101,6 +108,57 @@ fn roll_target(outline: Option<&[[f64; 2]]>, tip: [f64; 2], centre: [f64; 2]) ->
     [tip[0] + ROLL_SHARE * (end[0] - tip[0]), tip[1] + ROLL_SHARE * (end[1] - tip[1])]
 }
 
+/// A Franka Hand's fingertip: half its thickness along the closing line, with a margin (m).
+const FINGERTIP_HALF: f64 = 0.005;
+/// Half the width of the strip the pads sweep as they close, across the closing line (m).
+const PAD_STRIP: f64 = 0.01;
+/// How far from the grounded point a tip's pinch may move, and its grid step (m).
+const PINCH_SEARCH: f64 = 0.03;
+const PINCH_STEP: f64 = 0.005;
+
+/// Where and at which closing direction (a world angle on the table) a hand opened to
+/// `half_open` either side pinches the tip of the cloth `outline` (table points) nearest to
+/// `grasp`: both fingertips come down on the table beside the cloth, so that the pads close
+/// on every layer of a stack from the table up. A fingertip that lands on a stack stops the
+/// guarded descent on its top, and the pads close on its upper layers only. `None` where no
+/// such pinch lies within [`PINCH_SEARCH`] (the cloth is wider than the hand opens there).
+fn tip_pinch(outline: &[[f64; 2]], grasp: [f64; 2], half_open: f64) -> Option<([f64; 2], f64)> {
+    let dist = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).hypot(a[1] - b[1]);
+    let near: Vec<[f64; 2]> =
+        outline.iter().copied().filter(|q| dist(*q, grasp) <= PINCH_SEARCH + half_open + PAD_STRIP).collect();
+    let reach = half_open + FINGERTIP_HALF;
+    let clears = |p: [f64; 2], angle: f64| {
+        let d = [angle.cos(), angle.sin()];
+        near.iter().all(|q| {
+            let r = [q[0] - p[0], q[1] - p[1]];
+            let (along, across) = (r[0] * d[0] + r[1] * d[1], r[1] * d[0] - r[0] * d[1]);
+            across.abs() > PAD_STRIP || along.abs() < half_open - FINGERTIP_HALF || along.abs() > reach
+        })
+    };
+    let steps = (PINCH_SEARCH / PINCH_STEP).round() as i32;
+    let mut offsets: Vec<(f64, [f64; 2])> = (-steps..=steps)
+        .flat_map(|i| (-steps..=steps).map(move |j| [f64::from(i) * PINCH_STEP, f64::from(j) * PINCH_STEP]))
+        .map(|o| (o[0].hypot(o[1]), o))
+        .filter(|(r, _)| *r <= PINCH_SEARCH + 1e-9)
+        .collect();
+    offsets.sort_by(|a, b| a.0.total_cmp(&b.0));
+    offsets.into_iter().find_map(|(_, o)| {
+        let p = [grasp[0] + o[0], grasp[1] + o[1]];
+        // The pads close on cloth: the point lies on it.
+        if !near.iter().any(|q| dist(*q, p) <= PINCH_STEP) {
+            return None;
+        }
+        (0..12).map(|k| PI * f64::from(k) / 12.0).find(|&a| clears(p, a)).map(|a| (p, a))
+    })
+}
+
+/// The base-frame yaw at which `arm`'s fingers close along the world angle `closing` (at
+/// yaw 0 they close along the base's y axis), within a half turn.
+fn yaw_closing_along(calibration: &Calibration, arm: Arm, closing: f64) -> f64 {
+    let d = calibration.world_dir_to_base(arm, nalgebra::Vector3::new(closing.cos(), closing.sin(), 0.0));
+    agdo_core::grasp::lift::wrap_half_turn((-d.x).atan2(d.y))
+}
+
 /// How far past the object's trailing edge a pull draws it, and the longest pull (m).
 const PULL_MARGIN: f64 = 0.03;
 const MAX_PULL: f64 = 0.3;
@@ -144,9 +202,7 @@ struct StepSetting<'s> {
 impl StepSetting<'_> {
     /// The object's centre: the mean of its outline.
     fn centre(&self) -> Option<[f64; 2]> {
-        let pts = self.outline.as_deref()?;
-        let n = pts.len() as f64;
-        Some([pts.iter().map(|p| p[0]).sum::<f64>() / n, pts.iter().map(|p| p[1]).sum::<f64>() / n])
+        self.outline.as_deref().map(mean)
     }
 }
 
@@ -174,8 +230,9 @@ pub struct OrganizeExecutor<'a> {
     pub commands_planned: u64,
     /// Recovery drags towards the arms made so far.
     drags: u32,
-    /// Steps whose last grasp missed: their next attempt turns the hand a quarter turn first.
-    missed: BTreeSet<StepId>,
+    /// Steps whose last grasps missed, and how many times in a row: their next attempt turns
+    /// the hand a quarter turn first, and after two misses also comes down further in.
+    missed: BTreeMap<StepId, u32>,
 }
 
 /// One planned command with its phase name.
@@ -228,7 +285,7 @@ impl<'a> OrganizeExecutor<'a> {
             first_motion_ms: None,
             commands_planned: 0,
             drags: 0,
-            missed: BTreeSet::new(),
+            missed: BTreeMap::new(),
         }
     }
 
@@ -513,8 +570,7 @@ impl<'a> OrganizeExecutor<'a> {
             return None;
         }
         let pts = self.object_on_table(ctx.frame)?;
-        let k = pts.len() as f64;
-        let centre = [pts.iter().map(|p| p[0]).sum::<f64>() / k, pts.iter().map(|p| p[1]).sum::<f64>() / k];
+        let centre = mean(&pts);
         let across = [(b[0] - a[0]) / n, (b[1] - a[1]) / n];
         let extent =
             pts.iter().map(|p| (p[0] - centre[0]) * across[0] + (p[1] - centre[1]) * across[1]).fold(0.0, f64::max);
@@ -740,13 +796,23 @@ impl StepExecutor for OrganizeExecutor<'_> {
     fn execute(&mut self, ctx: &StepContext<'_>) -> Result<StepOutcome, ExecError> {
         let t_plan = Instant::now();
         let arms = self.acting_arms(ctx);
+        // A place's region may reach [`PLACE_REGION`] from its peak: a fold that ends a few
+        // centimetres short of a target beyond the arm's reach still lays the cloth there.
+        let place_params = (ctx.step.action == StepAction::Place).then(|| {
+            let widen = (PLACE_REGION / self.params.max_region_radius).max(1.0);
+            GraspParams {
+                region_radius_px: self.params.region_radius_px * widen,
+                max_region_radius: self.params.max_region_radius * widen,
+                ..self.params.clone()
+            }
+        });
         let mut request = GraspRequest::for_step(
             ctx.step,
             &ctx.grounding.heatmap,
             ctx.frame,
             self.calibration,
             self.tcp,
-            &self.params,
+            place_params.as_ref().unwrap_or(&self.params),
         );
         request.arms = arms;
         let held = ctx.step.continues.as_ref().and_then(|c| self.held.get(c)).cloned();
@@ -892,29 +958,64 @@ impl StepExecutor for OrganizeExecutor<'_> {
         // A grasp tried again after a miss turns the hand a quarter turn first: a fingertip
         // that lands on a fold or a seam beside the point stops the guarded descent with the
         // layer between the pads still below them; turned, the tips come down along the fold.
-        let turns: &[f64] = if takes_cloth && self.missed.contains(&ctx.step.id) { &[FRAC_PI_2, 0.0] } else { &[0.0] };
-        let mut tries: Vec<(f64, Vec<Arm>, (f64, f64))> = Vec::new();
-        for &t in turns {
-            tries.extend(arcs.iter().flat_map(|&a| flips.iter().map(move |f| (t, f.clone(), a))));
-        }
+        // After a second miss it also comes down [`MISS_SHIFT`] further in on the object, off
+        // the ridge that cloth bunched at an edge makes, its descent guarded down to the table.
+        let misses = if takes_cloth { self.missed.get(&ctx.step.id).copied().unwrap_or(0) } else { 0 };
+        let inward = if misses >= 2 { self.object_on_table(ctx.frame).map(|pts| mean(&pts)) } else { None };
+        let retries: &[(bool, f64)] = match (misses, inward.is_some()) {
+            (0, _) => &[(false, 0.0)],
+            (_, true) => &[(true, FRAC_PI_2), (false, FRAC_PI_2), (false, 0.0)],
+            (_, false) => &[(false, FRAC_PI_2), (false, 0.0)],
+        };
+        let flips = &flips;
+        let tries = retries.iter().flat_map(|&(shift, turn)| {
+            arcs.iter().flat_map(move |&motion| flips.iter().map(move |flip| (shift, turn, flip, motion)))
+        });
         let mut built = Err(String::new());
         let mut used_yaws = BTreeMap::new();
+        let mut used_grips = BTreeMap::new();
         let mut used_motion = (1.0, 0.0);
         let mut used_turn = 0.0;
-        for (turn, flip, motion) in tries {
+        let mut used_shift = false;
+        let table_z = self.calibration.cell.table_z;
+        // A roll takes the object's tip: pinched across, both fingertips beside the cloth.
+        let pinches: BTreeMap<Arm, ([f64; 3], f64)> = match (ctx.step.action, setting.outline.as_deref()) {
+            (StepAction::Roll, Some(outline)) => plan
+                .grasps
+                .iter()
+                .filter_map(|(a, g)| {
+                    let p = g.point_world;
+                    let (q, closing) = tip_pinch(outline, [p[0], p[1]], self.motion.open_width / 2.0)?;
+                    tracing::info!(step = %ctx.step.id, arm = %a, from = ?[p[0], p[1]], to = ?q, closing, "tip pinched across");
+                    Some((*a, ([q[0], q[1], p[2]], yaw_closing_along(self.calibration, *a, closing))))
+                })
+                .collect(),
+            _ => BTreeMap::new(),
+        };
+        for (shift, turn, flip, motion) in tries {
             let m = MotionParams { arc_height: motion.0, place_inset: motion.1, ..self.motion.clone() };
             let yaws: BTreeMap<Arm, f64> = plan
                 .grasps
                 .iter()
                 .map(|(a, g)| {
-                    let yaw = turned(g.pose.yaw, turn);
+                    let yaw = turned(pinches.get(a).map_or(g.pose.yaw, |p| p.1), turn);
                     (*a, if flip.contains(a) { flip_half_turn(yaw) } else { yaw })
                 })
                 .collect();
             let grips: BTreeMap<Arm, Grip> = plan
                 .grasps
                 .iter()
-                .map(|(a, g)| (*a, Grip { point_world: g.point_world, surface: Self::surface(&plan, g), yaw: yaws[a] }))
+                .map(|(a, g)| {
+                    let point_world = pinches.get(a).map_or(g.point_world, |p| p.0);
+                    let grip = Grip { point_world, surface: Self::surface(&plan, g), yaw: yaws[a] };
+                    (
+                        *a,
+                        match inward.filter(|_| shift) {
+                            Some(c) => shifted_in(grip, c, MISS_SHIFT, table_z),
+                            None => grip,
+                        },
+                    )
+                })
                 .collect();
             let attempt = self
                 .stages(&setting, &m, &grips)
@@ -924,8 +1025,10 @@ impl StepExecutor for OrganizeExecutor<'_> {
                 Ok(b) => {
                     built = Ok(b);
                     used_yaws = yaws;
+                    used_grips = grips;
                     used_motion = motion;
                     used_turn = turn;
+                    used_shift = shift;
                     break;
                 }
                 Err(e) if first => built = Err(e),
@@ -949,7 +1052,7 @@ impl StepExecutor for OrganizeExecutor<'_> {
             Err(e) if e.detail.get("grasp_check").is_some() => {
                 // A missed grasp: open, lift and park, then let the planner retry or switch.
                 tracing::warn!(step = %ctx.step.id, reason = %e.reason, "grasp missed");
-                self.missed.insert(ctx.step.id.clone());
+                *self.missed.entry(ctx.step.id.clone()).or_default() += 1;
                 self.refresh_tcp(&plan);
                 let f = Frames { calibration: self.calibration };
                 let arms: Vec<(Arm, f64, [f64; 3])> = plan
@@ -998,16 +1101,16 @@ impl StepExecutor for OrganizeExecutor<'_> {
                 .iter()
                 .map(|(a, g)| {
                     let yaw = used_yaws.get(a).copied().unwrap_or(g.pose.yaw);
-                    let grasped_world = [g.point_world[0], g.point_world[1], Self::surface(&plan, g)];
-                    let strand = looped
-                        .as_ref()
-                        .and_then(|(cloth, holes)| loop_strand(cloth, holes, [g.point_world[0], g.point_world[1]]));
+                    let p = used_grips.get(a).map_or(g.point_world, |grip: &Grip| grip.point_world);
+                    let surface = used_grips.get(a).map_or_else(|| Self::surface(&plan, g), |grip| grip.surface);
+                    let grasped_world = [p[0], p[1], surface];
+                    let strand = looped.as_ref().and_then(|(cloth, holes)| loop_strand(cloth, holes, [p[0], p[1]]));
                     tracing::info!(
                         step = %ctx.step.id, arm = %a, strand = ?strand,
                         holes = looped.as_ref().map_or(0, |(_, h)| h.len()),
                         "held cloth to hang: a loop's strand where the grasp took it, if any"
                     );
-                    (*a, Held { grasped_world, yaw, hanging: reach(g.point_world), strand })
+                    (*a, Held { grasped_world, yaw, hanging: reach(p), strand })
                 })
                 .collect();
             self.held.insert(ctx.step.id.clone(), held);
@@ -1018,6 +1121,8 @@ impl StepExecutor for OrganizeExecutor<'_> {
                 "solver_status": plan.status, "solution": plan.solution, "grasp_check": check,
                 "yaw": used_yaws.iter().map(|(a, y)| (a.to_string(), *y)).collect::<BTreeMap<_, _>>(),
                 "arc_height": used_motion.0, "place_inset": used_motion.1, "turned": used_turn,
+                "shifted_in_m": if used_shift { MISS_SHIFT } else { 0.0 },
+                "pinched": pinches.iter().map(|(a, (p, _))| (a.to_string(), *p)).collect::<BTreeMap<_, _>>(),
                 "commands": commands, "dry_run": self.link.is_none(),
                 "timings_ms": {"grasp_plan": plan_ms, "motion": sha_ms(t_exec), "grasp": plan.timings_ms},
             }),
@@ -1185,6 +1290,21 @@ fn variants(action: StepAction) -> (bool, &'static [(f64, f64)]) {
         _ => &[(1.0, 0.0)],
     };
     (takes_cloth, motions)
+}
+
+/// The mean of table points.
+fn mean(pts: &[[f64; 2]]) -> [f64; 2] {
+    let n = pts.len().max(1) as f64;
+    [pts.iter().map(|p| p[0]).sum::<f64>() / n, pts.iter().map(|p| p[1]).sum::<f64>() / n]
+}
+
+/// A grip moved `by` towards `centre` (at most half way there), its descent guarded down to
+/// the table (`table_z`): the cloth further in may lie lower than where the grip was measured.
+fn shifted_in(grip: Grip, centre: [f64; 2], by: f64, table_z: f64) -> Grip {
+    let (dx, dy) = (centre[0] - grip.point_world[0], centre[1] - grip.point_world[1]);
+    let k = (by / dx.hypot(dy).max(1e-9)).min(0.5);
+    let p = grip.point_world;
+    Grip { point_world: [p[0] + k * dx, p[1] + k * dy, p[2]], surface: grip.surface.min(table_z), ..grip }
 }
 
 /// A fold's `target` drawn `inset` back towards where the cloth was taken (`from`), at most
@@ -1468,5 +1588,79 @@ mod tests {
         assert!((flip_half_turn(-FRAC_PI_2) - FRAC_PI_2).abs() < 1e-12);
         assert!((flip_half_turn(FRAC_PI_2) + FRAC_PI_2).abs() < 1e-12, "in (-pi, pi]");
         assert!((turned(0.0, PI) - PI).abs() < 1e-12, "pi itself is kept");
+    }
+
+    /// Table points filling a polygon (every 2 mm).
+    fn filled(poly: &[[f64; 2]]) -> Vec<[f64; 2]> {
+        let inside = |p: [f64; 2]| {
+            let mut odd = false;
+            for (i, a) in poly.iter().enumerate() {
+                let b = poly[(i + 1) % poly.len()];
+                if (a[1] > p[1]) != (b[1] > p[1]) && p[0] < a[0] + (p[1] - a[1]) / (b[1] - a[1]) * (b[0] - a[0]) {
+                    odd = !odd;
+                }
+            }
+            odd
+        };
+        let (lo, hi) = poly.iter().fold(([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]), |(lo, hi), p| {
+            ([lo[0].min(p[0]), lo[1].min(p[1])], [hi[0].max(p[0]), hi[1].max(p[1])])
+        });
+        let n = |a: f64, b: f64| ((b - a) / 0.002).ceil() as usize;
+        let mut out = Vec::new();
+        for i in 0..=n(lo[0], hi[0]) {
+            for j in 0..=n(lo[1], hi[1]) {
+                let p = [lo[0] + 0.002 * i as f64, lo[1] + 0.002 * j as f64];
+                if inside(p) {
+                    out.push(p);
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn a_tip_is_pinched_across_where_both_fingertips_come_down_beside_the_cloth() {
+        // A sock's foot along -y, 8.6 cm wide (wider than the hand opens), ending in a toe
+        // that narrows over its last 3 cm to a point at y = 0.
+        let foot = filled(&[[0.40, 0.20], [0.40, 0.03], [0.443, 0.0], [0.486, 0.03], [0.486, 0.20]]);
+        let grasp = [0.443, 0.027];
+        let (p, closing) = tip_pinch(&foot, grasp, 0.04).expect("a pinch across the toe");
+        // Across the foot (the fingers close along x), nearer the point where the toe is
+        // narrow enough, and still on the cloth.
+        assert!(closing.cos().abs() > 0.95, "closing along x: {closing}");
+        assert!(p[1] < grasp[1] && p[1] > 0.0, "{p:?}");
+        assert!((p[0] - grasp[0]).hypot(p[1] - grasp[1]) <= PINCH_SEARCH + 1e-9);
+        // Neither fingertip lands on the cloth; the pads' strip between them holds some.
+        let d = [closing.cos(), closing.sin()];
+        let on = |q: &[f64; 2], lo: f64, hi: f64| {
+            let r = [q[0] - p[0], q[1] - p[1]];
+            let (along, across) = (r[0] * d[0] + r[1] * d[1], r[1] * d[0] - r[0] * d[1]);
+            across.abs() <= PAD_STRIP && along.abs() >= lo && along.abs() <= hi
+        };
+        assert!(!foot.iter().any(|q| on(q, 0.04 - FINGERTIP_HALF, 0.04 + FINGERTIP_HALF)));
+        assert!(foot.iter().any(|q| on(q, 0.0, 0.01)));
+        // Across the middle of the foot no pinch clears; nor within reach of a wide sheet's
+        // middle.
+        assert!(tip_pinch(&foot, [0.443, 0.15], 0.04).is_none());
+        let sheet = filled(&[[0.2, -0.2], [0.6, -0.2], [0.6, 0.2], [0.2, 0.2]]);
+        assert!(tip_pinch(&sheet, [0.4, 0.0], 0.04).is_none());
+        // The yaw that closes the fingers along world x, for an arm whose base is not turned,
+        // is a quarter turn (at yaw 0 they close along y).
+        let yaml = agdo_core::world::CellLayout::default().calibration_yaml();
+        let c = agdo_core::geometry::parse_calibration(&yaml, "cell.yaml").unwrap();
+        let yaw = yaw_closing_along(&c, Arm::Left, 0.0);
+        assert!((yaw.abs() - FRAC_PI_2).abs() < 1e-9, "{yaw}");
+        assert!(yaw_closing_along(&c, Arm::Right, FRAC_PI_2).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_grasp_tried_again_comes_down_further_in_and_guarded_to_the_table() {
+        let g = Grip { point_world: [0.7, 0.1, 0.004], surface: 0.012, yaw: 0.3 };
+        let s = shifted_in(g, [0.5, 0.1], MISS_SHIFT, 0.0);
+        assert!((s.point_world[0] - 0.67).abs() < 1e-12 && (s.point_world[1] - 0.1).abs() < 1e-12, "{s:?}");
+        assert_eq!((s.surface, s.yaw, s.point_world[2]), (0.0, 0.3, 0.004));
+        // Never past half way to the centre.
+        let s = shifted_in(g, [0.68, 0.1], MISS_SHIFT, 0.0);
+        assert!((s.point_world[0] - 0.69).abs() < 1e-12, "{s:?}");
     }
 }
