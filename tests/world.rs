@@ -112,6 +112,28 @@ fn a_short_t_shirt_gets_its_sleeves_in_and_is_folded_in_half() {
     assert!(m["area_change"].as_f64().unwrap() < 0.05, "{m}");
 }
 
+/// A pair of socks, seeded scene 1002: the right sock laid on the left one, the pair is rolled
+/// from the toes. Taken where the toe was grounded, one fingertip came down on the stack and
+/// the pads closed on the top sock alone; pinched across the toe, both fingertips come down
+/// on the table beside it and the pads close on both socks.
+#[test]
+fn a_pair_of_socks_is_rolled_with_both_toes_pinched_across() {
+    let dir = tempfile::tempdir().unwrap();
+    let (events, log) = organize_world(dir.path(), "socks", &["--randomise", "--seed", "1002"]);
+    let roll = done(&events, "roll_pair");
+    let d = &roll["detail"];
+    let (arm, pinched) = d["pinched"].as_object().unwrap().iter().next().unwrap_or_else(|| panic!("{log}"));
+    let grounded = &d["grasps"][arm]["point_world"];
+    let moved = (pinched[0].as_f64().unwrap() - grounded[0].as_f64().unwrap())
+        .hypot(pinched[1].as_f64().unwrap() - grounded[1].as_f64().unwrap());
+    assert!(moved <= 0.03 + 1e-6, "{pinched} from {grounded}");
+    // Two layers or more between the pads (one sock's cloth is 3 mm).
+    assert!(d["grasp_check"]["widths_m"][arm].as_f64().unwrap() >= 0.0055, "{d}");
+    let m = &scored(&events)["measures"];
+    assert_eq!(scored(&events)["success"], true, "{m}");
+    assert!(m["coverage"].as_f64().unwrap() <= 0.45, "{m}");
+}
+
 /// A bag, seeded scene 1001: taken at the top of its strap, where the camera sees the table
 /// through the loop, and threaded on the cell's hook; once the hand let go and parked, it
 /// hangs from the peg by the strap.
@@ -340,18 +362,21 @@ fn a_long_t_shirt_with_its_sleeves_in_is_grounded_folded_and_its_reach_explained
     assert_eq!(s["success"], true, "{s}");
 }
 
-/// A dress, seeded scene 1002: with its sleeves folded in, the shoulder grasp misses. It is
-/// tried again with the hand turned a quarter turn, so that the tips come down along the
-/// fold, and the dress is folded in half (its IoU with the ideal fold, 0.50, is short of the
-/// goal's 0.55 there: the fold lies a little off the ideal line).
+/// A dress, seeded scene 3001: with its sleeves folded in, the cloth bunches at the
+/// shoulders and the shoulder grasp misses. It is tried again with the hand turned a quarter
+/// turn, so that the tips come down along the fold; when that misses too, also 3 cm further
+/// in, off the ridge. The dress is then folded in half and reaches its goal.
 #[test]
-fn a_missed_grasp_is_tried_again_with_the_hand_turned_a_quarter_turn() {
+fn a_missed_grasp_is_tried_again_turned_a_quarter_turn_and_further_in() {
     let dir = tempfile::tempdir().unwrap();
-    let (events, log) = organize_world(dir.path(), "dress", &["--randomise", "--seed", "1002"]);
+    let (events, log) = organize_world(dir.path(), "dress", &["--randomise", "--seed", "3001"]);
     let shoulders = executed(&events, "grasp_shoulders");
     let missed = shoulders.iter().position(|e| e["reason"].as_str().is_some_and(|r| r.starts_with("grasp missed")));
     let missed = missed.unwrap_or_else(|| panic!("no missed grasp to retry: {log}"));
-    let retried = shoulders[missed + 1..].iter().find(|e| e["outcome"] == "done").unwrap_or_else(|| panic!("{log}"));
+    // The turned retry missed as well; the third try took the shoulders.
+    let outcomes: Vec<&Value> = shoulders[missed..].iter().map(|e| &e["outcome"]).collect();
+    assert_eq!(outcomes, ["infeasible", "infeasible", "done"], "{log}");
+    let retried = shoulders[missed + 2];
     let turn = retried["detail"]["turned"].as_f64().unwrap();
     assert!((turn - std::f64::consts::FRAC_PI_2).abs() < 1e-9, "{retried}");
     // Each arm's yaw is a quarter turn (or three) from the yaw it missed with.
@@ -372,8 +397,21 @@ fn a_missed_grasp_is_tried_again_with_the_hand_turned_a_quarter_turn() {
         let d = (b - a).rem_euclid(std::f64::consts::PI);
         assert!((d - std::f64::consts::FRAC_PI_2).abs() < 1e-6, "turned by {d} rad: {retried}");
     }
+    // After the second miss it also comes down 3 cm further in on the dress than the point
+    // grounded, off the ridge that the cloth bunched at its shoulders makes.
+    assert_eq!(retried["detail"]["shifted_in_m"], 0.03, "{retried}");
+    let commands = retried["detail"]["commands"].as_array().unwrap();
+    for arm in ["left", "right"] {
+        let c = commands.iter().find(|c| c["phase"] == "descend" && c["arm"] == arm).unwrap();
+        let g = &retried["detail"]["grasps"][arm];
+        // The descent's target back in the world: the grasp's world point less its base-frame one.
+        let (w, b, p) = (&g["point_world"], &g["pose_base"]["position"], &c["action"]["pose"]["position"]);
+        let d = [0, 1].map(|i| p[i].as_f64().unwrap() - b[i].as_f64().unwrap());
+        assert!((d[0].hypot(d[1]) - 0.03).abs() < 1e-3, "{arm} arm came down {d:?} from {w}");
+    }
     done(&events, "shoulders_to_hem");
     let m = &scored(&events)["measures"];
+    assert_eq!(scored(&events)["success"], true, "{m}");
     assert!(m["coverage"].as_f64().unwrap() < 0.6, "{m}");
     assert!(m["layers_median"].as_f64().unwrap() >= 2.0, "{m}");
     assert!(m["area_change"].as_f64().unwrap() < 0.05, "{m}");
