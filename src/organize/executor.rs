@@ -961,7 +961,11 @@ impl StepExecutor for OrganizeExecutor<'_> {
         // After a second miss it also comes down [`MISS_SHIFT`] further in on the object, off
         // the ridge that cloth bunched at an edge makes, its descent guarded down to the table.
         let misses = if takes_cloth { self.missed.get(&ctx.step.id).copied().unwrap_or(0) } else { 0 };
-        let inward = if misses >= 2 { self.object_on_table(ctx.frame).map(|pts| mean(&pts)) } else { None };
+        let inward = if misses >= 2 {
+            setting.centre().or_else(|| self.object_on_table(ctx.frame).map(|pts| mean(&pts)))
+        } else {
+            None
+        };
         let retries: &[(bool, f64)] = match (misses, inward.is_some()) {
             (0, _) => &[(false, 0.0)],
             (_, true) => &[(true, FRAC_PI_2), (false, FRAC_PI_2), (false, 0.0)],
@@ -1301,10 +1305,8 @@ fn mean(pts: &[[f64; 2]]) -> [f64; 2] {
 /// A grip moved `by` towards `centre` (at most half way there), its descent guarded down to
 /// the table (`table_z`): the cloth further in may lie lower than where the grip was measured.
 fn shifted_in(grip: Grip, centre: [f64; 2], by: f64, table_z: f64) -> Grip {
-    let (dx, dy) = (centre[0] - grip.point_world[0], centre[1] - grip.point_world[1]);
-    let k = (by / dx.hypot(dy).max(1e-9)).min(0.5);
-    let p = grip.point_world;
-    Grip { point_world: [p[0] + k * dx, p[1] + k * dy, p[2]], surface: grip.surface.min(table_z), ..grip }
+    let point_world = drawn_back(grip.point_world, [centre[0], centre[1], grip.point_world[2]], by);
+    Grip { point_world, surface: grip.surface.min(table_z), ..grip }
 }
 
 /// A fold's `target` drawn `inset` back towards where the cloth was taken (`from`), at most
@@ -1592,30 +1594,13 @@ mod tests {
 
     /// Table points filling a polygon (every 2 mm).
     fn filled(poly: &[[f64; 2]]) -> Vec<[f64; 2]> {
-        let inside = |p: [f64; 2]| {
-            let mut odd = false;
-            for (i, a) in poly.iter().enumerate() {
-                let b = poly[(i + 1) % poly.len()];
-                if (a[1] > p[1]) != (b[1] > p[1]) && p[0] < a[0] + (p[1] - a[1]) / (b[1] - a[1]) * (b[0] - a[0]) {
-                    odd = !odd;
-                }
-            }
-            odd
-        };
-        let (lo, hi) = poly.iter().fold(([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]), |(lo, hi), p| {
-            ([lo[0].min(p[0]), lo[1].min(p[1])], [hi[0].max(p[0]), hi[1].max(p[1])])
-        });
+        let shape = agdo_core::synth::templates::Shape::Polygon(poly.to_vec());
+        let [x0, y0, x1, y1] = shape.bounds();
         let n = |a: f64, b: f64| ((b - a) / 0.002).ceil() as usize;
-        let mut out = Vec::new();
-        for i in 0..=n(lo[0], hi[0]) {
-            for j in 0..=n(lo[1], hi[1]) {
-                let p = [lo[0] + 0.002 * i as f64, lo[1] + 0.002 * j as f64];
-                if inside(p) {
-                    out.push(p);
-                }
-            }
-        }
-        out
+        (0..=n(x0, x1))
+            .flat_map(|i| (0..=n(y0, y1)).map(move |j| [x0 + 0.002 * i as f64, y0 + 0.002 * j as f64]))
+            .filter(|p| shape.contains(*p))
+            .collect()
     }
 
     #[test]
