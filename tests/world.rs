@@ -134,6 +134,37 @@ fn a_pair_of_socks_is_rolled_with_both_toes_pinched_across() {
     assert!(m["coverage"].as_f64().unwrap() <= 0.45, "{m}");
 }
 
+/// Curtains, seeded scene 3002, 0.74 m across: folded top onto bottom first, each arm taking
+/// the far corner on its own side, then the half, as wide and half as deep, right onto left.
+/// Folded, the half lies beside the arms' bases, where a top-down hand cannot come down on
+/// its near corner: it is drawn away from the arms by its far edge, then folded.
+#[test]
+fn curtains_are_folded_top_onto_bottom_then_drawn_away_from_the_arms_and_folded_right_onto_left() {
+    let dir = tempfile::tempdir().unwrap();
+    let (events, log) = organize_world(dir.path(), "curtains", &["--randomise", "--seed", "3002"]);
+    let order: Vec<&str> = events
+        .iter()
+        .filter(|e| e["event"] == "step_executed" && e["outcome"] == "done" && e["step"] != "pull_flat")
+        .filter_map(|e| e["step"].as_str())
+        .collect();
+    assert_eq!(order, ["pick_top", "place_bottom", "pick_right", "place_left"], "{log}");
+    let top = &done(&events, "pick_top")["detail"]["grasps"];
+    for (arm, side) in [("left", 1.0), ("right", -1.0)] {
+        let p = &top[arm]["point_world"];
+        assert!(p[1].as_f64().unwrap() * side > 0.0 && p[0].as_f64().unwrap() > 0.55, "{arm}: {p}");
+    }
+    let drawn = executed(&events, "pick_right")
+        .into_iter()
+        .filter_map(|e| e["reason"].as_str())
+        .find(|r| r.contains("away from the arms"))
+        .unwrap_or_else(|| panic!("no drag away from the arms: {log}"));
+    assert!(drawn.contains("far edge"), "{drawn}");
+    let s = scored(&events);
+    assert_eq!((s["plan"].as_str(), &s["success"]), (Some("straighten_and_fold"), &Value::Bool(true)), "{s}");
+    let m = &s["measures"];
+    assert!(m["layers_median"].as_f64().unwrap() >= 3.0 && m["coverage"].as_f64().unwrap() <= 0.4, "{m}");
+}
+
 /// A bag, seeded scene 1001: taken at the top of its strap, where the camera sees the table
 /// through the loop, and threaded on the cell's hook; once the hand let go and parked, it
 /// hangs from the peg by the strap.

@@ -48,6 +48,11 @@ const MAX_DRAG: f64 = 0.15;
 /// Where a drag takes the object, in from its near edge (m): the edge itself first, then
 /// farther in, where the edge lies too close to the arms' bases for the wrist.
 const DRAG_INSETS: [f64; 3] = [0.02, 0.08, 0.15];
+/// Within this distance of an arm's base (m, across the table), a top-down hand is beside
+/// the base: the elbow folds to its limit before the wrist comes down there. A candidate the
+/// arms cannot move to that lies so near is drawn away from the arms, not towards them,
+/// until the object's near edge lies this far out from the bases.
+const NEAR_BASE: f64 = 0.3;
 /// How far a fold may end short of its target, towards where the cloth was taken (m): within
 /// the shift the assignment allows a region.
 const PLACE_INSET: f64 = 0.03;
@@ -91,6 +96,31 @@ fn loop_strand(cloth: &[[f64; 2]], holes: &[[f64; 2]], grasp: [f64; 2]) -> Optio
     let n = near.len() as f64;
     let (cx, cy) = near.iter().fold((0.0, 0.0), |(x, y), q| (x + q[0] / n, y + q[1] / n));
     Some((cy - grasp[1]).atan2(cx - grasp[0]) + std::f64::consts::FRAC_PI_2)
+}
+
+/// Whether a drag recovery draws the object away from the arms rather than towards them: no
+/// candidate lay out of reach (every violation is of a motion), every candidate an arm could
+/// not move to lies beside the base of such an arm (within [`NEAR_BASE`]), and so does the
+/// object's near edge (`near_edge`, world x).
+fn drags_away(
+    calibration: &Calibration,
+    candidates: &[grasp::CandidateRecord],
+    violations: &[grasp::Violation],
+    near_edge: f64,
+) -> bool {
+    let beside_base = |c: &grasp::CandidateRecord| {
+        c.point_world.is_some_and(|p| {
+            c.unreachable.keys().any(|a| {
+                let b = calibration.world_from_base.get(*a).translation.vector;
+                (p[0] - b.x).hypot(p[1] - b.y) < NEAR_BASE
+            })
+        })
+    };
+    let mut blocked = candidates.iter().filter(|c| !c.unreachable.is_empty()).peekable();
+    blocked.peek().is_some()
+        && blocked.all(beside_base)
+        && near_edge < NEAR_BASE
+        && violations.iter().all(|v| v.constraint == "motion")
 }
 
 /// Where a roll lays the tip it took at `tip`. A roll is approximated by folding the tip over
@@ -580,18 +610,24 @@ impl<'a> OrganizeExecutor<'a> {
     /// Recovery when nothing on the object is within the arms' motions: both arms take the
     /// object's edge nearest to them, each at its own side, and drag it towards their bases by
     /// how far the step's candidates lay out of reach (plus a margin, at most `MAX_DRAG`),
-    /// then let go. `None` when no drag is possible either (the record keeps the reason).
+    /// then let go. Where every candidate the arms could not move to lay beside the base of
+    /// an arm that could not (within [`NEAR_BASE`]), they take the object's far edge instead
+    /// and draw it away from them, until its near edge lies `NEAR_BASE` out. `None` when no
+    /// drag is possible either (the record keeps the reason).
     fn drag_closer(&mut self, ctx: &StepContext<'_>, plan: &GraspPlan) -> Option<Result<String, ExecError>> {
         let pts = self.object_on_table(ctx.frame)?;
         let (min_x, max_x) =
             pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p[0]), b.max(p[0])));
+        let away = drags_away(self.calibration, &plan.candidates, &plan.solution.violations, min_x);
         // How far beyond the reachable the candidates lie, from the closest assignment.
         let beyond = plan.solution.violations.iter().map(|v| v.amount).filter(|a| *a < 1.0).fold(0.0, f64::max);
-        let distance = (beyond + DRAG_MARGIN).clamp(DRAG_MARGIN, MAX_DRAG);
+        let distance = if away { NEAR_BASE - min_x } else { beyond + DRAG_MARGIN }.clamp(DRAG_MARGIN, MAX_DRAG);
+        // Towards the arms (-x) from the near edge, or away from them from the far edge.
+        let (edge, dir) = if away { (max_x, 1.0) } else { (min_x, -1.0) };
         let table = self.calibration.cell.table_z;
         let mid = pts.iter().map(|p| p[1]).sum::<f64>() / pts.len() as f64;
-        // The near edge: points within 3 cm of the nearest, split at the object's middle.
-        let near: Vec<[f64; 2]> = pts.iter().copied().filter(|p| p[0] < min_x + 0.03).collect();
+        // The edge taken: points within 3 cm of it, split at the object's middle.
+        let near: Vec<[f64; 2]> = pts.iter().copied().filter(|p| (p[0] - edge).abs() < 0.03).collect();
         // Each hand at its own side of the object: the mean y of that half of the edge.
         let side_y = |left: bool| {
             let side: Vec<f64> = near.iter().filter(|p| (p[1] >= mid) == left).map(|p| p[1]).collect();
@@ -604,9 +640,9 @@ impl<'a> OrganizeExecutor<'a> {
         if sides.is_empty() || max_x - min_x < 0.05 {
             return None;
         }
-        // Each hand `inset` in from the near edge.
+        // Each hand `inset` in from the edge.
         let grips_at = |inset: f64| -> BTreeMap<Arm, [f64; 3]> {
-            sides.iter().map(|&(a, y)| (a, [min_x + inset, y, table])).collect()
+            sides.iter().map(|&(a, y)| (a, [edge - dir * inset, y, table])).collect()
         };
         let f = Frames { calibration: self.calibration };
         let m = self.motion.clone();
@@ -616,7 +652,7 @@ impl<'a> OrganizeExecutor<'a> {
                 grips.iter().map(|(a, p)| (*a, *p, table + 0.002, yaw)).collect();
             let mut stages = m.take(&f, &takes);
             let ends: Vec<(Arm, f64, [f64; 3])> =
-                grips.iter().map(|(a, p)| (*a, yaw, [p[0] - distance, p[1], table + m.lift])).collect();
+                grips.iter().map(|(a, p)| (*a, yaw, [p[0] + dir * distance, p[1], table + m.lift])).collect();
             stages.push(Stage::Motion(super::motions::Phase {
                 name: "drag",
                 moves: ends.iter().map(|&(a, y, p)| (a, m.to(&f, a, p, y))).collect(),
@@ -645,8 +681,9 @@ impl<'a> OrganizeExecutor<'a> {
                 Err(_) => {}
             }
         }
+        let (way, from) = if away { ("away from", "far") } else { ("towards", "near") };
         let Some((grips, stages, inset)) = found else {
-            tracing::info!(reason = %refused, "no drag towards the arms is possible either");
+            tracing::info!(reason = %refused, "no drag {way} the arms is possible either");
             return None;
         };
         let id = StepId::new(&format!("{}_drag", ctx.step.id)).ok()?;
@@ -658,8 +695,8 @@ impl<'a> OrganizeExecutor<'a> {
         let arms = grips.keys().map(|a| a.as_str()).collect::<Vec<_>>().join(" and ");
         let note = match self.run_batches(&id, records, batches, &checked) {
             Ok(_) => format!(
-                "recovery: nothing on the object was within the arms' motions; dragged it {distance:.2} m towards \
-                 the arms, taken {inset:.2} m in from its near edge ({arms})"
+                "recovery: nothing on the object was within the arms' motions; dragged it {distance:.2} m {way} \
+                 the arms, taken {inset:.2} m in from its {from} edge ({arms})"
             ),
             Err(e)
                 if e.detail.get("grasp_check").is_some()
@@ -679,7 +716,7 @@ impl<'a> OrganizeExecutor<'a> {
                     return Some(Err(e));
                 }
                 let what = if e.detail.get("grasp_check").is_some() { "missed its grasp" } else { "was refused" };
-                format!("recovery: a drag towards the arms {what} ({})", e.reason)
+                format!("recovery: a drag {way} the arms {what} ({})", e.reason)
             }
             Err(e) => return Some(Err(e)),
         };
@@ -1467,6 +1504,48 @@ impl OrganizeExecutor<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_object_whose_blocked_candidates_lie_beside_the_bases_is_drawn_away_from_the_arms() {
+        let yaml = agdo_core::world::CellLayout::default().calibration_yaml();
+        let cal = agdo_core::geometry::parse_calibration(&yaml, "cell.yaml").unwrap();
+        let candidate = |p: [f64; 2], blocked: &[Arm]| grasp::CandidateRecord {
+            pixel: [0, 0],
+            depth_pixel: [0.0, 0.0],
+            score: 1.0,
+            side_bonus: 0.0,
+            region: 1,
+            depth: None,
+            point_camera: None,
+            point_world: Some([p[0], p[1], 0.003]),
+            grasp_world: None,
+            radius: Some(0.03),
+            problem_index: Some(0),
+            dropped: None,
+            unreachable: blocked.iter().map(|a| (*a, "no joint solution".to_owned())).collect(),
+        };
+        let motion =
+            |arm| grasp::Violation { constraint: "motion".into(), arm: Some(arm), amount: 1.0, message: String::new() };
+        // A folded curtain's near right corner, 0.23 m from the right arm's base (0, -0.2):
+        // the right arm cannot come down there, the left one cannot lay it beside its base.
+        let near = candidate([0.196, -0.32], &[Arm::Left, Arm::Right]);
+        let far = candidate([0.403, -0.308], &[]);
+        let v = [motion(Arm::Right)];
+        assert!(drags_away(&cal, &[far.clone(), near.clone()], &v, 0.19));
+        // Not when the near edge lies out beyond the bases' reach of a wrist.
+        assert!(!drags_away(&cal, &[far.clone(), near.clone()], &v, 0.31));
+        // Not when a blocked candidate lies far out (a long garment's waist beyond reach):
+        // that one comes within reach only towards the arms.
+        let waist = candidate([0.78, -0.09], &[Arm::Left, Arm::Right]);
+        assert!(!drags_away(&cal, &[near.clone(), waist], &v, 0.19));
+        // Nor beside the base of an arm that could move there, nor with nothing blocked, nor
+        // where a candidate lies beyond the reach sphere.
+        let beside_left_only = candidate([0.196, -0.32], &[Arm::Left]);
+        assert!(!drags_away(&cal, &[beside_left_only], &v, 0.19));
+        assert!(!drags_away(&cal, &[far], &v, 0.19));
+        let reach = grasp::Violation { constraint: "reach".into(), amount: 0.04, ..motion(Arm::Left) };
+        assert!(!drags_away(&cal, &[near], &[reach], 0.19));
+    }
 
     #[test]
     fn the_place_ahead_lays_a_point_across_the_objects_middle() {
