@@ -192,7 +192,7 @@ fn yaw_closing_along(calibration: &Calibration, arm: Arm, closing: f64) -> f64 {
 /// How far past the object's trailing edge a pull draws it, and the longest pull (m).
 const PULL_MARGIN: f64 = 0.03;
 const MAX_PULL: f64 = 0.3;
-/// Drags towards the arms one run may make.
+/// Recovery drags (towards the arms or away from them) one run may make.
 const MAX_DRAGS: u32 = 2;
 
 /// How long one command may take.
@@ -258,7 +258,7 @@ pub struct OrganizeExecutor<'a> {
     first_motion_ms: Option<u64>,
     /// Commands planned (and, unless dry, sent) so far.
     pub commands_planned: u64,
-    /// Recovery drags towards the arms made so far.
+    /// Recovery drags made so far.
     drags: u32,
     /// Steps whose last grasps missed, and how many times in a row: their next attempt turns
     /// the hand a quarter turn first, and after two misses also comes down further in.
@@ -614,7 +614,7 @@ impl<'a> OrganizeExecutor<'a> {
     /// an arm that could not (within [`NEAR_BASE`]), they take the object's far edge instead
     /// and draw it away from them, until its near edge lies `NEAR_BASE` out. `None` when no
     /// drag is possible either (the record keeps the reason).
-    fn drag_closer(&mut self, ctx: &StepContext<'_>, plan: &GraspPlan) -> Option<Result<String, ExecError>> {
+    fn drag_within_reach(&mut self, ctx: &StepContext<'_>, plan: &GraspPlan) -> Option<Result<String, ExecError>> {
         let pts = self.object_on_table(ctx.frame)?;
         let (min_x, max_x) =
             pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p[0]), b.max(p[0])));
@@ -880,7 +880,8 @@ impl StepExecutor for OrganizeExecutor<'_> {
         let candidates = serde_json::to_value(&plan.candidates).unwrap_or(Value::Null);
         if !plan.solution.is_solved() {
             let reason = format!("{:?}: {}", plan.status, plan.solution.explanation());
-            // Out of reach, empty-handed: drag the object closer, then ground again.
+            // Out of reach, empty-handed: drag the object within reach (closer, or away from beside
+            // the bases), then ground again.
             let out_of_reach = !plan.solution.violations.is_empty()
                 && plan
                     .solution
@@ -895,7 +896,7 @@ impl StepExecutor for OrganizeExecutor<'_> {
                 && self.link.is_some()
                 && self.drags < MAX_DRAGS
                 && matches!(ctx.step.action, StepAction::Grasp | StepAction::Pull | StepAction::Roll)
-                && let Some(dragged) = self.drag_closer(ctx, &plan)
+                && let Some(dragged) = self.drag_within_reach(ctx, &plan)
             {
                 self.drags += 1;
                 return match dragged {
