@@ -98,16 +98,17 @@ fn loop_strand(cloth: &[[f64; 2]], holes: &[[f64; 2]], grasp: [f64; 2]) -> Optio
     Some((cy - grasp[1]).atan2(cx - grasp[0]) + std::f64::consts::FRAC_PI_2)
 }
 
-/// Whether a drag recovery draws the object away from the arms rather than towards them: no
-/// candidate lay out of reach (every violation is of a motion), every candidate an arm could
-/// not move to lies beside the base of such an arm (within [`NEAR_BASE`]), and so does the
-/// object's near edge (`near_edge`, world x).
+/// How far a drag recovery draws the object away from the arms, when it does so rather than
+/// drag it towards them: no candidate lay out of reach (every violation is of a motion),
+/// every candidate an arm could not move to lies beside the base of such an arm (within
+/// [`NEAR_BASE`]), and so does the object's near edge (`near_edge`, world x; the arms face
+/// +x). The answer is how far that edge lies short of `NEAR_BASE` out from the bases.
 fn drags_away(
     calibration: &Calibration,
     candidates: &[grasp::CandidateRecord],
     violations: &[grasp::Violation],
     near_edge: f64,
-) -> bool {
+) -> Option<f64> {
     let beside_base = |c: &grasp::CandidateRecord| {
         c.point_world.is_some_and(|p| {
             c.unreachable.keys().any(|a| {
@@ -116,11 +117,14 @@ fn drags_away(
             })
         })
     };
+    let bases_x = [Arm::Left, Arm::Right].map(|a| calibration.world_from_base.get(a).translation.vector.x);
+    let short = NEAR_BASE - (near_edge - bases_x[0].max(bases_x[1]));
     let mut blocked = candidates.iter().filter(|c| !c.unreachable.is_empty()).peekable();
-    blocked.peek().is_some()
+    let away = blocked.peek().is_some()
         && blocked.all(beside_base)
-        && near_edge < NEAR_BASE
-        && violations.iter().all(|v| v.constraint == "motion")
+        && short > 0.0
+        && violations.iter().all(|v| v.constraint == "motion");
+    away.then_some(short)
 }
 
 /// Where a roll lays the tip it took at `tip`. A roll is approximated by folding the tip over
@@ -618,19 +622,20 @@ impl<'a> OrganizeExecutor<'a> {
         let pts = self.object_on_table(ctx.frame)?;
         let (min_x, max_x) =
             pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p[0]), b.max(p[0])));
-        let away = drags_away(self.calibration, &plan.candidates, &plan.solution.violations, min_x);
+        let drawn_out = drags_away(self.calibration, &plan.candidates, &plan.solution.violations, min_x);
+        let away = drawn_out.is_some();
         // How far beyond the reachable the candidates lie, from the closest assignment.
         let beyond = plan.solution.violations.iter().map(|v| v.amount).filter(|a| *a < 1.0).fold(0.0, f64::max);
-        let distance = if away { NEAR_BASE - min_x } else { beyond + DRAG_MARGIN }.clamp(DRAG_MARGIN, MAX_DRAG);
+        let distance = drawn_out.unwrap_or(beyond + DRAG_MARGIN).clamp(DRAG_MARGIN, MAX_DRAG);
         // Towards the arms (-x) from the near edge, or away from them from the far edge.
         let (edge, dir) = if away { (max_x, 1.0) } else { (min_x, -1.0) };
         let table = self.calibration.cell.table_z;
         let mid = pts.iter().map(|p| p[1]).sum::<f64>() / pts.len() as f64;
         // The edge taken: points within 3 cm of it, split at the object's middle.
-        let near: Vec<[f64; 2]> = pts.iter().copied().filter(|p| (p[0] - edge).abs() < 0.03).collect();
+        let along: Vec<[f64; 2]> = pts.iter().copied().filter(|p| (p[0] - edge).abs() < 0.03).collect();
         // Each hand at its own side of the object: the mean y of that half of the edge.
         let side_y = |left: bool| {
-            let side: Vec<f64> = near.iter().filter(|p| (p[1] >= mid) == left).map(|p| p[1]).collect();
+            let side: Vec<f64> = along.iter().filter(|p| (p[1] >= mid) == left).map(|p| p[1]).collect();
             (!side.is_empty()).then(|| side.iter().sum::<f64>() / side.len() as f64)
         };
         let sides: Vec<(Arm, f64)> = [(Arm::Left, side_y(true)), (Arm::Right, side_y(false))]
@@ -1532,20 +1537,23 @@ mod tests {
         let near = candidate([0.196, -0.32], &[Arm::Left, Arm::Right]);
         let far = candidate([0.403, -0.308], &[]);
         let v = [motion(Arm::Right)];
-        assert!(drags_away(&cal, &[far.clone(), near.clone()], &v, 0.19));
+        let out = drags_away(&cal, &[far.clone(), near.clone()], &v, 0.19);
+        assert!(out.is_some());
+        // Until the near edge lies 0.3 m out from the bases' line (x = 0).
+        assert!((out.unwrap() - 0.11).abs() < 1e-12, "{out:?}");
         // Not when the near edge lies out beyond the bases' reach of a wrist.
-        assert!(!drags_away(&cal, &[far.clone(), near.clone()], &v, 0.31));
+        assert!(drags_away(&cal, &[far.clone(), near.clone()], &v, 0.31).is_none());
         // Not when a blocked candidate lies far out (a long garment's waist beyond reach):
         // that one comes within reach only towards the arms.
         let waist = candidate([0.78, -0.09], &[Arm::Left, Arm::Right]);
-        assert!(!drags_away(&cal, &[near.clone(), waist], &v, 0.19));
+        assert!(drags_away(&cal, &[near.clone(), waist], &v, 0.19).is_none());
         // Nor beside the base of an arm that could move there, nor with nothing blocked, nor
         // where a candidate lies beyond the reach sphere.
         let beside_left_only = candidate([0.196, -0.32], &[Arm::Left]);
-        assert!(!drags_away(&cal, &[beside_left_only], &v, 0.19));
-        assert!(!drags_away(&cal, &[far], &v, 0.19));
+        assert!(drags_away(&cal, &[beside_left_only], &v, 0.19).is_none());
+        assert!(drags_away(&cal, &[far], &v, 0.19).is_none());
         let reach = grasp::Violation { constraint: "reach".into(), amount: 0.04, ..motion(Arm::Left) };
-        assert!(!drags_away(&cal, &[near], &[reach], 0.19));
+        assert!(drags_away(&cal, &[near], &[reach], 0.19).is_none());
     }
 
     #[test]
