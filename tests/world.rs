@@ -142,27 +142,72 @@ fn a_pair_of_socks_is_rolled_with_both_toes_pinched_across() {
 fn curtains_are_folded_top_onto_bottom_then_drawn_away_from_the_arms_and_folded_right_onto_left() {
     let dir = tempfile::tempdir().unwrap();
     let (events, log) = organize_world(dir.path(), "curtains", &["--randomise", "--seed", "3002"]);
-    let order: Vec<&str> = events
+    assert_eq!(steps_done(&events, &["pull_flat"]), ["pick_top", "place_bottom", "pick_right", "place_left"], "{log}");
+    assert_each_arm_on_its_side(&events, "pick_top", 0.55);
+    assert_drawn_away(&events, "pick_right", &log);
+    assert_folded_in_quarters(&events, "straighten_and_fold");
+}
+
+/// The steps done, in order, but those of `skip`.
+fn steps_done<'a>(events: &'a [Value], skip: &[&str]) -> Vec<&'a str> {
+    events
         .iter()
-        .filter(|e| e["event"] == "step_executed" && e["outcome"] == "done" && e["step"] != "pull_flat")
+        .filter(|e| e["event"] == "step_executed" && e["outcome"] == "done")
         .filter_map(|e| e["step"].as_str())
-        .collect();
-    assert_eq!(order, ["pick_top", "place_bottom", "pick_right", "place_left"], "{log}");
-    let top = &done(&events, "pick_top")["detail"]["grasps"];
+        .filter(|s| !skip.contains(s))
+        .collect()
+}
+
+/// Each arm took `step`'s cloth on its own side of the object, farther out than `x` (m).
+fn assert_each_arm_on_its_side(events: &[Value], step: &str, x: f64) {
+    let grasps = &done(events, step)["detail"]["grasps"];
     for (arm, side) in [("left", 1.0), ("right", -1.0)] {
-        let p = &top[arm]["point_world"];
-        assert!(p[1].as_f64().unwrap() * side > 0.0 && p[0].as_f64().unwrap() > 0.55, "{arm}: {p}");
+        let p = &grasps[arm]["point_world"];
+        assert!(p[1].as_f64().unwrap() * side > 0.0 && p[0].as_f64().unwrap() > x, "{arm}: {p}");
     }
-    let drawn = executed(&events, "pick_right")
+}
+
+/// `step` recovered by drawing the object away from the arms by its far edge.
+fn assert_drawn_away(events: &[Value], step: &str, log: &str) {
+    let drawn = executed(events, step)
         .into_iter()
         .filter_map(|e| e["reason"].as_str())
         .find(|r| r.contains("away from the arms"))
         .unwrap_or_else(|| panic!("no drag away from the arms: {log}"));
     assert!(drawn.contains("far edge"), "{drawn}");
-    let s = scored(&events);
-    assert_eq!((s["plan"].as_str(), &s["success"]), (Some("straighten_and_fold"), &Value::Bool(true)), "{s}");
+}
+
+/// The run ended with `plan` and reached its goal, folded in quarters: a median of 3 layers
+/// or more, on 0.4 of the footprint or less.
+fn assert_folded_in_quarters(events: &[Value], plan: &str) {
+    let s = scored(events);
+    assert_eq!((s["plan"].as_str(), &s["success"]), (Some(plan), &Value::Bool(true)), "{s}");
     let m = &s["measures"];
     assert!(m["layers_median"].as_f64().unwrap() >= 3.0 && m["coverage"].as_f64().unwrap() <= 0.4, "{m}");
+}
+
+/// Long pants, seeded scene 3001: the waist onto the legs first, each arm taking the waist
+/// corner on its own side; then the half right onto left by the fold edge's right corner and
+/// the hem's, two points apart where the folded template laid them on each other before. The
+/// half lies beside the bases, where the place that follows would lay the hem corner too near
+/// the left arm's base: the grasp is refused up front, and the pants are drawn away first.
+#[test]
+fn pants_are_folded_waist_onto_legs_then_drawn_away_from_the_arms_and_folded_by_the_fold_edges_corner() {
+    let dir = tempfile::tempdir().unwrap();
+    let (events, log) = organize_world(dir.path(), "pants", &["--randomise", "--seed", "3001"]);
+    assert_eq!(steps_done(&events, &[]), ["grasp_waist", "waist_to_legs", "pick_right", "place_left"], "{log}");
+    assert_each_arm_on_its_side(&events, "grasp_waist", 0.6);
+    let refused = executed(&events, "pick_right")
+        .into_iter()
+        .flat_map(|e| e["detail"]["candidates"].as_array().cloned().unwrap_or_default())
+        .flat_map(|c| c["unreachable"].as_object().cloned().unwrap_or_default().into_values())
+        .any(|why| why.as_str().is_some_and(|w| w.contains("a fold across the table is not laid within")));
+    assert!(refused, "no grasp refused for a place beside the base: {log}");
+    assert_drawn_away(&events, "pick_right", &log);
+    // The fold edge's corner and the hem's: far apart along the half.
+    let picks = grasp_points(done(&events, "pick_right"));
+    assert!((picks[0][0] - picks[1][0]).abs() > 0.15, "{picks:?}");
+    assert_folded_in_quarters(&events, "waist_then_legs");
 }
 
 /// A bag, seeded scene 1001: taken at the top of its strap, where the camera sees the table

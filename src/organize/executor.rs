@@ -53,6 +53,16 @@ const DRAG_INSETS: [f64; 3] = [0.02, 0.08, 0.15];
 /// arms cannot move to that lies so near is drawn away from the arms, not towards them,
 /// until the object's near edge lies this far out from the bases.
 const NEAR_BASE: f64 = 0.3;
+/// The most an object is laid turned from the image's axes (radians): beyond it, the sides
+/// of the rectangle round an object that is no rectangle (a pair of socks) say nothing of how
+/// it lies.
+const LAID_TURN_MAX: f64 = 20.0 * PI / 180.0;
+/// Within this distance of an arm's base (m), a grasp is not taken for a fold across the
+/// table that would lay it there. The place is grounded anew once the cloth is held, up to
+/// several centimetres nearer the base than the mirror the grasp is checked against, and
+/// there the elbow is at its limit: once holding, the arm could neither lay the cloth nor
+/// let the object be drawn away. Refused up front, the recovery draws the object away first.
+const NEAR_BASE_ACROSS: f64 = 0.27;
 /// How far a fold may end short of its target, towards where the cloth was taken (m): within
 /// the shift the assignment allows a region.
 const PLACE_INSET: f64 = 0.03;
@@ -576,8 +586,8 @@ impl<'a> OrganizeExecutor<'a> {
     }
 
     /// For a grasp a place to one side of the object continues: that place, with the
-    /// object's centre on the table and the direction across it towards that side (from the
-    /// camera's image axes, as the step's side is meant).
+    /// object's centre on the table and the direction across it towards that side (the side
+    /// of the camera's image the step names, turned as the object lies).
     fn place_ahead(&self, ctx: &StepContext<'_>) -> Option<PlaceAhead> {
         use agdo_core::strategy::Side;
         if ctx.step.action != StepAction::Grasp {
@@ -596,14 +606,23 @@ impl<'a> OrganizeExecutor<'a> {
             Side::Bottom => (0.0, 1.0),
             Side::Center => return None,
         };
-        let intrinsics = ctx.frame.intrinsics.as_ref()?;
+        // The object's own side nearest that direction, where it lies turned by no more than
+        // objects are laid out (a turned curtain is folded across its own middle).
+        let (intrinsics, seg) = Self::segmented(ctx.frame)?;
+        let sides = agdo_plugins::heuristic::segment::object_sides(&seg).ok().flatten();
+        let (du, dv) = sides
+            .into_iter()
+            .flatten()
+            .map(|s| if s[0] * du + s[1] * dv < 0.0 { [-s[0], -s[1]] } else { s })
+            .find(|s| s[0] * du + s[1] * dv > LAID_TURN_MAX.cos())
+            .map_or((du, dv), |s| (s[0], s[1]));
         let (cu, cv) = (intrinsics.ppx, intrinsics.ppy);
         let (a, b) = (self.on_table(intrinsics, cu, cv)?, self.on_table(intrinsics, cu + 100.0 * du, cv + 100.0 * dv)?);
         let n = (b[0] - a[0]).hypot(b[1] - a[1]);
         if !(n.is_finite() && n > 1e-9) {
             return None;
         }
-        let pts = self.object_on_table(ctx.frame)?;
+        let pts = self.outline_of(intrinsics, &seg)?;
         let centre = mean(&pts);
         let across = [(b[0] - a[0]) / n, (b[1] - a[1]) / n];
         let extent =
@@ -1309,6 +1328,16 @@ fn check_stages(envelope: &SafetyEnvelope, stages: Vec<Stage>, link: Option<&Rob
     Ok(())
 }
 
+/// How far from `arm`'s base a fold across the table (sideways more than towards or away
+/// from the bases) of the cloth taken at `from` would lay it at `target`, where that is within
+/// [`NEAR_BASE_ACROSS`]; `None` for a fold along the table or one laid farther out.
+fn laid_across_beside_base(calibration: &Calibration, arm: Arm, from: [f64; 3], target: [f64; 3]) -> Option<f64> {
+    let base = calibration.world_from_base.get(arm).translation.vector;
+    let from_base = (target[0] - base.x).hypot(target[1] - base.y);
+    let across = (target[1] - from[1]).abs() > (target[0] - from[0]).abs();
+    (across && from_base < NEAR_BASE_ACROSS).then_some(from_base)
+}
+
 /// The wrist turns and fold motions a step may use: a grasp may turn the hand by half a turn
 /// (the fingers are symmetric; held cloth keeps the turn it was taken with), a fold the
 /// wrist cannot follow over a full half circle may over a flatter arc, a fold whose target
@@ -1430,6 +1459,13 @@ impl StepMotionCheck<'_, '_> {
         let f = Frames { calibration: self.exec.calibration };
         let grasped = [g.point_world[0], g.point_world[1], surface_z];
         let target = ahead.target(grasped);
+        if let Some(from_base) = laid_across_beside_base(self.exec.calibration, arm, grasped, target) {
+            return Err(format!(
+                "{arm} arm: the place that follows (`{}`) would lay this point at ({:.3}, {:.3}), {from_base:.2} m \
+                 from the arm's base: a fold across the table is not laid within {NEAR_BASE_ACROSS} m of it",
+                ahead.step, target[0], target[1]
+            ));
+        }
         let mut first = None;
         for &(arc, inset) in variants(StepAction::Place).1 {
             let m = MotionParams { arc_height: arc, place_inset: inset, ..self.exec.motion.clone() };
@@ -1570,6 +1606,23 @@ mod tests {
         let down = PlaceAhead { across: [-1.0, 0.0], extent: 0.3, ..ahead };
         let t = down.target([0.68, 0.237, 0.0]);
         assert!((t[0] - 0.18).abs() < 1e-12 && (t[1] - 0.237).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_fold_across_the_table_is_not_laid_beside_the_arms_base() {
+        let yaml = agdo_core::world::CellLayout::default().calibration_yaml();
+        let cal = agdo_core::geometry::parse_calibration(&yaml, "cell.yaml").unwrap();
+        // The folded pants' right hem corner, laid on the left one 0.20 m in front of the left
+        // arm's base (at y = 0.2): refused for the left arm, not for the right one.
+        let (right, left) = ([0.20, -0.07, 0.0], [0.20, 0.167, 0.0]);
+        let d = laid_across_beside_base(&cal, Arm::Left, right, left).unwrap();
+        assert!((d - 0.2).abs() < 0.01, "{d}");
+        assert!(laid_across_beside_base(&cal, Arm::Right, right, left).is_none());
+        // Drawn 0.1 m away from the bases first, the same fold lays it 0.30 m out: fine.
+        assert!(laid_across_beside_base(&cal, Arm::Left, [0.3, -0.07, 0.0], [0.3, 0.167, 0.0]).is_none());
+        // A waist carried down onto the hem beside the base runs along the table: a fold that
+        // ends a little above the hem there (the place's inset), not refused here.
+        assert!(laid_across_beside_base(&cal, Arm::Left, [0.74, 0.10, 0.0], [0.20, 0.12, 0.0]).is_none());
     }
 
     #[test]

@@ -20,6 +20,10 @@ const FINE: usize = 128;
 /// How far a point next to a fold's crease moves in from it, as a fraction of the flat
 /// object's larger side.
 const CREASE_INSET: f64 = 0.06;
+/// How near (a fraction of the flat object's larger side) a point a fold lays down may come
+/// to a point of the same affordance that the fold left in place before the two count as
+/// one: the pair of corners a second fold takes then collapses into one.
+const STACKED: f64 = 0.1;
 /// Orientation search range (degrees either side of upright) and step.
 const MAX_ANGLE_DEG: i32 = 20;
 /// Half side of the window (normalised units) in which a point's part is matched locally.
@@ -83,6 +87,42 @@ pub(super) fn reflections(t: &ObjectTemplate, folds: &[FoldSpec]) -> Option<Vec<
         out.push(r);
     }
     Some(out)
+}
+
+/// Where the folds `reflections`, in order, put the interaction points `points`. A fold
+/// that lays a point on (within `stacked` of) a point of the same affordance that stays, as
+/// folding a towel top onto bottom lays its top right corner on its bottom right one, puts
+/// the moving point on the crease instead, where it crossed the fold line: the folded cloth
+/// has a corner there, the fold edge's, and a step taking two points of that affordance
+/// (the right corners, to fold right onto left next) needs two points apart.
+fn fold_points(
+    points: &[(&'static str, [f64; 2])],
+    reflections: &[Reflection],
+    stacked: f64,
+) -> Vec<(&'static str, [f64; 2])> {
+    let mut out = points.to_vec();
+    for r in reflections {
+        let before = out.clone();
+        let moved: Vec<bool> = before.iter().map(|(_, p)| r.side(*p) > 0.0).collect();
+        for (q, (_, p)) in out.iter_mut().zip(&before) {
+            q.1 = r.apply(*p);
+        }
+        if r.shift.is_some() {
+            continue;
+        }
+        let after = out.clone();
+        for (i, (a, p)) in before.iter().enumerate() {
+            let lands_on_one_that_stays = moved[i]
+                && after.iter().zip(&moved).enumerate().any(|(j, ((b, q), m))| {
+                    j != i && b == a && !m && (q[0] - after[i].1[0]).hypot(q[1] - after[i].1[1]) < stacked
+                });
+            if lands_on_one_that_stays {
+                let d = r.side(*p);
+                out[i].1 = [p[0] - d * r.normal[0], p[1] - d * r.normal[1]];
+            }
+        }
+    }
+    out
 }
 
 /// The centres of the cells of an n x n grid over `region` that `covers`.
@@ -184,11 +224,9 @@ impl CategoryModel {
         // moves in from it, onto the layers: fingers closing on the crease itself close on
         // the outline's edge.
         let inset = CREASE_INSET * w.max(h);
-        let points = t
-            .points
-            .iter()
-            .map(|&(a, p)| {
-                let mut q = reflections.iter().fold(p, |p, r| r.apply(p));
+        let points = fold_points(&t.points, &reflections, STACKED * w.max(h))
+            .into_iter()
+            .map(|(a, mut q)| {
                 // A carry makes no crease.
                 for r in reflections.iter().filter(|r| r.shift.is_none()) {
                     let d = r.side(q);

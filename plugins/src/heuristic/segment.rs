@@ -280,6 +280,19 @@ pub fn segment_closing(frame: &Frame, scales: &[i32]) -> opencv::Result<Option<S
     Ok(Some(Segmentation { width: w, height: h, mask, contours, area, holes, used_depth }))
 }
 
+/// The sides of the object's smallest enclosing rotated rectangle (OpenCV `minAreaRect` over
+/// its outer contours), as two unit image directions at right angles: an object laid turned
+/// on the table has its sides, and is folded across them, at that turn. `None` for fewer than
+/// three contour points.
+pub fn object_sides(seg: &Segmentation) -> opencv::Result<Option<[[f64; 2]; 2]>> {
+    let pts: Vector<core::Point2f> = seg.contours.iter().flatten().map(|p| core::Point2f::new(p[0], p[1])).collect();
+    if pts.len() < 3 {
+        return Ok(None);
+    }
+    let a = f64::from(imgproc::min_area_rect(&pts)?.angle).to_radians();
+    Ok(Some([[a.cos(), a.sin()], [-a.sin(), a.cos()]]))
+}
+
 /// ORB keypoints of the grey photo that lie within `band` pixels of the object's contour.
 pub fn edge_keypoints(frame: &Frame, seg: &Segmentation, band: f32) -> opencv::Result<Vec<[f32; 2]>> {
     let grey = image::imageops::grayscale(&frame.rgb);

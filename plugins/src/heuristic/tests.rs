@@ -241,6 +241,79 @@ fn a_towel_folded_in_half_is_fitted_as_folded_and_its_corners_found() {
 }
 
 #[test]
+fn a_fold_that_lays_a_corner_on_its_neighbour_grounds_the_fold_edge_corner_in_its_place() {
+    use agdo_core::score::Moving;
+    // Folded top onto bottom, a curtain's (or long pants') two right points lie on each other;
+    // the next fold, right onto left, takes the fold edge's right corner and the bottom one.
+    let folds = [fold("horizontal_centre", Moving::Top)];
+    for category in ["curtains", "pants"] {
+        let (frame, to_px) = folded_view(category, &folds);
+        let t = agdo_core::synth::templates::nominal(category).unwrap();
+        let b = t.bounds();
+        let crease = to_px([0.0, 0.5 * (b[1] + b[3])])[1];
+        let bottom = to_px([0.0, b[3]])[1];
+        let p = plugin(Some(category));
+        let analysis = p.analyse_expecting(&frame, &folds, 0.99).unwrap();
+        assert!(analysis.fit.as_ref().unwrap().confidence > 0.6, "{category}: {:?}", analysis.fit);
+        for affordance in ["pick", "place"] {
+            let mut rows: Vec<f64> =
+                analysis.landmarks.iter().filter(|(a, _)| *a == affordance).map(|(_, q)| q[1]).collect();
+            rows.sort_by(f64::total_cmp);
+            assert_eq!(rows.len(), 2, "{category} {affordance}: {rows:?}");
+            let half = bottom - crease;
+            // One just below the crease (moved in from it onto the layers), one near the bottom.
+            assert!(
+                rows[0] > crease && rows[0] < crease + 0.3 * half,
+                "{category} {affordance}: {rows:?}, crease {crease}"
+            );
+            assert!(rows[1] > bottom - 0.3 * half, "{category} {affordance}: {rows:?}, bottom {bottom}");
+        }
+    }
+    // The flat fold lays no point on another one: the towel's right corners go onto the left
+    // ones, which are other points, and stay two.
+    let (frame, _) = folded_view("towel", &[fold("vertical_centre", Moving::Right)]);
+    let analysis = plugin(Some("towel")).analyse_expecting(&frame, &[fold("vertical_centre", Moving::Right)], 0.99);
+    let picks: Vec<[f64; 2]> =
+        analysis.unwrap().landmarks.iter().filter(|(a, _)| *a == "pick").map(|(_, q)| *q).collect();
+    assert_eq!(picks.len(), 2);
+    assert!((picks[0][1] - picks[1][1]).abs() > 60.0, "{picks:?}");
+}
+
+#[test]
+fn the_sides_of_an_object_laid_turned_are_found_at_its_turn() {
+    // A 0.6 x 0.4 sheet seen 200 x 130 px, turned 10 degrees, its outline every pixel.
+    let turn = 10f64.to_radians();
+    let (c, s) = (turn.cos(), turn.sin());
+    let corners = [[-100.0, -65.0], [100.0, -65.0], [100.0, 65.0], [-100.0, 65.0]];
+    let mut outline = Vec::new();
+    for k in 0..4 {
+        let (a, b): ([f64; 2], [f64; 2]) = (corners[k], corners[(k + 1) % 4]);
+        for i in 0..200 {
+            let t = f64::from(i) / 200.0;
+            let p = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
+            outline.push([(320.0 + c * p[0] - s * p[1]) as f32, (240.0 + s * p[0] + c * p[1]) as f32]);
+        }
+    }
+    let seg = segment::Segmentation {
+        width: 640,
+        height: 480,
+        mask: vec![0; 640 * 480],
+        contours: vec![outline],
+        area: 0.0,
+        holes: vec![0; 640 * 480],
+        used_depth: false,
+    };
+    let sides = segment::object_sides(&seg).unwrap().unwrap();
+    // One side runs along the long edge and one along the short one, whatever their order.
+    let along = |d: [f64; 2]| sides.iter().map(|s| (s[0] * d[0] + s[1] * d[1]).abs()).fold(0.0, f64::max);
+    assert!(along([c, s]) > 0.9995 && along([-s, c]) > 0.9995, "{sides:?}");
+    assert!((sides[0][0] * sides[1][0] + sides[0][1] * sides[1][1]).abs() < 1e-6, "{sides:?}");
+    // Too few points: nothing.
+    let bare = segment::Segmentation { contours: vec![vec![[0.0, 0.0], [1.0, 1.0]]], ..seg };
+    assert!(segment::object_sides(&bare).unwrap().is_none());
+}
+
+#[test]
 fn socks_carried_onto_their_pair_are_fitted_as_one_sock_and_their_toes_found_together() {
     use agdo_core::score::Moving;
     let carry = [FoldSpec { carry: true, ..fold("vertical_centre", Moving::Right) }];
