@@ -53,10 +53,6 @@ const DRAG_INSETS: [f64; 3] = [0.02, 0.08, 0.15];
 /// arms cannot move to that lies so near is drawn away from the arms, not towards them,
 /// until the object's near edge lies this far out from the bases.
 const NEAR_BASE: f64 = 0.3;
-/// The most an object is laid turned from the image's axes (radians): beyond it, the sides
-/// of the rectangle round an object that is no rectangle (a pair of socks) say nothing of how
-/// it lies.
-const LAID_TURN_MAX: f64 = 20.0 * PI / 180.0;
 /// Within this distance of an arm's base (m), a grasp is not taken for a fold across the
 /// table that would lay it there. The place is grounded anew once the cloth is held, up to
 /// several centimetres nearer the base than the mirror the grasp is checked against, and
@@ -108,6 +104,12 @@ fn loop_strand(cloth: &[[f64; 2]], holes: &[[f64; 2]], grasp: [f64; 2]) -> Optio
     Some((cy - grasp[1]).atan2(cx - grasp[0]) + std::f64::consts::FRAC_PI_2)
 }
 
+/// How far the table point `p` (world) lies from `arm`'s base, across the table.
+fn from_base(calibration: &Calibration, arm: Arm, p: [f64; 2]) -> f64 {
+    let b = calibration.world_from_base.get(arm).translation.vector;
+    (p[0] - b.x).hypot(p[1] - b.y)
+}
+
 /// How far a drag recovery draws the object away from the arms, when it does so rather than
 /// drag it towards them: no candidate lay out of reach (every violation is of a motion),
 /// every candidate an arm could not move to lies beside the base of such an arm (within
@@ -120,12 +122,8 @@ fn drags_away(
     near_edge: f64,
 ) -> Option<f64> {
     let beside_base = |c: &grasp::CandidateRecord| {
-        c.point_world.is_some_and(|p| {
-            c.unreachable.keys().any(|a| {
-                let b = calibration.world_from_base.get(*a).translation.vector;
-                (p[0] - b.x).hypot(p[1] - b.y) < NEAR_BASE
-            })
-        })
+        c.point_world
+            .is_some_and(|p| c.unreachable.keys().any(|a| from_base(calibration, *a, [p[0], p[1]]) < NEAR_BASE))
     };
     let bases_x = [Arm::Left, Arm::Right].map(|a| calibration.world_from_base.get(a).translation.vector.x);
     let short = NEAR_BASE - (near_edge - bases_x[0].max(bases_x[1]));
@@ -607,14 +605,15 @@ impl<'a> OrganizeExecutor<'a> {
             Side::Center => return None,
         };
         // The object's own side nearest that direction, where it lies turned by no more than
-        // objects are laid out (a turned curtain is folded across its own middle).
+        // objects are laid out (a turned curtain is folded across its own middle; beyond that,
+        // the rectangle round an object that is none, a pair of socks, says nothing of it).
         let (intrinsics, seg) = Self::segmented(ctx.frame)?;
         let sides = agdo_plugins::heuristic::segment::object_sides(&seg).ok().flatten();
         let (du, dv) = sides
             .into_iter()
             .flatten()
             .map(|s| if s[0] * du + s[1] * dv < 0.0 { [-s[0], -s[1]] } else { s })
-            .find(|s| s[0] * du + s[1] * dv > LAID_TURN_MAX.cos())
+            .find(|s| s[0] * du + s[1] * dv > f64::from(agdo_plugins::heuristic::fit::MAX_ANGLE_DEG).to_radians().cos())
             .map_or((du, dv), |s| (s[0], s[1]));
         let (cu, cv) = (intrinsics.ppx, intrinsics.ppy);
         let (a, b) = (self.on_table(intrinsics, cu, cv)?, self.on_table(intrinsics, cu + 100.0 * du, cv + 100.0 * dv)?);
@@ -1332,10 +1331,9 @@ fn check_stages(envelope: &SafetyEnvelope, stages: Vec<Stage>, link: Option<&Rob
 /// from the bases) of the cloth taken at `from` would lay it at `target`, where that is within
 /// [`NEAR_BASE_ACROSS`]; `None` for a fold along the table or one laid farther out.
 fn laid_across_beside_base(calibration: &Calibration, arm: Arm, from: [f64; 3], target: [f64; 3]) -> Option<f64> {
-    let base = calibration.world_from_base.get(arm).translation.vector;
-    let from_base = (target[0] - base.x).hypot(target[1] - base.y);
+    let d = from_base(calibration, arm, [target[0], target[1]]);
     let across = (target[1] - from[1]).abs() > (target[0] - from[0]).abs();
-    (across && from_base < NEAR_BASE_ACROSS).then_some(from_base)
+    (across && d < NEAR_BASE_ACROSS).then_some(d)
 }
 
 /// The wrist turns and fold motions a step may use: a grasp may turn the hand by half a turn

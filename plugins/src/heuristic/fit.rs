@@ -24,8 +24,9 @@ const CREASE_INSET: f64 = 0.06;
 /// to a point of the same affordance that the fold left in place before the two count as
 /// one: the pair of corners a second fold takes then collapses into one.
 const STACKED: f64 = 0.1;
-/// Orientation search range (degrees either side of upright) and step.
-const MAX_ANGLE_DEG: i32 = 20;
+/// Orientation search range (degrees either side of upright, as objects are laid out for
+/// organizing), searched by the degree.
+pub const MAX_ANGLE_DEG: i32 = 20;
 /// Half side of the window (normalised units) in which a point's part is matched locally.
 const LOCAL_WINDOW: f64 = 0.15;
 /// Samples per side of that window.
@@ -102,25 +103,27 @@ fn fold_points(
 ) -> Vec<(&'static str, [f64; 2])> {
     let mut out = points.to_vec();
     for r in reflections {
-        let before = out.clone();
-        let moved: Vec<bool> = before.iter().map(|(_, p)| r.side(*p) > 0.0).collect();
-        for (q, (_, p)) in out.iter_mut().zip(&before) {
-            q.1 = r.apply(*p);
-        }
-        if r.shift.is_some() {
-            continue;
-        }
-        let after = out.clone();
-        for (i, (a, p)) in before.iter().enumerate() {
-            let lands_on_one_that_stays = moved[i]
-                && after.iter().zip(&moved).enumerate().any(|(j, ((b, q), m))| {
-                    j != i && b == a && !m && (q[0] - after[i].1[0]).hypot(q[1] - after[i].1[1]) < stacked
-                });
-            if lands_on_one_that_stays {
-                let d = r.side(*p);
-                out[i].1 = [p[0] - d * r.normal[0], p[1] - d * r.normal[1]];
-            }
-        }
+        let moved: Vec<bool> = out.iter().map(|(_, p)| r.side(*p) > 0.0).collect();
+        let after: Vec<_> = out.iter().map(|&(a, p)| (a, r.apply(p))).collect();
+        out = out
+            .iter()
+            .zip(&after)
+            .enumerate()
+            .map(|(i, (&(a, p), &(_, q)))| {
+                let lands_on_one_that_stays = r.shift.is_none()
+                    && moved[i]
+                    && after
+                        .iter()
+                        .zip(&moved)
+                        .any(|(&(b, o), m)| b == a && !m && (o[0] - q[0]).hypot(o[1] - q[1]) < stacked);
+                if lands_on_one_that_stays {
+                    let d = r.side(p);
+                    (a, [p[0] - d * r.normal[0], p[1] - d * r.normal[1]])
+                } else {
+                    (a, q)
+                }
+            })
+            .collect();
     }
     out
 }
