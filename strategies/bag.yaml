@@ -9,7 +9,7 @@ plans:
       - { id: grasp_strap, prompt: grasp_strap, arms: either, regions: 1, action: grasp, retries: 1 }
       - { id: hang_bag, prompt: hang, arms: either, regions: 1, action: hang, continues: grasp_strap }
     goal:
-      description: Hung on a hook by its strap.
+      description: Hung off the table, on a hook by its strap (or over the rail where no loop was taken).
       success: { lifted_min: 0.5 }
   - id: pick_place
     steps:

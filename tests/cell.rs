@@ -11,8 +11,14 @@ use std::path::Path;
 
 /// A flat, nominal towel (no wrinkles): its cloth lies one layer thick on the table.
 fn towel(dir: &Path, mass_factor: f64) -> scene::WorldScene {
+    nominal("towel", dir, mass_factor)
+}
+
+/// The nominal object of `category` (seed 1, nothing randomised), its cloth `mass_factor`
+/// times as heavy, written to `dir`.
+fn nominal(category: &str, dir: &Path, mass_factor: f64) -> scene::WorldScene {
     let built = scene::build(
-        "towel",
+        category,
         &CellLayout::default(),
         WorldKeys::new("agdo", "probe"),
         SceneOptions { seed: 1, randomise: false, scale: None },
@@ -136,6 +142,66 @@ fn a_small_pinch_on_heavy_cloth_slips_and_a_firm_one_holds() {
     assert!(firm.slips.is_empty(), "a 70 N pinch slipped: {:?}", firm.slips);
     assert!(firm.held["right"] >= 1);
     assert!(firm.end_vertices.iter().any(|v| v[2] > s.table_z + 0.1), "the towel hangs from the firm pinch");
+}
+
+/// Where the hat is taken on its brim's left side (its template's `grasp_hat` point there).
+fn hat_grasp(s: &scene::WorldScene) -> [f64; 2] {
+    let (_, p) = s
+        .object
+        .points
+        .iter()
+        .find(|(name, p)| name == "grasp_hat" && p[1] > s.object.centre[1])
+        .expect("a grasp_hat point on the left");
+    *p
+}
+
+/// Take the hat at `hat_grasp`, carry it over the left rail and down the far side until the
+/// hand is `down` below the height at which it crossed the bar, and let go; then wait.
+fn drape_hat(dir: &Path, s: &scene::WorldScene, down: f64) -> ProbeResult {
+    let rail = s.rails.iter().find(|r| r.y > 0.0).expect("a rail on the left");
+    let grasp = hat_grasp(s);
+    let (over, beside) = (rail.z + rail.radius + 0.03, rail.y + rail.radius + 0.04);
+    let x = rail.x + rail.length / 4.0;
+    run(
+        dir,
+        json!([
+            {"op": "hand", "arm": "left", "pos": [grasp[0], grasp[1], s.table_z + 0.1], "yaw": 0.0, "width": 0.08},
+            {"op": "descend", "arm": "left", "xy": grasp},
+            {"op": "catch", "arm": "left"},
+            {"op": "move", "arm": "left", "to": [grasp[0], grasp[1], 0.5], "speed": 0.2},
+            {"op": "move", "arm": "left", "to": [x, rail.y - 0.06, 0.5], "speed": 0.2},
+            {"op": "move", "arm": "left", "to": [x, rail.y - 0.06, over], "speed": 0.2},
+            {"op": "move", "arm": "left", "to": [x, beside, over], "speed": 0.2},
+            {"op": "move", "arm": "left", "to": [x, beside, over - down], "speed": 0.2},
+            {"op": "open", "arm": "left", "max_s": 0.5},
+            {"op": "wait", "s": 4.0},
+        ]),
+    )
+}
+
+#[test]
+fn cloth_draped_over_a_rail_stays_while_its_friction_holds_and_slides_off_one_side() {
+    // MuJoCo's soft contacts let draped cloth creep off a bar under any imbalance; the
+    // world holds it by static friction up to the capstan ratio, as a real rail does.
+    let dir = tempfile::tempdir().unwrap();
+    let s = nominal("hat", dir.path(), 1.0);
+    let lifted = |r: &ProbeResult| {
+        r.end_vertices.iter().filter(|v| v[2] > s.table_z + 0.03).count() as f64 / r.end_vertices.len() as f64
+    };
+    // Down the far side by half the length that hangs from the hand, as the drape of `hang`
+    // goes: a third of the hat hangs on the far side, within what the rail's friction holds
+    // (a heavier side up to 3.5 times the lighter).
+    let grasp = hat_grasp(&s);
+    let hanging = s.cloth.vertices.iter().map(|v| (v[0] - grasp[0]).hypot(v[1] - grasp[1])).fold(0.0, f64::max);
+    let hung = drape_hat(dir.path(), &s, hanging / 2.0);
+    assert_eq!(hung.held["left"], 0);
+    assert!(lifted(&hung) > 0.95, "the hat fell off the rail: {:.2} of it off the table", lifted(&hung));
+    let top = hung.end_vertices.iter().map(|v| v[2]).fold(f64::NEG_INFINITY, f64::max);
+    assert!(top > s.rails[0].z, "the hat does not lie over the rail (its top at {top:.3} m)");
+    // Let go just beyond the bar: nearly all of it hangs on the near side and pulls the rest
+    // over the bar, as it would on a real one.
+    let dropped = drape_hat(dir.path(), &s, 0.02);
+    assert!(lifted(&dropped) < 0.5, "cloth hanging on one side stayed on the rail: {:.2} lifted", lifted(&dropped));
 }
 
 #[test]

@@ -23,6 +23,11 @@ cloth: `surface_under` is the highest surface under either fingertip, which the 
 hands to its arms so that their force guards fire where the fingertips land. The fingers do not
 push the cloth aside (kinematic fingers pressing into a flex make it diverge).
 
+Cloth lying over a rail, while no hand holds it, is pinned there as long as static friction
+would hold it on a real bar (the capstan ratio of `BAR_FRICTION` over a half turn between the
+weights hanging on the two sides); MuJoCo's soft contacts alone let it creep off under any
+imbalance. Cloth hanging on one side only, or too unevenly, slides off as MuJoCo moves it.
+
 Each caught vertex is held by a `connect` constraint to the hand at the offset it had when
 caught, as long as the grip's friction holds it: the fingers squeeze with the grasp's force
 (at most the hand's 70 N continuous), shared by the caught vertices, and two pad faces hold
@@ -72,6 +77,17 @@ REST_WINDOW_S = 1.0
 # The pull on a held vertex is averaged over this long before it is compared with what the
 # grip's friction holds: a real pinch slips over milliseconds, not on one solver step's spike.
 SLIP_AVERAGE_S = 0.02
+# Cloth on a rail is held there by static friction, which MuJoCo's soft contacts lack: under
+# any imbalance they let draped cloth creep over the bar (a hat hung 36 to 64 slid off a
+# 2.4 cm rail in half a second, one hung 47 to 53 within seconds, whatever the contact's
+# friction, stiffness or impedance), where real cloth holds up to the capstan ratio. So while
+# no hand holds the cloth, the cloth lying over a rail is pinned where it lies as long as the
+# heavier of the two sides hanging from the bar weighs at most e^(BAR_FRICTION * pi) times the
+# lighter (a half turn over the bar's top); past that, and for cloth hanging on one side only,
+# the pins let go and the cloth slides as MuJoCo moves it. The coefficient is that of cotton
+# on a painted or steel rail, below the cloth's contact friction in the world (0.8): a real
+# rail holds no less.
+BAR_FRICTION = 0.4
 # The hand models the world knows.
 HAND_MODELS = ("franka_hand",)
 
@@ -192,6 +208,7 @@ class ClothWorld:
         self.slots = {arm: [eq(f"{arm}_hold_{k}") for k in range(held)] for arm in ARMS}
         self.tuck_slots = [eq(f"tuck_{k}") for k in range(len(scene["cloth"]["tucked"]))]
         self.tucked = list(scene["cloth"]["tucked"])
+        self._bar_setup(eq)
         self.grippers = {arm: Gripper(arm, scene[f"{arm}_base"], self.now) for arm in ARMS}
         for arm in ARMS:
             # Out of the way until the arm reports where it is.
@@ -528,6 +545,73 @@ class ClothWorld:
             self.slips.append({"arm": g.arm, "t": round(self.sim_time, 4), "slipped": int(slipping.sum()),
                                "held": len(keep), "pull_n": round(log_pull, 3), "capacity_n": round(cap, 3)})
 
+    def _bar_setup(self, eq):
+        """The rails and the slots their static friction holds cloth vertices by."""
+        self.rails = list(self.scene.get("rails", []))
+        self.bar_slots = [eq(f"bar_hold_{k}") for k in range(scene_mod.BAR_SLOTS)] if self.rails else []
+        self.bar_held: list[int] = []  # the vertices pinned, slot by slot
+        self.bar_slips = 0  # how often the cloth on a rail began to slide
+
+    def _bar_hold(self):
+        """Static friction on the rails (see `BAR_FRICTION`): while no hand holds the cloth,
+        the cloth lying over a rail is pinned there as long as the weights hanging on its two
+        sides keep within the capstan ratio; past it, the cloth slides as MuJoCo moves it."""
+        if not self.bar_slots:
+            return
+        if any(g.held for g in self.grippers.values()):
+            if self.bar_held:
+                self._bar_pin([])
+            return
+        verts = self.data.xpos[self.vbody]
+        thickness = self.scene["cloth"]["material"]["thickness"]
+        spacing = self.scene["cloth"]["material"]["spacing"]
+        hanging = verts[:, 2] > self.scene["table_z"] + 2 * thickness + 0.005
+        keep: list[int] = []
+        for r in self.rails:
+            dy, dz = verts[:, 1] - r["y"], verts[:, 2] - r["z"]
+            between = np.abs(verts[:, 0] - r["x"]) <= r["length"] / 2
+            # The cloth on the bar: vertices within half a mesh spacing of its surface (where the
+            # cloth's edges cross the bar as chords, the vertices stand off it).
+            on = between & (np.hypot(dy, dz) <= r["radius"] + thickness + spacing / 2)
+            if not on.any():
+                continue
+            near = hanging & (dz < 0) & (dy < -r["radius"])
+            far = hanging & (dz < 0) & (dy > r["radius"])
+            light, heavy = sorted((int(near.sum()), int(far.sum())))
+            # Capstan: over the bar's top (a half turn) the heavier side is held while it
+            # weighs at most e^(mu * pi) times the lighter (the flex's vertices weigh the
+            # same, so counts are weights); cloth that hangs on one side only slides off.
+            if heavy == 0 or heavy <= light * math.exp(BAR_FRICTION * math.pi):
+                pinned = set(self.bar_held)
+                ids = [int(v) for v in np.nonzero(on)[0]]
+                # Cloth already pinned stays pinned where it is; what lies on the bar anew
+                # joins it.
+                keep.extend([v for v in ids if v in pinned] + [v for v in ids if v not in pinned])
+            elif any(v in self.bar_held for v in np.nonzero(on)[0]):
+                self.bar_slips += 1
+        keep = keep[: len(self.bar_slots)]
+        if keep != self.bar_held:
+            self._bar_pin(keep)
+
+    def _bar_pin(self, keep: list[int]):
+        """Pin `keep` where they lie now, slot by slot (those pinned before stay where they
+        were pinned)."""
+        m, d = self.model, self.data
+        before = {v: m.eq_data[slot, 0:3].copy() for v, slot in zip(self.bar_held, self.bar_slots)}
+        for k, slot in enumerate(self.bar_slots):
+            if k < len(keep):
+                v = keep[k]
+                if k < len(self.bar_held) and self.bar_held[k] == v and d.eq_active[slot]:
+                    continue
+                anchor = before[v] if v in before else d.xpos[self.vbody[v]].copy()
+                m.eq_obj2id[slot] = self.vbody[v]
+                m.eq_data[slot, :6] = 0.0
+                m.eq_data[slot, 0:3] = anchor
+                d.eq_active[slot] = 1
+            else:
+                d.eq_active[slot] = 0
+        self.bar_held = list(keep)
+
     def _rehold(self, g: Gripper, keep: list[int]):
         """Hold only `keep` of a gripper's vertices, in its first slots, at their offsets now."""
         m, d = self.model, self.data
@@ -582,6 +666,7 @@ class ClothWorld:
                 self._untuck()
                 mujoco.mj_step(m, d)
                 self._slip()
+                self._bar_hold()
                 self.sim_time += self.dt
                 self.steps += 1
                 limit = self.settle_speed * (HELD_SETTLE_FACTOR if self.holding() else 1.0)

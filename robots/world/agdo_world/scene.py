@@ -8,7 +8,8 @@ collides with), the room's key light (casting shadows, placed per seed) and a di
 camera with the calibration's intrinsics, and per arm a kinematic Franka Hand (mocap bodies:
 the hand and its two fingers with the fingertip pads' real extent; see `physics.py` for how
 they meet the table and the cloth) with inactive `connect` slots that hold cloth vertices
-while the gripper is closed on them."""
+while the gripper is closed on them, and slots that pin cloth lying over a rail while the
+rail's static friction holds it (see `physics.py`)."""
 
 from __future__ import annotations
 
@@ -20,6 +21,8 @@ SCHEMA = "agdo.world-scene/1"
 ARMS = ("left", "right")
 # Tucked vertices of a tissue are held by slots of their own.
 CLOTH = "cloth"
+# How many cloth vertices a rail's static friction can hold at once.
+BAR_SLOTS = 64
 
 
 def load(path: str) -> dict:
@@ -145,6 +148,10 @@ def build_xml(scene: dict) -> str:
     for arm in ARMS:
         for k in range(held):
             slots.append(f'<connect name="{arm}_hold_{k}" body1="{arm}_hand" body2="{CLOTH}_0" anchor="0 0 0" active="false"/>')
+    # Cloth at rest on a rail is held there by slots of its own while the rail's friction
+    # holds it (static friction, see `physics.py`).
+    for k in range(BAR_SLOTS if scene.get("rails") else 0):
+        slots.append(f'<connect name="bar_hold_{k}" body1="world" body2="{CLOTH}_0" anchor="0 0 0" active="false"/>')
     for k, v in enumerate(cloth["tucked"]):
         slots.append(f'<connect name="tuck_{k}" body1="world" body2="{CLOTH}_{v}" anchor="{_f(cloth["vertices"][v])}" active="true"/>')
     return f"""<mujoco model="agdo cell: {scene['category']}">
