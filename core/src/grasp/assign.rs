@@ -26,8 +26,11 @@ const ELASTIC_PRICE: f64 = 1000.0;
 const UNREACHABLE_MOTION: f64 = 10.0;
 /// Cost offset per position in pair order, to break ties (left arm and lower index first).
 const TIE_BREAK: f64 = 1e-5;
-/// How far from 0 or 1 a value may be and still count as integral.
-const INTEGRAL_TOLERANCE: f64 = 1e-3;
+/// How far from 0 or 1 a value may be and still count as integral. The program's vertices are
+/// assignments (0 or 1 everywhere); where two of them cost within the tie break of each other,
+/// the interior-point solver stops a few thousandths short of the one it approaches (0.996
+/// seen), which is still the assignment it chose.
+const INTEGRAL_TOLERANCE: f64 = 0.02;
 
 /// One arm-candidate pair of the program.
 #[derive(Debug, Clone, PartialEq)]
@@ -107,6 +110,12 @@ pub(crate) fn pairs(problem: &AssignProblem) -> Vec<Pair> {
     out
 }
 
+/// Whether every value of an assignment program's solution is 0 or 1, within
+/// [`INTEGRAL_TOLERANCE`].
+pub(super) fn integral(x: &[f64]) -> bool {
+    x.iter().all(|&v| v.abs() < INTEGRAL_TOLERANCE || (v - 1.0).abs() < INTEGRAL_TOLERANCE)
+}
+
 /// Solve the assignment program (strict: out-of-reach pairs fixed to 0; elastic: charged).
 pub(crate) fn solve_assignment(problem: &AssignProblem, elastic: bool) -> (LpOutcome, SolverReport) {
     let pairs = pairs(problem);
@@ -148,7 +157,7 @@ pub(crate) fn solve_assignment(problem: &AssignProblem, elastic: bool) -> (LpOut
     if !solution.solved() {
         return (LpOutcome::Failed, report);
     }
-    let integral = solution.x.iter().all(|&v| v.abs() < INTEGRAL_TOLERANCE || (v - 1.0).abs() < INTEGRAL_TOLERANCE);
+    let integral = integral(&solution.x);
     let chosen: Vec<Pair> = pairs.iter().zip(&solution.x).filter(|(_, v)| **v > 0.5).map(|(p, _)| p.clone()).collect();
     let expected = if problem.step.arms == Arms::Both { 2 } else { 1 };
     let integral = integral && chosen.len() == expected;

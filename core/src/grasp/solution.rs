@@ -107,9 +107,33 @@ impl AssignSolution {
         self.status == AssignStatus::Solved
     }
 
-    /// The violations as one line for a record or an error message.
+    /// The violations as one line for a record or an error message; where the solver failed
+    /// without any, which program failed and how.
     pub fn explanation(&self) -> String {
+        if self.violations.is_empty() && self.status == AssignStatus::SolverFailed {
+            return self.solver_failure();
+        }
         self.violations.iter().map(|v| v.message.as_str()).collect::<Vec<_>>().join("; ")
+    }
+
+    fn solver_failure(&self) -> String {
+        let s = &self.solver;
+        let programs = [
+            ("assignment", &s.lp),
+            ("elastic assignment", &s.elastic_lp),
+            ("refinement", &s.socp),
+            ("elastic refinement", &s.elastic_socp),
+        ];
+        for (name, report) in programs {
+            let Some(r) = report else { continue };
+            if r.integral == Some(false) {
+                return format!("the {name} program's solution lies between assignments (not 0 or 1)");
+            }
+            if r.status != "Solved" {
+                return format!("the {name} program was not solved (Clarabel: {})", r.status);
+            }
+        }
+        "the solver failed".into()
     }
 }
 

@@ -333,3 +333,40 @@ fn regions_one_behind_the_other_on_one_side_are_not_a_crossing() {
         assert!(side >= -1e-6, "crossing accepted: {s:#?}");
     }
 }
+
+#[test]
+fn a_solution_a_few_thousandths_short_of_an_assignment_is_that_assignment() {
+    // Two assignments costing within the tie break of each other: Clarabel stopped there.
+    assert!(super::assign::integral(&[0.995_886, 0.004_114, 0.004_114, 0.995_886]));
+    assert!(!super::assign::integral(&[0.5, 0.5, 0.5, 0.5]));
+    assert!(!super::assign::integral(&[0.9, 0.1, 0.1, 0.9]));
+}
+
+#[test]
+fn a_failed_solver_says_which_program_failed_and_how() {
+    use super::solution::{AssignSolution, AssignTimings, SolverReport, SolverReports};
+    let report =
+        |status: &str, integral| SolverReport { status: status.into(), iterations: 9, objective: 0.0, integral };
+    let failed = |solver| AssignSolution {
+        step: "grasp".into(),
+        status: AssignStatus::SolverFailed,
+        assignment: Default::default(),
+        cost: None,
+        violations: Vec::new(),
+        closest: Default::default(),
+        solver,
+        timings_ms: AssignTimings::default(),
+    };
+    let between = failed(SolverReports { lp: Some(report("Solved", Some(false))), ..Default::default() });
+    assert!(
+        between.explanation().contains("assignment program's solution lies between assignments"),
+        "{}",
+        between.explanation()
+    );
+    let stopped = failed(SolverReports {
+        lp: Some(report("Solved", Some(true))),
+        socp: Some(report("MaxIterations", None)),
+        ..Default::default()
+    });
+    assert_eq!(stopped.explanation(), "the refinement program was not solved (Clarabel: MaxIterations)");
+}
