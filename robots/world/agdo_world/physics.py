@@ -546,11 +546,18 @@ class ClothWorld:
                                "held": len(keep), "pull_n": round(log_pull, 3), "capacity_n": round(cap, 3)})
 
     def _bar_setup(self, eq):
-        """The rails and the slots their static friction holds cloth vertices by."""
+        """The rails, the slots their static friction holds cloth vertices by, how near a
+        rail's axis cloth lies on it, and the height below which no cloth reaches a rail."""
         self.rails = list(self.scene.get("rails", []))
         self.bar_slots = [eq(f"bar_hold_{k}") for k in range(scene_mod.BAR_SLOTS)] if self.rails else []
         self.bar_held: list[int] = []  # the vertices pinned, slot by slot
-        self.bar_slips = 0  # how often the cloth on a rail began to slide
+        mat = self.scene["cloth"]["material"]
+        # The cloth on the bar: vertices within half a mesh spacing of its surface (where the
+        # cloth's edges cross the bar as chords, the vertices stand off it).
+        self.bar_touch = [r["radius"] + mat["thickness"] + mat["spacing"] / 2 for r in self.rails]
+        self.bar_below = min((r["z"] - t for r, t in zip(self.rails, self.bar_touch)), default=math.inf)
+        # Cloth lying on the table hangs from nothing.
+        self.hanging_above = self.scene["table_z"] + 2 * mat["thickness"] + 0.005
 
     def _bar_hold(self):
         """Static friction on the rails (see `BAR_FRICTION`): while no hand holds the cloth,
@@ -563,16 +570,16 @@ class ClothWorld:
                 self._bar_pin([])
             return
         verts = self.data.xpos[self.vbody]
-        thickness = self.scene["cloth"]["material"]["thickness"]
-        spacing = self.scene["cloth"]["material"]["spacing"]
-        hanging = verts[:, 2] > self.scene["table_z"] + 2 * thickness + 0.005
+        # Nothing pinned and all of the cloth below the rails (as it lies on the table in every
+        # step but a hang's): nothing to do.
+        if not self.bar_held and verts[:, 2].max() < self.bar_below:
+            return
+        hanging = verts[:, 2] > self.hanging_above
         keep: list[int] = []
-        for r in self.rails:
+        for r, touch in zip(self.rails, self.bar_touch):
             dy, dz = verts[:, 1] - r["y"], verts[:, 2] - r["z"]
             between = np.abs(verts[:, 0] - r["x"]) <= r["length"] / 2
-            # The cloth on the bar: vertices within half a mesh spacing of its surface (where the
-            # cloth's edges cross the bar as chords, the vertices stand off it).
-            on = between & (np.hypot(dy, dz) <= r["radius"] + thickness + spacing / 2)
+            on = between & (np.hypot(dy, dz) <= touch)
             if not on.any():
                 continue
             near = hanging & (dz < 0) & (dy < -r["radius"])
@@ -587,8 +594,6 @@ class ClothWorld:
                 # Cloth already pinned stays pinned where it is; what lies on the bar anew
                 # joins it.
                 keep.extend([v for v in ids if v in pinned] + [v for v in ids if v not in pinned])
-            elif any(v in self.bar_held for v in np.nonzero(on)[0]):
-                self.bar_slips += 1
         keep = keep[: len(self.bar_slots)]
         if keep != self.bar_held:
             self._bar_pin(keep)
