@@ -11,14 +11,28 @@ use agdo_core::{Frame, GroundingPlugin};
 use serde_json::Value;
 
 fn replay(category: &str, script: &str) -> (RunSummary, Vec<Value>) {
+    replay_from(StrategySource::Embedded, category, script)
+}
+
+/// The same with the strategies of `source`.
+fn replay_from(source: StrategySource, category: &str, script: &str) -> (RunSummary, Vec<Value>) {
     let plugin = ScriptedPlugin::from_file(&repo(&format!("tests/scripts/{script}.yaml"))).unwrap();
-    run_with(&plugin, category, 64)
+    run_from(&source, &plugin, category, 64)
 }
 
 /// The embedded strategy of `category` grounded by `plugin` on a still black frame of `side`
 /// pixels, nothing executed.
 fn run_with(plugin: &dyn GroundingPlugin, category: &str, side: u32) -> (RunSummary, Vec<Value>) {
-    let strategy = StrategySource::Embedded.load(category).unwrap();
+    run_from(&StrategySource::Embedded, plugin, category, side)
+}
+
+fn run_from(
+    source: &StrategySource,
+    plugin: &dyn GroundingPlugin,
+    category: &str,
+    side: u32,
+) -> (RunSummary, Vec<Value>) {
+    let strategy = source.load(category).unwrap();
     let mut frames = StaticFrames::new(Frame::rgb_only(0, image::RgbImage::new(side, side)));
     let mut rec = RunRecorder::in_memory();
     let summary = Planner::new(plugin).run(&strategy, &mut frames, &mut GroundOnly, &mut rec).unwrap();
@@ -82,8 +96,24 @@ fn shorts_fall_back_to_plan_b_when_plan_a_is_not_confident() {
 }
 
 #[test]
-fn dress_skips_optional_sleeves_and_retries_shoulders() {
+fn dress_is_folded_in_half_first_and_keeps_its_sleeves_for_the_fallback() {
     let (summary, events) = replay("dress", "dress_optional");
+    assert_eq!(summary.outcome, RunOutcome::Succeeded);
+    assert_eq!(summary.plan.as_deref(), Some("half"));
+    assert_eq!(
+        decisions(&events),
+        pairs(&[("grasp_shoulders", "retry"), ("grasp_shoulders", "proceed"), ("shoulders_to_hem", "proceed")])
+    );
+    let started = events.iter().find(|e| e["event"] == "run_started").unwrap();
+    assert_eq!(started["plans"], serde_json::json!(["half", "sleeves_then_half"]));
+}
+
+#[test]
+fn dress_skips_optional_sleeves_and_retries_shoulders() {
+    // The dress's strategy of sleeves first (the shipped one tries it second), by the path
+    // from the package's root that the record keeps.
+    let sleeves_first = StrategySource::Dir("tests/strategies/sleeves-first".into());
+    let (summary, events) = replay_from(sleeves_first, "dress", "dress_optional");
     assert_eq!(summary.outcome, RunOutcome::Succeeded);
     assert_eq!(
         decisions(&events),
