@@ -1,7 +1,6 @@
-# The dress with its sleeves brought to the centre before the fold (the shipped strategy
-# tries this second): the tests that need the sleeves folded in first use it.
-# Dress: any sleeves are brought to the centre first (optional: many dresses have none),
-# then the dress is folded from the shoulders onto the hem.
+# The dress with its sleeves brought to the centre (optional: many dresses have none) before
+# it is folded from the shoulders onto the hem: the plan the shipped strategy tries second,
+# alone, for the tests that need the sleeves folded in first.
 category: dress
 description: Optional sleeves to the centre, then shoulders onto the hem.
 min_confidence: 0.3
