@@ -13,7 +13,7 @@
 //! motion ever runs with an empty gripper.
 
 use super::link::RobotLink;
-use super::motions::{Frames, MotionParams, Stage, nearest_hook, nearest_rail, thread_yaw};
+use super::motions::{Frames, MotionParams, RETREAT_WAYS, Stage, nearest_hook, nearest_rail, thread_yaw};
 use agdo_core::geometry::{Calibration, PerArm};
 use agdo_core::grasp::{self, ArmGrasp, GraspParams, GraspPlan, GraspRequest};
 use agdo_core::overlay::{self, Marker, MarkerShape};
@@ -434,6 +434,35 @@ impl<'a> OrganizeExecutor<'a> {
         Ok((records, batches))
     }
 
+    /// Build a let-go where the arms stand (arm, yaw, world position), for a hand that must
+    /// open wherever a motion left it: the retreat straight up, or, where the envelope refuses
+    /// that (an arm at the edge of its reach, or folded close to its base), the first of the
+    /// other [`RETREAT_WAYS`] it takes.
+    #[allow(clippy::type_complexity)]
+    fn build_let_go(
+        &mut self,
+        step: &StepId,
+        arms: &[(Arm, f64, [f64; 3])],
+    ) -> Result<(Vec<Value>, Vec<Option<Vec<Command>>>), String> {
+        let f = Frames { calibration: self.calibration };
+        let mut first = None;
+        for way in RETREAT_WAYS {
+            let stages = self.motion.let_go_by(&f, arms, way);
+            match self.build(step, stages, None) {
+                Ok(built) => {
+                    if first.is_some() {
+                        tracing::info!(%step, out_m = way.0, rise = way.1, refused = ?first, "retreat taken another way");
+                    }
+                    return Ok(built);
+                }
+                Err(e) => {
+                    first.get_or_insert(e);
+                }
+            }
+        }
+        Err(first.unwrap_or_default())
+    }
+
     /// Robot time of the run so far (s): from the first motion of a step to the end of the
     /// last motion, on the rig's clock (simulated time in the simulated cell).
     pub fn robot_time_s(&self) -> Option<f64> {
@@ -729,10 +758,14 @@ impl<'a> OrganizeExecutor<'a> {
                 // (the arms stand where the motion before it ended): open, lift and park, and
                 // look again.
                 self.refresh_tcp(plan);
-                let now: Vec<(Arm, f64, [f64; 3])> = grips.keys().map(|a| (*a, 0.0, *self.tcp.get(*a))).collect();
-                let stages = self.motion.let_go(&f, &now);
+                // Each hand rises at the yaw it stands at: the drag may have taken the cloth
+                // turned, and a wrist turned back as it rises may be out of its limits there.
+                let now: Vec<(Arm, f64, [f64; 3])> = grips
+                    .keys()
+                    .map(|a| (*a, self.link.and_then(|l| l.tcp_yaw(*a)).unwrap_or(0.0), *self.tcp.get(*a)))
+                    .collect();
                 let done = self
-                    .build(&id, stages, None)
+                    .build_let_go(&id, &now)
                     .map_err(ExecError::new)
                     .and_then(|(r, b)| self.run_batches(&id, r, b, &BTreeMap::new()));
                 if let Err(e) = done {
@@ -1119,14 +1152,12 @@ impl StepExecutor for OrganizeExecutor<'_> {
                 tracing::warn!(step = %ctx.step.id, reason = %e.reason, "grasp missed");
                 *self.missed.entry(ctx.step.id.clone()).or_default() += 1;
                 self.refresh_tcp(&plan);
-                let f = Frames { calibration: self.calibration };
                 let arms: Vec<(Arm, f64, [f64; 3])> = plan
                     .grasps
                     .keys()
                     .map(|a| (*a, used_yaws.get(a).copied().unwrap_or(0.0), *self.tcp.get(*a)))
                     .collect();
-                let stages = self.motion.let_go(&f, &arms);
-                let (rec, batches) = self.build(&ctx.step.id, stages, None).map_err(ExecError::new)?;
+                let (rec, batches) = self.build_let_go(&ctx.step.id, &arms).map_err(ExecError::new)?;
                 let (recovery, _) = self.run_batches(&ctx.step.id, rec, batches, &BTreeMap::new())?;
                 self.refresh_tcp(&plan);
                 return Ok(StepOutcome::Infeasible {
@@ -1208,13 +1239,11 @@ impl StepExecutor for OrganizeExecutor<'_> {
             return Ok(Value::Null);
         }
         let id = StepId::new("put_down").map_err(|e| ExecError::new(e.to_string()))?;
-        let f = Frames { calibration: self.calibration };
         let arms: Vec<(Arm, f64, [f64; 3])> = holding
             .iter()
             .map(|a| (*a, self.link.and_then(|l| l.tcp_yaw(*a)).unwrap_or(0.0), *self.tcp.get(*a)))
             .collect();
-        let stages = self.motion.let_go(&f, &arms);
-        let (rec, batches) = self.build(&id, stages, None).map_err(ExecError::new)?;
+        let (rec, batches) = self.build_let_go(&id, &arms).map_err(ExecError::new)?;
         let (commands, _) = self.run_batches(&id, rec, batches, &BTreeMap::new())?;
         Ok(json!({"released": holding, "commands": commands}))
     }
@@ -1588,6 +1617,44 @@ mod tests {
         assert!(drags_away(&cal, &[far], &v, 0.19).is_none());
         let reach = grasp::Violation { constraint: "reach".into(), amount: 0.04, ..motion(Arm::Left) };
         assert!(drags_away(&cal, &[near], &[reach], 0.19).is_none());
+    }
+
+    #[test]
+    fn a_hand_at_the_edge_of_its_reach_lets_go_drawn_in_where_straight_up_is_refused() {
+        let yaml = agdo_core::world::CellLayout::default().calibration_yaml();
+        let cal = agdo_core::geometry::parse_calibration(&yaml, "cell.yaml").unwrap();
+        let (envelope, _) = crate::cmd::organize::cell_limits(&cal);
+        let m = MotionParams::default();
+        let f = Frames { calibration: &cal };
+        // The left arm (base at (0, 0.2)) down on a dress's shoulder 0.81 m out from its base.
+        let at = [(Arm::Left, 0.0, [0.80, 0.083, 0.004])];
+        let straight = check_stages(&envelope, m.let_go(&f, &at), None);
+        assert!(straight.as_ref().is_err_and(|e| e.contains("retreat motion")), "{straight:?}");
+        // Drawn in towards the base as it rises, the retreat is within reach.
+        let drawn = check_stages(&envelope, m.let_go_by(&f, &at, RETREAT_WAYS[1]), None);
+        assert!(drawn.is_ok(), "{drawn:?}");
+        // Along the line from the base, by the distance asked, up by the approach height.
+        let (p, base): ([f64; 3], [f64; 2]) = (retreat_end(&m, &f, at, (-0.08, 1.0)), [0.80, 0.083 - 0.2]);
+        let out = base[0].hypot(base[1]);
+        assert!((p[0].hypot(p[1]) - (out - 0.08)).abs() < 1e-9, "{p:?}");
+        assert!((p[1] / p[0] - base[1] / base[0]).abs() < 1e-9, "{p:?}");
+        assert!((p[2] - (0.004 + m.approach_height)).abs() < 1e-9, "{p:?}");
+        // Near its base, a retreat still moves out a little as it rises, however far in it
+        // is asked to draw, and further out when asked; half as high when asked.
+        let end = |way| retreat_end(&m, &f, [(Arm::Left, 0.0, [0.3, 0.2, 0.004])], way);
+        assert!((end((-0.16, 1.0))[0] - 0.36).abs() < 1e-9, "{:?}", end((-0.16, 1.0)));
+        assert!((end((0.08, 1.0))[0] - 0.44).abs() < 1e-9, "{:?}", end((0.08, 1.0)));
+        assert!((end((0.0, 0.5))[2] - (0.004 + m.approach_height / 2.0)).abs() < 1e-9, "{:?}", end((0.0, 0.5)));
+        // Far out, drawn in no nearer the base than a near retreat starts.
+        let p = retreat_end(&m, &f, [(Arm::Left, 0.0, [0.5, 0.2, 0.004])], (-0.16, 1.0));
+        assert!((p[0] - 0.45).abs() < 1e-9, "{p:?}");
+    }
+
+    /// Where the retreat of a let-go rising `way` ends, base frame.
+    fn retreat_end(m: &MotionParams, f: &Frames<'_>, at: [(Arm, f64, [f64; 3]); 1], way: (f64, f64)) -> [f64; 3] {
+        let Stage::Motion(retreat) = &m.let_go_by(f, &at, way)[1] else { panic!("no retreat") };
+        let agdo_robots::Action::MoveCartesian { pose, .. } = &retreat.moves[0].1 else { panic!("{retreat:?}") };
+        pose.position
     }
 
     #[test]

@@ -101,6 +101,13 @@ impl Default for MotionParams {
 const RETREAT_OUTWARD: f64 = 0.06;
 /// ... when it starts nearer to the base than this (m, horizontally).
 const RETREAT_NEAR: f64 = 0.45;
+/// Ways a retreat may rise after letting go, tried in turn until the envelope takes one: how
+/// far it moves further out from the arm's base as it rises (m; negative: drawn in), and the
+/// share of the approach height it rises by. An arm stretched to the edge of its reach cannot
+/// rise straight up with its gripper pointing down, but can as it draws in; one folded close
+/// to its base can as it moves out, or rises less.
+pub const RETREAT_WAYS: [(f64, f64); 7] =
+    [(0.0, 1.0), (-0.08, 1.0), (-0.16, 1.0), (0.08, 1.0), (0.0, 0.5), (-0.08, 0.5), (0.08, 0.5)];
 
 /// Park poses out of a downward camera's view: behind the cloth area and outside, high up.
 pub fn default_park() -> PerArm<[f64; 3]> {
@@ -379,14 +386,21 @@ impl MotionParams {
     /// Let go where each arm is (arm, yaw, world position): open, straight up by the approach
     /// height, then to the park pose.
     pub fn let_go(&self, f: &Frames<'_>, arms: &[(Arm, f64, [f64; 3])]) -> Vec<Stage> {
+        self.let_go_by(f, arms, RETREAT_WAYS[0])
+    }
+
+    /// As [`Self::let_go`], the retreat rising one of [`RETREAT_WAYS`]: `(out, rise)`, moved
+    /// `out` further from each arm's base (drawn in when negative, never to within
+    /// `RETREAT_NEAR` of it from beyond) and up by `rise` of the approach height.
+    pub fn let_go_by(&self, f: &Frames<'_>, arms: &[(Arm, f64, [f64; 3])], (shift, rise): (f64, f64)) -> Vec<Stage> {
         // Up, and a little away from the arm's base: close to the base, straight up would fold
         // the elbow past its limit.
         let up = |a: Arm, y: f64, p: [f64; 3]| {
             let b = f.calibration.world_from_base.get(a).translation.vector;
             let (dx, dy) = (p[0] - b.x, p[1] - b.y);
             let n = (dx * dx + dy * dy).sqrt().max(1e-6);
-            let out = if n < RETREAT_NEAR { RETREAT_OUTWARD } else { 0.0 };
-            let q = [p[0] + dx / n * out, p[1] + dy / n * out, p[2] + self.approach_height];
+            let out = if n < RETREAT_NEAR { RETREAT_OUTWARD + shift.max(0.0) } else { shift.max(RETREAT_NEAR - n) };
+            let q = [p[0] + dx / n * out, p[1] + dy / n * out, p[2] + self.approach_height * rise];
             self.mv(f.to_base(a, q), y, Vec::new())
         };
         let mut out = vec![
