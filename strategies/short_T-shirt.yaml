@@ -28,7 +28,10 @@ plans:
         regions: 2
         action: grasp
         after: [sleeves_to_center]
-        retries: 1
+        # The sleeves laid on the body heap up beside the shoulders: a fingertip landing on
+        # the heap stops the descent above the cloth between the fingers. The second try
+        # turns the hand a quarter turn, the third also comes down further in, off the heap.
+        retries: 2
         min_confidence: 0.15
       - id: shoulders_to_hem
         prompt: put_hem
