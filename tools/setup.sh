@@ -4,7 +4,8 @@
 #     Chromium with its WebDriver (the console's browser tests), and EGL with Mesa (the simulated
 #     cell renders its camera headless through MuJoCo)
 #   - a Python virtualenv with torch==2.13.0 (the libtorch that tch 0.26 links) and the
-#     packages of tools/requirements.txt (reference models, export scripts, robot driver tests)
+#     packages of tools/requirements.txt (reference models, export scripts, robot driver tests),
+#     every package at the version tools/constraints.txt pins
 #   - a stable link to the wheel's libtorch, and a shared cargo target folder
 # Everything lives under $AGDO_CACHE (default /var/cache/agdo) so fresh clones reuse it.
 set -euo pipefail
@@ -34,12 +35,12 @@ fi
 venv="$AGDO_CACHE/venv"
 py="$venv/bin/python"
 stamp="$venv/.agdo-requirements"
-want="torch==$TORCH_VERSION $(sha256sum tools/requirements.txt | cut -c1-16)"
+want="torch==$TORCH_VERSION $(cat tools/requirements.txt tools/constraints.txt | sha256sum | cut -c1-16)"
 if [ ! -x "$py" ] || [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   echo "setup: preparing the Python virtualenv $venv (torch $TORCH_VERSION, first time takes a few minutes)"
   [ -x "$py" ] || python3 -m venv "$venv"
   "$py" -m pip install -q --upgrade pip
-  "$py" -m pip install -q "torch==$TORCH_VERSION" -r tools/requirements.txt
+  "$py" -m pip install -q "torch==$TORCH_VERSION" -r tools/requirements.txt -c tools/constraints.txt
   echo "$want" > "$stamp"
 fi
 
