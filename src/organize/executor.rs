@@ -434,6 +434,12 @@ impl<'a> OrganizeExecutor<'a> {
         Ok((records, batches))
     }
 
+    /// Where each arm stands (arm, yaw, world position): the yaw its state stream reports (0
+    /// without a link), at the position last refreshed.
+    fn standing(&self, arms: impl Iterator<Item = Arm>) -> Vec<(Arm, f64, [f64; 3])> {
+        arms.map(|a| (a, self.link.and_then(|l| l.tcp_yaw(a)).unwrap_or(0.0), *self.tcp.get(a))).collect()
+    }
+
     /// Build a let-go where the arms stand (arm, yaw, world position), for a hand that must
     /// open wherever a motion left it: the retreat straight up, or, where the envelope refuses
     /// that (an arm at the edge of its reach, or folded close to its base), the first of the
@@ -760,10 +766,7 @@ impl<'a> OrganizeExecutor<'a> {
                 self.refresh_tcp(plan);
                 // Each hand rises at the yaw it stands at: the drag may have taken the cloth
                 // turned, and a wrist turned back as it rises may be out of its limits there.
-                let now: Vec<(Arm, f64, [f64; 3])> = grips
-                    .keys()
-                    .map(|a| (*a, self.link.and_then(|l| l.tcp_yaw(*a)).unwrap_or(0.0), *self.tcp.get(*a)))
-                    .collect();
+                let now = self.standing(grips.keys().copied());
                 let done = self
                     .build_let_go(&id, &now)
                     .map_err(ExecError::new)
@@ -1239,10 +1242,7 @@ impl StepExecutor for OrganizeExecutor<'_> {
             return Ok(Value::Null);
         }
         let id = StepId::new("put_down").map_err(|e| ExecError::new(e.to_string()))?;
-        let arms: Vec<(Arm, f64, [f64; 3])> = holding
-            .iter()
-            .map(|a| (*a, self.link.and_then(|l| l.tcp_yaw(*a)).unwrap_or(0.0), *self.tcp.get(*a)))
-            .collect();
+        let arms = self.standing(holding.iter().copied());
         let (rec, batches) = self.build_let_go(&id, &arms).map_err(ExecError::new)?;
         let (commands, _) = self.run_batches(&id, rec, batches, &BTreeMap::new())?;
         Ok(json!({"released": holding, "commands": commands}))
