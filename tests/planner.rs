@@ -3,7 +3,9 @@
 //! change, then review the diff.
 
 use crate::common::{agdo_in, repo, text};
-use agdo_core::planner::{GroundOnly, Planner, RunOutcome, RunSummary, StaticFrames};
+use agdo_core::planner::{
+    ExecError, GroundOnly, Planner, RunOutcome, RunSummary, StaticFrames, StepContext, StepExecutor, StepOutcome,
+};
 use agdo_core::record::{self, RunRecorder};
 use agdo_core::scripted::ScriptedPlugin;
 use agdo_core::strategy::StrategySource;
@@ -299,4 +301,57 @@ fn a_place_found_nowhere_is_still_abandoned() {
         assert!(p["before_grasp"].is_null(), "no better grounding, no switch: {p}");
         assert_ne!(p["frame"], 0, "grounded on the frame of now: {p}");
     }
+}
+
+/// An executor whose first calls answer `outcomes` in turn, and every later one done: the
+/// recoveries of the simulated cell's executor (a missed grasp, a drag) without a cell.
+struct Answers(std::collections::VecDeque<StepOutcome>);
+
+impl StepExecutor for Answers {
+    fn name(&self) -> &str {
+        "answers"
+    }
+    fn execute(&mut self, _ctx: &StepContext<'_>) -> Result<StepOutcome, ExecError> {
+        Ok(self.0.pop_front().unwrap_or(StepOutcome::Done { detail: Value::Null }))
+    }
+}
+
+/// The pants' strategy (its waist grasp retried once) run with the executor answering
+/// `outcomes` first, every grounding confident.
+fn pants_answered(outcomes: Vec<StepOutcome>) -> (RunSummary, Vec<Value>) {
+    let strategy = StrategySource::Embedded.load("pants").unwrap();
+    let plugin = HiddenWhileHeld::new(0.9, 0.9);
+    let mut frames = StaticFrames::new(Frame::rgb_only(0, image::RgbImage::new(16, 16)));
+    let mut rec = RunRecorder::in_memory();
+    let summary = Planner::new(&plugin).run(&strategy, &mut frames, &mut Answers(outcomes.into()), &mut rec).unwrap();
+    (summary, rec.events().to_vec())
+}
+
+#[test]
+fn a_step_whose_object_was_moved_has_its_retries_again() {
+    let missed = || StepOutcome::Infeasible { reason: "grasp missed".into(), detail: Value::Null };
+    let moved = || StepOutcome::Moved { reason: "recovery: dragged it 0.08 m towards the arms".into() };
+    let executed = |events: &[Value]| -> Vec<String> {
+        events
+            .iter()
+            .filter(|e| e["event"] == "step_executed" && e["step"] == "grasp_waist")
+            .map(|e| e["decision"].as_str().unwrap_or(e["outcome"].as_str().unwrap()).to_owned())
+            .collect()
+    };
+    // Missed, then out of reach and dragged once the retry was spent: the grasp of the moved
+    // object is tried twice again, as on the object where it first lay.
+    let (summary, events) = pants_answered(vec![missed(), moved(), missed()]);
+    assert_eq!(summary.outcome, RunOutcome::Succeeded, "{:?}", summary.reason);
+    assert_eq!(executed(&events), ["retry", "reground", "retry", "done"]);
+    let drag = events.iter().find(|e| e["outcome"] == "reground").unwrap();
+    assert_eq!(drag["retries"], "afresh", "{drag}");
+    // Afresh, not without end: two misses after the move spend the step's tries again.
+    let (summary, events) = pants_answered(vec![missed(), moved(), missed(), missed()]);
+    assert_eq!(summary.outcome, RunOutcome::Failed);
+    assert_eq!(executed(&events), ["retry", "reground", "retry", "abandon_plan"]);
+    // A re-grounding an operator asked for is not a retry, but gives no tries back either.
+    let operator = StepOutcome::Reground { reason: "operator asked to re-ground".into() };
+    let (summary, events) = pants_answered(vec![missed(), operator, missed()]);
+    assert_eq!(summary.outcome, RunOutcome::Failed);
+    assert_eq!(executed(&events), ["retry", "reground", "abandon_plan"]);
 }

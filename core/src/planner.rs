@@ -97,6 +97,10 @@ pub enum StepOutcome {
     Infeasible { reason: String, detail: Value },
     /// Ground the step again on a new frame (an operator asked for it); not a retry.
     Reground { reason: String },
+    /// The executor moved the object and holds nothing (a recovery drag, within reach or
+    /// away from beside the bases): ground the step again on a new frame, its retries
+    /// counted afresh, since the tries before the move were of an object lying elsewhere.
+    Moved { reason: String },
     /// Leave the step out (an operator asked for it); steps continuing it are left out too.
     Skipped { reason: String },
 }
@@ -521,6 +525,17 @@ impl<'a> Planner<'a> {
                             )?;
                             attempt += 1;
                             regrounds += 1;
+                            continue;
+                        }
+                        Ok(StepOutcome::Moved { reason }) => {
+                            record.emit(
+                                "step_executed",
+                                json!({"plan": plan.id, "step": step.id, "outcome": "reground", "reason": reason,
+                                       "retries": "afresh", "timings_ms": {"execute": exec_ms}}),
+                            )?;
+                            attempt += 1;
+                            // Every attempt so far was of the object where it lay before.
+                            regrounds = attempt;
                             continue;
                         }
                         Ok(StepOutcome::Skipped { reason }) => {

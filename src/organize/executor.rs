@@ -204,8 +204,9 @@ fn yaw_closing_along(calibration: &Calibration, arm: Arm, closing: f64) -> f64 {
 /// How far past the object's trailing edge a pull draws it, and the longest pull (m).
 const PULL_MARGIN: f64 = 0.03;
 const MAX_PULL: f64 = 0.3;
-/// Recovery drags (towards the arms or away from them) one run may make.
-const MAX_DRAGS: u32 = 2;
+/// Recovery drags (towards the arms or away from them) one step may make, and one run.
+const MAX_STEP_DRAGS: u32 = 2;
+const MAX_DRAGS: u32 = 4;
 
 /// How long one command may take.
 const COMMAND_TIMEOUT: Duration = Duration::from_secs(90);
@@ -272,9 +273,35 @@ pub struct OrganizeExecutor<'a> {
     pub commands_planned: u64,
     /// Recovery drags made so far.
     drags: u32,
+    /// The recovery drags of each step that made any.
+    dragged: BTreeMap<StepId, StepDrags>,
     /// Steps whose last grasps missed, and how many times in a row: their next attempt turns
     /// the hand a quarter turn first, and after two misses also comes down further in.
     missed: BTreeMap<StepId, u32>,
+}
+
+/// The recovery drags one step made.
+#[derive(Debug, Clone, Copy, Default)]
+struct StepDrags {
+    /// How many.
+    count: u32,
+    /// The attempt after the last drag that moved the object: the planner counts the step's
+    /// retries afresh from there, and so does the next drag.
+    tries_from: u32,
+    /// Whether the last one's grasp missed: the next one closes the hands a quarter turn
+    /// from where that one did.
+    missed: bool,
+}
+
+/// How a recovery drag ended, short of an error.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum DragEnd {
+    /// The object was dragged.
+    Moved,
+    /// A hand closed on no cloth; the object lies where it lay.
+    Missed,
+    /// A motion was refused before it was sent; the object lies where it lay.
+    Refused,
 }
 
 /// One planned command with its phase name.
@@ -327,6 +354,7 @@ impl<'a> OrganizeExecutor<'a> {
             first_motion_ms: None,
             commands_planned: 0,
             drags: 0,
+            dragged: BTreeMap::new(),
             missed: BTreeMap::new(),
         }
     }
@@ -670,8 +698,14 @@ impl<'a> OrganizeExecutor<'a> {
     /// then let go. Where every candidate the arms could not move to lay beside the base of
     /// an arm that could not (within [`NEAR_BASE`]), they take the object's far edge instead
     /// and draw it away from them, until its near edge lies `NEAR_BASE` out. `None` when no
-    /// drag is possible either (the record keeps the reason).
-    fn drag_within_reach(&mut self, ctx: &StepContext<'_>, plan: &GraspPlan) -> Option<Result<String, ExecError>> {
+    /// drag is possible either (the record keeps the reason). Otherwise the note for the
+    /// record, and how the drag ended. After a drag of the step whose grasp missed, the hands
+    /// close a quarter turn from where they closed then, as a grasp tried again does.
+    fn drag_within_reach(
+        &mut self,
+        ctx: &StepContext<'_>,
+        plan: &GraspPlan,
+    ) -> Option<Result<(String, DragEnd), ExecError>> {
         let pts = self.object_on_table(ctx.frame)?;
         let (min_x, max_x) =
             pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p[0]), b.max(p[0])));
@@ -719,7 +753,8 @@ impl<'a> OrganizeExecutor<'a> {
             stages
         };
         let mut refused = String::new();
-        let yaws = [0.0, FRAC_PI_2, -FRAC_PI_2, PI];
+        let turned = self.dragged.get(&ctx.step.id).is_some_and(|d| d.missed);
+        let yaws = if turned { [FRAC_PI_2, -FRAC_PI_2, 0.0, PI] } else { [0.0, FRAC_PI_2, -FRAC_PI_2, PI] };
         // 2 cm in from the near edge, so that the fingers close on cloth; farther in where the
         // near edge lies too close to the arms' bases for the wrist (within the object).
         let tries = DRAG_INSETS
@@ -732,7 +767,7 @@ impl<'a> OrganizeExecutor<'a> {
             let stages = drag(&grips, yaw);
             match check_stages(&self.envelope, stages.clone(), self.link) {
                 Ok(()) => {
-                    found = Some((grips, stages, inset));
+                    found = Some((grips, stages, inset, yaw));
                     break;
                 }
                 Err(e) if refused.is_empty() => refused = e,
@@ -740,10 +775,11 @@ impl<'a> OrganizeExecutor<'a> {
             }
         }
         let (way, from) = if away { ("away from", "far") } else { ("towards", "near") };
-        let Some((grips, stages, inset)) = found else {
+        let Some((grips, stages, inset, yaw)) = found else {
             tracing::info!(reason = %refused, "no drag {way} the arms is possible either");
             return None;
         };
+        tracing::info!(?grips, inset, yaw, distance, "drag {way} the arms");
         let id = StepId::new(&format!("{}_drag", ctx.step.id)).ok()?;
         let (records, batches) = match self.build(&id, stages, None) {
             Ok(b) => b,
@@ -752,9 +788,12 @@ impl<'a> OrganizeExecutor<'a> {
         let checked: BTreeMap<Arm, ()> = grips.keys().map(|a| (*a, ())).collect();
         let arms = grips.keys().map(|a| a.as_str()).collect::<Vec<_>>().join(" and ");
         let note = match self.run_batches(&id, records, batches, &checked) {
-            Ok(_) => format!(
-                "recovery: nothing on the object was within the arms' motions; dragged it {distance:.2} m {way} \
-                 the arms, taken {inset:.2} m in from its {from} edge ({arms})"
+            Ok(_) => (
+                format!(
+                    "recovery: nothing on the object was within the arms' motions; dragged it {distance:.2} m {way} \
+                     the arms, taken {inset:.2} m in from its {from} edge ({arms})"
+                ),
+                DragEnd::Moved,
             ),
             Err(e)
                 if e.detail.get("grasp_check").is_some()
@@ -774,8 +813,12 @@ impl<'a> OrganizeExecutor<'a> {
                 if let Err(e) = done {
                     return Some(Err(e));
                 }
-                let what = if e.detail.get("grasp_check").is_some() { "missed its grasp" } else { "was refused" };
-                format!("recovery: a drag {way} the arms {what} ({})", e.reason)
+                let (what, end) = if e.detail.get("grasp_check").is_some() {
+                    ("missed its grasp", DragEnd::Missed)
+                } else {
+                    ("was refused", DragEnd::Refused)
+                };
+                (format!("recovery: a drag {way} the arms {what} ({})", e.reason), end)
             }
             Err(e) => return Some(Err(e)),
         };
@@ -947,21 +990,34 @@ impl StepExecutor for OrganizeExecutor<'_> {
                     .violations
                     .iter()
                     .all(|v| matches!(v.constraint.as_str(), "reach" | "workspace" | "motion"));
-            // Only once the planner's retries on new frames are spent: a new frame often
-            // grounds the step elsewhere, within reach, and leaves the object where it lies.
+            // Only once the planner's retries on new frames are spent (since the object was
+            // last moved): a new frame often grounds the step elsewhere, within reach, and
+            // leaves the object where it lies.
+            let before = self.dragged.get(&ctx.step.id).copied().unwrap_or_default();
             if out_of_reach
-                && ctx.attempt >= ctx.step.retries
+                && ctx.attempt >= before.tries_from + ctx.step.retries
                 && held.is_none()
                 && self.link.is_some()
+                && before.count < MAX_STEP_DRAGS
                 && self.drags < MAX_DRAGS
                 && matches!(ctx.step.action, StepAction::Grasp | StepAction::Pull | StepAction::Roll)
                 && let Some(dragged) = self.drag_within_reach(ctx, &plan)
             {
                 self.drags += 1;
                 return match dragged {
-                    Ok(note) => {
-                        tracing::info!(step = %ctx.step.id, %note, "recovered");
-                        Ok(StepOutcome::Reground { reason: note })
+                    Ok((note, end)) => {
+                        let moved = end == DragEnd::Moved;
+                        let tries_from = if moved { ctx.attempt + 1 } else { before.tries_from };
+                        let after = StepDrags { count: before.count + 1, tries_from, missed: end == DragEnd::Missed };
+                        self.dragged.insert(ctx.step.id.clone(), after);
+                        if moved {
+                            tracing::info!(step = %ctx.step.id, %note, "recovered");
+                            Ok(StepOutcome::Moved { reason: note })
+                        } else {
+                            // The object lies where it lay: the tries so far still count.
+                            tracing::info!(step = %ctx.step.id, %note, "recovery failed");
+                            Ok(StepOutcome::Reground { reason: note })
+                        }
                     }
                     Err(e) => Err(e),
                 };
