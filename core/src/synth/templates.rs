@@ -270,7 +270,12 @@ fn trousers<R: rand::Rng>(s: &mut Sizer<'_, R>, category: &'static str, short: b
     // bunched under. A short leg is picked at the hem's middle: at its outer corner, wider and
     // farther out, the arms could not lay it down on the other leg.
     let hem = if short { leg_centre } else { hw + fl - 0.04 };
-    for p in [[hw - 0.06, top + 0.1], [hem, bot - 0.05]] {
+    // The half's other point, on the hips' side, becomes the fold edge's corner once the
+    // waist is folded onto the legs. Taken 6 cm in, the cloth beyond the hand hung from it
+    // as the half was carried over and was laid under it, and the folded half came 8 cm
+    // short of covering the other: long pants take it 3 cm in. Shorts keep 6 cm, as tuned.
+    let side = if short { hw - 0.06 } else { hw - 0.03 };
+    for p in [[side, top + 0.1], [hem, bot - 0.05]] {
         points.push(("pick", p));
         points.push(("place", m(p)));
     }
