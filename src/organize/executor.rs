@@ -271,9 +271,7 @@ pub struct OrganizeExecutor<'a> {
     first_motion_ms: Option<u64>,
     /// Commands planned (and, unless dry, sent) so far.
     pub commands_planned: u64,
-    /// Recovery drags made so far.
-    drags: u32,
-    /// The recovery drags of each step that made any.
+    /// The recovery drags of each step that made any (their sum is the run's).
     dragged: BTreeMap<StepId, StepDrags>,
     /// Steps whose last grasps missed, and how many times in a row: their next attempt turns
     /// the hand a quarter turn first, and after two misses also comes down further in.
@@ -353,7 +351,6 @@ impl<'a> OrganizeExecutor<'a> {
             motion_ended_ms: None,
             first_motion_ms: None,
             commands_planned: 0,
-            drags: 0,
             dragged: BTreeMap::new(),
             missed: BTreeMap::new(),
         }
@@ -999,11 +996,10 @@ impl StepExecutor for OrganizeExecutor<'_> {
                 && held.is_none()
                 && self.link.is_some()
                 && before.count < MAX_STEP_DRAGS
-                && self.drags < MAX_DRAGS
+                && self.dragged.values().map(|d| d.count).sum::<u32>() < MAX_DRAGS
                 && matches!(ctx.step.action, StepAction::Grasp | StepAction::Pull | StepAction::Roll)
                 && let Some(dragged) = self.drag_within_reach(ctx, &plan)
             {
-                self.drags += 1;
                 return match dragged {
                     Ok((note, end)) => {
                         let moved = end == DragEnd::Moved;
