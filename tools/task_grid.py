@@ -25,14 +25,12 @@ GAP = 6
 GREEN, RED, GREY = (40, 170, 60), (200, 40, 40), (90, 90, 90)
 
 
-def reached(run: Path) -> bool | None:
-    """Whether the run finished and its goal was reached; None if it never finished."""
+def reached(run: Path) -> bool:
+    """Whether the run succeeded and its goal was reached (a run that never finished did not)."""
     events = [json.loads(line) for line in (run / "record.jsonl").read_text().splitlines() if line.strip()]
     finished = [e for e in events if e.get("event") == "run_finished"]
-    if not finished:
-        return None
     scored = [e for e in events if e.get("event") == "scored"]
-    return finished[-1].get("outcome") == "succeeded" and bool(scored) and scored[-1].get("success") is True
+    return bool(finished) and finished[-1].get("outcome") == "succeeded" and bool(scored) and scored[-1].get("success") is True
 
 
 def frame(run: Path, last: bool) -> Image.Image | None:
