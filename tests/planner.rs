@@ -355,3 +355,118 @@ fn a_step_whose_object_was_moved_has_its_retries_again() {
     assert_eq!(summary.outcome, RunOutcome::Failed);
     assert_eq!(executed(&events), ["retry", "reground", "abandon_plan"]);
 }
+
+/// An executor that does every step and measures the object covering `after` in turn of its
+/// footprint at the start on each frame a completed plan is checked on. It counts how often
+/// it laid the object flat.
+struct Folding {
+    after: std::cell::RefCell<std::collections::VecDeque<f64>>,
+    flattened: u32,
+    can_undo: bool,
+}
+
+impl Folding {
+    fn new(after: &[f64]) -> Self {
+        Self { after: std::cell::RefCell::new(after.iter().copied().collect()), flattened: 0, can_undo: true }
+    }
+}
+
+impl StepExecutor for Folding {
+    fn name(&self) -> &str {
+        "folding"
+    }
+    fn execute(&mut self, _ctx: &StepContext<'_>) -> Result<StepOutcome, ExecError> {
+        Ok(StepOutcome::Done { detail: Value::Null })
+    }
+    fn undoes_misfolds(&self) -> bool {
+        self.can_undo
+    }
+    fn coverage(&self, start: &Frame, _now: &Frame) -> Option<f64> {
+        assert_eq!(start.id, 0, "measured against the first frame of the run");
+        self.after.borrow_mut().pop_front()
+    }
+    fn undo_misfold(&mut self, _frame: &Frame, _plan: &agdo_core::strategy::Plan, _: &str) -> Result<Value, ExecError> {
+        self.flattened += 1;
+        Ok(serde_json::json!({"laid": "flat"}))
+    }
+}
+
+/// The pants (goal: at most 0.4 of the footprint at the start) with the executor `ex`.
+fn pants_folded(ex: &mut Folding) -> (RunSummary, Vec<Value>) {
+    let strategy = StrategySource::Embedded.load("pants").unwrap();
+    let plugin = HiddenWhileHeld::new(0.9, 0.9);
+    let mut frames = StaticFrames::new(Frame::rgb_only(0, image::RgbImage::new(16, 16)));
+    let mut rec = RunRecorder::in_memory();
+    let summary = Planner::new(&plugin).run(&strategy, &mut frames, ex, &mut rec).unwrap();
+    (summary, rec.events().to_vec())
+}
+
+fn checks(events: &[Value]) -> Vec<(String, f64)> {
+    events
+        .iter()
+        .filter(|e| e["event"] == "plan_checked")
+        .map(|e| (e["outcome"].as_str().unwrap().to_owned(), e["coverage"].as_f64().unwrap()))
+        .collect()
+}
+
+#[test]
+fn a_misfold_is_laid_flat_and_its_plan_run_once_more() {
+    // Folded as planned: checked once, nothing undone.
+    let mut ex = Folding::new(&[0.26]);
+    let (summary, events) = pants_folded(&mut ex);
+    assert_eq!(summary.outcome, RunOutcome::Succeeded, "{:?}", summary.reason);
+    assert_eq!(checks(&events), [("as_folded".to_owned(), 0.26)]);
+    assert_eq!(ex.flattened, 0);
+    // Just above the goal's 0.4, within what the camera's measure strays by: not undone.
+    let mut ex = Folding::new(&[0.43]);
+    let (summary, _) = pants_folded(&mut ex);
+    assert_eq!((summary.outcome, ex.flattened), (RunOutcome::Succeeded, 0));
+    // A fold that slid back covers 0.55 of the start: laid flat, the plan runs again from its
+    // first step, and the second fold comes out.
+    let mut ex = Folding::new(&[0.55, 0.27]);
+    let (summary, events) = pants_folded(&mut ex);
+    assert_eq!(summary.outcome, RunOutcome::Succeeded, "{:?}", summary.reason);
+    assert_eq!(checks(&events), [("misfolded".to_owned(), 0.55), ("as_folded".to_owned(), 0.27)]);
+    assert_eq!(ex.flattened, 1);
+    let undone = events.iter().position(|e| e["event"] == "misfold_undone").unwrap();
+    let again = &events[undone + 1];
+    assert_eq!((&again["event"], &again["after"]), (&Value::from("plan_started"), &Value::from("misfold_undone")));
+    let grasps = events.iter().filter(|e| e["event"] == "step_executed" && e["step"] == "grasp_waist").count();
+    assert_eq!(grasps, 2, "the plan ran from its first step again");
+    // Misfolded twice: undone once only, then the run fails and says why.
+    let mut ex = Folding::new(&[0.55, 0.6]);
+    let (summary, events) = pants_folded(&mut ex);
+    assert_eq!(summary.outcome, RunOutcome::Failed);
+    assert_eq!(ex.flattened, 1);
+    assert_eq!(checks(&events)[1].0, "misfolded_again");
+    let reason = summary.reason.unwrap();
+    assert!(reason.starts_with("misfold: after plan `waist_then_legs`"), "{reason}");
+    assert!(
+        reason.contains("0.600") && reason.contains("above 0.450") && reason.contains("after 1 undone"),
+        "{reason}"
+    );
+}
+
+#[test]
+fn a_plan_is_not_checked_where_nothing_could_undo_a_misfold() {
+    // An executor that cannot lay the object flat, or measures no footprint, leaves the plan
+    // as done: the run's goal measures judge it.
+    let mut ex = Folding { can_undo: false, ..Folding::new(&[0.9]) };
+    let (summary, events) = pants_folded(&mut ex);
+    assert_eq!(summary.outcome, RunOutcome::Succeeded);
+    assert!(checks(&events).is_empty());
+    let mut ex = Folding::new(&[]);
+    let (summary, events) = pants_folded(&mut ex);
+    assert_eq!(summary.outcome, RunOutcome::Succeeded);
+    let check = events.iter().find(|e| e["event"] == "plan_checked").unwrap();
+    assert_eq!(check["outcome"], "not_checked", "{check}");
+    // A strategy whose goal bounds no footprint (the hat is hung) is not checked.
+    let strategy = StrategySource::Embedded.load("hat").unwrap();
+    let plugin = HiddenWhileHeld::new(0.9, 0.9);
+    let mut frames = StaticFrames::new(Frame::rgb_only(0, image::RgbImage::new(16, 16)));
+    let mut rec = RunRecorder::in_memory();
+    let mut ex = Folding::new(&[0.9]);
+    let summary = Planner::new(&plugin).run(&strategy, &mut frames, &mut ex, &mut rec).unwrap();
+    assert_eq!(summary.outcome, RunOutcome::Succeeded, "{:?}", summary.reason);
+    assert!(rec.events().iter().all(|e| e["event"] != "plan_checked"));
+}

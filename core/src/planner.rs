@@ -139,6 +139,25 @@ pub trait StepExecutor {
     fn motion_ended_ms(&self) -> Option<u64> {
         None
     }
+    /// Whether [`Self::undo_misfold`] can act: only then does the planner check a completed
+    /// plan's folds against the frame (an executor that moves nothing leaves the object as
+    /// laid out, which no fold would match).
+    fn undoes_misfolds(&self) -> bool {
+        false
+    }
+    /// The share of the object's footprint on `start` that it covers on `now`, measured
+    /// from the two images where the executor can (it knows the camera and the table).
+    fn coverage(&self, start: &Frame, now: &Frame) -> Option<f64> {
+        let _ = (start, now);
+        None
+    }
+    /// A completed plan left the object unlike its folded state (`reason`): lay it flat again
+    /// from `frame` (the object taken by two far-apart points of its outline, lifted, pulled
+    /// apart and laid down), holding nothing after. Returns what was done, for the record.
+    fn undo_misfold(&mut self, frame: &Frame, plan: &Plan, reason: &str) -> Result<Value, ExecError> {
+        let _ = (frame, plan);
+        Err(ExecError::new(format!("{reason}; this executor cannot lay the object flat again")))
+    }
 }
 
 /// Executes nothing: grounding and decisions only.
@@ -263,10 +282,29 @@ fn ms(t: Instant) -> f64 {
 }
 
 enum PlanEnd {
-    Completed,
+    /// Every step done; the frame that showed the last one's result, where one was taken.
+    Completed(Option<(Frame, Option<Capture>)>),
     Abandoned(String),
     Failed(String),
 }
+
+/// What the check of a completed plan found.
+enum Checked {
+    /// The object is as the plan's folds leave it, or nothing was to be checked.
+    Done,
+    /// A misfold was undone: run the plan again on the object laid flat.
+    Again,
+    Failed(String),
+}
+
+/// How often a run undoes a misfold and runs its plan again.
+pub const MISFOLD_RETRIES: u32 = 1;
+
+/// How far above its goal's `coverage_max` a completed fold must measure to count as a
+/// misfold: the footprint measured from the camera strays from the cloth's own by about 0.02
+/// (one standard deviation over 127 folds of the simulated cell, 0.12 at worst), and a fold
+/// that reached its goal is not undone on a measurement's error.
+pub const MISFOLD_MARGIN: f64 = 0.05;
 
 impl<'a> Planner<'a> {
     pub fn new(plugin: &'a dyn GroundingPlugin) -> Self {
@@ -306,17 +344,52 @@ impl<'a> Planner<'a> {
         // The folds the run's steps have made, whichever plan made them: what the object is
         // expected to look like now (a plan taken over from an abandoned one starts from it).
         let mut folds_done = Vec::new();
+        // The first frame the run grounded on: the object as laid out, before any step.
+        let mut start: Option<Frame> = None;
+        let mut undone = 0;
         for plan in &strategy.plans {
             record.emit("plan_started", json!({"plan": plan.id, "preference": plan.preference}))?;
-            match self.run_plan(strategy, plan, frames, executor, record, &mut summary, &mut folds_done)? {
-                PlanEnd::Completed => {
-                    record.emit("plan_completed", json!({"plan": plan.id}))?;
-                    summary.outcome = RunOutcome::Succeeded;
-                    summary.plan = Some(plan.id.clone());
-                    record.emit("run_finished", json!({"outcome": "succeeded", "plan": plan.id}))?;
-                    return Ok(summary);
+            let mut end =
+                self.run_plan(strategy, plan, frames, executor, record, &mut summary, &mut folds_done, &mut start)?;
+            // A completed plan is checked; a misfold undone runs it again.
+            let end = loop {
+                let last = match end {
+                    PlanEnd::Completed(last) => last,
+                    PlanEnd::Abandoned(reason) => break Ok(reason),
+                    PlanEnd::Failed(reason) => break Err(reason),
+                };
+                match self.check_plan(plan, start.as_ref(), last, frames, executor, record, undone)? {
+                    Checked::Done => {
+                        record.emit("plan_completed", json!({"plan": plan.id}))?;
+                        summary.outcome = RunOutcome::Succeeded;
+                        summary.plan = Some(plan.id.clone());
+                        record.emit("run_finished", json!({"outcome": "succeeded", "plan": plan.id}))?;
+                        return Ok(summary);
+                    }
+                    Checked::Again => {
+                        undone += 1;
+                        // The object lies flat again: none of the plan's folds stands.
+                        folds_done.clear();
+                        record.emit(
+                            "plan_started",
+                            json!({"plan": plan.id, "preference": plan.preference, "after": "misfold_undone"}),
+                        )?;
+                        end = self.run_plan(
+                            strategy,
+                            plan,
+                            frames,
+                            executor,
+                            record,
+                            &mut summary,
+                            &mut folds_done,
+                            &mut start,
+                        )?;
+                    }
+                    Checked::Failed(reason) => break Err(reason),
                 }
-                PlanEnd::Abandoned(reason) => {
+            };
+            match end {
+                Ok(reason) => {
                     tracing::info!(plan = %plan.id, %reason, "plan abandoned");
                     match executor.plan_abandoned(plan, &reason) {
                         Ok(detail) => {
@@ -336,7 +409,7 @@ impl<'a> Planner<'a> {
                         }
                     }
                 }
-                PlanEnd::Failed(reason) => {
+                Err(reason) => {
                     executor.stop_all(&reason);
                     tracing::warn!(plan = %plan.id, %reason, "run failed");
                     record.emit("run_finished", json!({"outcome": "failed", "plan": plan.id, "reason": reason}))?;
@@ -362,6 +435,7 @@ impl<'a> Planner<'a> {
         record: &mut RunRecorder,
         summary: &mut RunSummary,
         folds_done: &mut Vec<crate::score::FoldSpec>,
+        start: &mut Option<Frame>,
     ) -> Result<PlanEnd, PlannerError> {
         let mut skipped: Vec<&StepId> = Vec::new();
         let plan_folds = plan.folds_by_step();
@@ -416,6 +490,9 @@ impl<'a> Planner<'a> {
                     }
                 };
                 let frame_ms = ms(t_frame);
+                if start.is_none() {
+                    *start = Some(frame.clone());
+                }
                 let t_ground = Instant::now();
                 let expected = Expectation { folds: folds_done.clone(), min_confidence: step.min_confidence };
                 let grounding = match self.ground_one(&frame, step, &expected) {
@@ -580,7 +657,87 @@ impl<'a> Planner<'a> {
                 }
             }
         }
-        Ok(PlanEnd::Completed)
+        Ok(PlanEnd::Completed(carried))
+    }
+
+    /// Check a completed plan whose goal bounds the object's footprint (a fold): the share of
+    /// the footprint at the run's start that the object covers on the frame showing the last
+    /// step's result (or a new one), measured from the image as a real cell would, must be
+    /// within the goal's `coverage_max` (and [`MISFOLD_MARGIN`]). Above it the fold did not come out (a half slid back
+    /// or left open, the cloth dragged along): the executor lays the object flat again and
+    /// the plan runs once more, [`MISFOLD_RETRIES`] times at most; a misfold after that fails
+    /// the run. Nothing is checked where the goal bounds no footprint, the executor cannot
+    /// undo a fold or measure a footprint.
+    #[allow(clippy::too_many_arguments)]
+    fn check_plan(
+        &self,
+        plan: &Plan,
+        start: Option<&Frame>,
+        last: Option<(Frame, Option<Capture>)>,
+        frames: &mut dyn FrameSource,
+        executor: &mut dyn StepExecutor,
+        record: &mut RunRecorder,
+        undone: u32,
+    ) -> Result<Checked, PlannerError> {
+        let Some(max) = plan.goal.as_ref().and_then(|g| g.success.coverage_max) else { return Ok(Checked::Done) };
+        let Some(start) = start.filter(|_| executor.undoes_misfolds()) else { return Ok(Checked::Done) };
+        let (frame, capture) = match last {
+            Some(c) => c,
+            None => {
+                let request = FrameRequest { not_before_ms: executor.motion_ended_ms(), timeout: self.frame_timeout };
+                match frames.next_frame(&request) {
+                    Ok(f) => (f, frames.last_capture()),
+                    Err(e) => return Ok(Checked::Failed(format!("checking plan `{}`: {e}", plan.id))),
+                }
+            }
+        };
+        let Some(coverage) = executor.coverage(start, &frame) else {
+            record.emit(
+                "plan_checked",
+                json!({"plan": plan.id, "frame": frame.id, "start_frame": start.id, "outcome": "not_checked",
+                       "reason": "no footprint measured on the frames"}),
+            )?;
+            return Ok(Checked::Done);
+        };
+        let misfolded = coverage > max + MISFOLD_MARGIN;
+        let outcome = match (misfolded, undone < MISFOLD_RETRIES) {
+            (false, _) => "as_folded",
+            (true, true) => "misfolded",
+            (true, false) => "misfolded_again",
+        };
+        let round = |v: f64| (v * 1e4).round() / 1e4;
+        record.emit(
+            "plan_checked",
+            json!({"plan": plan.id, "frame": frame.id, "start_frame": start.id, "capture": capture,
+                   "coverage": round(coverage),
+                   "coverage_max": max, "margin": MISFOLD_MARGIN, "outcome": outcome}),
+        )?;
+        if !misfolded {
+            return Ok(Checked::Done);
+        }
+        let reason = format!(
+            "misfold: after plan `{}` the object covers {coverage:.3} of its footprint at the start, above {:.3}",
+            plan.id,
+            max + MISFOLD_MARGIN
+        );
+        if undone >= MISFOLD_RETRIES {
+            tracing::warn!(plan = %plan.id, coverage, "misfolded again after laying the object flat");
+            return Ok(Checked::Failed(format!("{reason}, after {undone} undone")));
+        }
+        tracing::info!(plan = %plan.id, coverage, "misfold: laying the object flat and running the plan again");
+        match executor.undo_misfold(&frame, plan, &reason) {
+            Ok(detail) => {
+                record.emit("misfold_undone", json!({"plan": plan.id, "reason": reason, "detail": detail}))?;
+                Ok(Checked::Again)
+            }
+            Err(e) => {
+                record.emit(
+                    "misfold_undone",
+                    json!({"plan": plan.id, "reason": reason, "failed": e.reason, "detail": e.detail}),
+                )?;
+                Ok(Checked::Failed(format!("{reason}; laying it flat: {e}")))
+            }
+        }
     }
 
     /// A step that puts held cloth down grounds on `before` too, the frame its grasp was

@@ -208,6 +208,22 @@ const MAX_PULL: f64 = 0.3;
 const MAX_STEP_DRAGS: u32 = 2;
 const MAX_DRAGS: u32 = 4;
 
+/// Laying a misfolded object flat: each hand takes one of the two points of the outline
+/// farthest apart this far in from it (the first that the arms reach), ...
+const FLATTEN_INSETS: [f64; 3] = [0.02, 0.05, 0.09];
+/// ... lifts it this high above the table, so that the folded cloth hangs open under the
+/// hands, each hand drawn this far outwards along the line between them to open it, ...
+const FLATTEN_LIFT: f64 = 0.22;
+const FLATTEN_STRETCH: f64 = 0.03;
+/// ... and lays it down moving this far across that line as it lowers, so the cloth hanging
+/// under the hands comes down beside them instead of in a heap.
+const FLATTEN_LAY: f64 = 0.15;
+/// The least share of a piece of the object on the frame a completed plan is checked on that
+/// lies on the object's footprint at the start, for the piece to count as the object.
+const FOOTPRINT_OVERLAP: f64 = 0.3;
+/// Outline points the farthest pair is sought among (the outline is thinned to about this).
+const FLATTEN_POINTS: usize = 600;
+
 /// How long one command may take.
 const COMMAND_TIMEOUT: Duration = Duration::from_secs(90);
 
@@ -1310,6 +1326,135 @@ impl StepExecutor for OrganizeExecutor<'_> {
     fn motion_ended_ms(&self) -> Option<u64> {
         self.motion_ended_ms
     }
+
+    fn undoes_misfolds(&self) -> bool {
+        self.link.is_some()
+    }
+
+    fn coverage(&self, start: &Frame, now: &Frame) -> Option<f64> {
+        footprint_coverage(start, now)
+    }
+
+    fn undo_misfold(
+        &mut self,
+        frame: &Frame,
+        plan: &agdo_core::strategy::Plan,
+        reason: &str,
+    ) -> Result<Value, ExecError> {
+        let id = StepId::new("flatten").map_err(|e| ExecError::new(e.to_string()))?;
+        let (grips, stages, inset, yaw) = self.flatten_motion(frame)?;
+        tracing::info!(?grips, inset, yaw, %reason, "laying the misfolded object flat");
+        let (records, batches) = self.build(&id, stages, None).map_err(ExecError::new)?;
+        let checked: BTreeMap<Arm, ()> = grips.keys().map(|a| (*a, ())).collect();
+        let done = self.run_batches(&id, records, batches, &checked);
+        self.refresh_tcp_from_link();
+        let (commands, check) = match done {
+            Ok(d) => d,
+            Err(e) if e.detail.get("grasp_check").is_some() => {
+                // A hand closed on nothing: open, rise and park; the object lies as it did.
+                let now = self.standing(grips.keys().copied());
+                let (r, b) = self.build_let_go(&id, &now).map_err(ExecError::new)?;
+                self.run_batches(&id, r, b, &BTreeMap::new())?;
+                return Err(ExecError::with_detail(format!("laying the object flat missed its grasp ({e})"), e.detail));
+            }
+            Err(e) => return Err(e),
+        };
+        // The plan runs again from its first step: its steps hold nothing, have missed
+        // nothing, and count their tries afresh (their drags still count against the limits).
+        for step in &plan.steps {
+            self.held.remove(&step.id);
+            self.missed.remove(&step.id);
+            if let Some(d) = self.dragged.get_mut(&step.id) {
+                d.tries_from = 0;
+                d.missed = false;
+            }
+        }
+        Ok(json!({
+            "grips": grips.iter().map(|(a, p)| (a.to_string(), p.to_vec())).collect::<BTreeMap<_, _>>(),
+            "inset_m": inset, "yaw": yaw, "lift_m": FLATTEN_LIFT, "grasp_check": check,
+            "commands": commands.len(),
+        }))
+    }
+}
+
+/// The share of the object's footprint on `start` it covers on `now`, from the segmentation
+/// of each frame (pixels; the camera looks down on the table). On `start`, every piece that
+/// stands out of the table (a cloth crossed by a rail, a pair of socks); on `now`, the pieces
+/// that lie at least [`FOOTPRINT_OVERLAP`] on that footprint, as cloth folded onto itself
+/// does: what stands beside a small folded object (a cup, a box) is kept in its segmentation
+/// but was too small beside the object as laid out, and lies elsewhere.
+fn footprint_coverage(start: &Frame, now: &Frame) -> Option<f64> {
+    let segment = |frame: &Frame| agdo_plugins::heuristic::segment::segment(frame).ok().flatten();
+    let (before, after) = (segment(start)?, segment(now)?);
+    if (before.width, before.height) != (after.width, after.height) {
+        return None;
+    }
+    let whole = before.mask.iter().filter(|&&m| m != 0).count();
+    let pieces = pieces(&after.mask, after.width);
+    let kept: usize = pieces
+        .iter()
+        .filter(|p| {
+            let on = p.iter().filter(|&&i| before.mask[i] != 0).count();
+            on as f64 >= FOOTPRINT_OVERLAP * p.len() as f64
+        })
+        .map(Vec::len)
+        .sum();
+    tracing::debug!(
+        start = whole,
+        now = ?pieces.iter().map(Vec::len).collect::<Vec<_>>(),
+        kept,
+        "footprint pieces (pixels)"
+    );
+    (whole > 0).then(|| kept as f64 / whole as f64)
+}
+
+/// The 4-connected pieces of a mask (`width` pixels a row), each as its pixel indices.
+fn pieces(mask: &[u8], width: usize) -> Vec<Vec<usize>> {
+    let mut seen = vec![false; mask.len()];
+    let mut out = Vec::new();
+    for first in 0..mask.len() {
+        if mask[first] == 0 || seen[first] {
+            continue;
+        }
+        seen[first] = true;
+        let mut piece = vec![first];
+        let mut k = 0;
+        while k < piece.len() {
+            let i = piece[k];
+            k += 1;
+            let (x, y) = (i % width, i / width);
+            let near = [
+                (x > 0).then(|| i - 1),
+                (x + 1 < width).then_some(i + 1),
+                (y > 0).then(|| i - width),
+                (i + width < mask.len()).then_some(i + width),
+            ];
+            for n in near.into_iter().flatten() {
+                if mask[n] != 0 && !seen[n] {
+                    seen[n] = true;
+                    piece.push(n);
+                }
+            }
+        }
+        out.push(piece);
+    }
+    out
+}
+
+/// The two points of `pts` farthest apart (among about [`FLATTEN_POINTS`] of them).
+fn farthest_pair(pts: &[[f64; 2]]) -> Option<([f64; 2], [f64; 2])> {
+    let step = pts.len().div_ceil(FLATTEN_POINTS).max(1);
+    let thin: Vec<[f64; 2]> = pts.iter().step_by(step).copied().collect();
+    let mut best: Option<(f64, [f64; 2], [f64; 2])> = None;
+    for (i, a) in thin.iter().enumerate() {
+        for b in &thin[i + 1..] {
+            let d = (a[0] - b[0]).hypot(a[1] - b[1]);
+            if best.is_none_or(|(bd, _, _)| d > bd) {
+                best = Some((d, *a, *b));
+            }
+        }
+    }
+    best.map(|(_, a, b)| (a, b))
 }
 
 /// Where each arm lets go after a fold: above its target by the release height.
@@ -1605,6 +1750,102 @@ impl grasp::MotionCheck for StepMotionCheck<'_, '_> {
 }
 
 impl OrganizeExecutor<'_> {
+    /// Where the arms are now, from their state streams (unchanged without them).
+    fn refresh_tcp_from_link(&mut self) {
+        for arm in Arm::BOTH {
+            if let Some(p) = self.link.and_then(|l| l.tcp_world(arm, self.calibration)) {
+                match arm {
+                    Arm::Left => self.tcp.left = p,
+                    Arm::Right => self.tcp.right = p,
+                }
+            }
+        }
+    }
+
+    /// The motion that lays a misfolded object flat: both hands take two far-apart points of
+    /// its outline (the left hand the one further left), lift it [`FLATTEN_LIFT`] so the
+    /// folded cloth falls open, draw apart by [`FLATTEN_STRETCH`] each, and lay it down moving
+    /// [`FLATTEN_LAY`] across their line, towards the arms, as they lower; then let go and
+    /// park. The points are the two farthest apart, else the object's left and right ends,
+    /// else those of its half nearer the arms: the first pair, inset and yaw whose every
+    /// motion the envelope allows.
+    #[allow(clippy::type_complexity)]
+    fn flatten_motion(&self, frame: &Frame) -> Result<(BTreeMap<Arm, [f64; 3]>, Vec<Stage>, f64, f64), ExecError> {
+        let pts = self.object_on_table(frame).ok_or_else(|| {
+            ExecError::new(format!("frame {}: no object stands out of the table to lay flat", frame.id))
+        })?;
+        let near_x = mean(&pts)[0];
+        let near: Vec<[f64; 2]> = pts.iter().copied().filter(|p| p[0] <= near_x).collect();
+        let ends = |pts: &[[f64; 2]]| -> Option<([f64; 2], [f64; 2])> {
+            let by_y = |a: &&[f64; 2], b: &&[f64; 2]| a[1].total_cmp(&b[1]);
+            Some((*pts.iter().max_by(by_y)?, *pts.iter().min_by(by_y)?))
+        };
+        let pairs: Vec<([f64; 2], [f64; 2])> =
+            [farthest_pair(&pts), ends(&pts), ends(&near)].into_iter().flatten().collect();
+        let table = self.calibration.cell.table_z;
+        let f = Frames { calibration: self.calibration };
+        let m = &self.motion;
+        let mut refused = String::new();
+        for (a, b) in pairs {
+            let (left, right) = if a[1] >= b[1] { (a, b) } else { (b, a) };
+            let (dx, dy) = (left[0] - right[0], left[1] - right[1]);
+            let span = dx.hypot(dy);
+            if span < 0.1 {
+                if refused.is_empty() {
+                    refused = format!("points {span:.3} m apart: too close for two hands");
+                }
+                continue;
+            }
+            // Outwards for each hand, and across their line towards the arms' bases (-x).
+            let out = [dx / span, dy / span];
+            let across = if -out[1] <= 0.0 { [-out[1], out[0]] } else { [out[1], -out[0]] };
+            let across = if across[0].abs() < 1e-3 { [0.0, 0.0] } else { across };
+            let sign = |arm: Arm| if arm == Arm::Left { 1.0 } else { -1.0 };
+            let up = |arm: Arm, p: [f64; 3]| {
+                let s = sign(arm) * FLATTEN_STRETCH;
+                [p[0] + out[0] * s, p[1] + out[1] * s, table + FLATTEN_LIFT]
+            };
+            for inset in FLATTEN_INSETS.iter().filter(|&&i| 2.0 * i < span - 0.05) {
+                let grips: BTreeMap<Arm, [f64; 3]> = [
+                    (Arm::Left, [left[0] - out[0] * inset, left[1] - out[1] * inset, table]),
+                    (Arm::Right, [right[0] + out[0] * inset, right[1] + out[1] * inset, table]),
+                ]
+                .into_iter()
+                .collect();
+                for yaw in [0.0, FRAC_PI_2, -FRAC_PI_2, PI] {
+                    let takes: Vec<(Arm, [f64; 3], f64, f64)> =
+                        grips.iter().map(|(arm, p)| (*arm, *p, table + 0.002, yaw)).collect();
+                    let mut stages = m.take(&f, &takes);
+                    stages.push(Stage::Motion(super::motions::Phase {
+                        name: "lift_open",
+                        moves: grips.iter().map(|(arm, p)| (*arm, m.to(&f, *arm, up(*arm, *p), yaw))).collect(),
+                    }));
+                    let ends: Vec<(Arm, f64, [f64; 3])> = grips
+                        .iter()
+                        .map(|(arm, p)| {
+                            let q = up(*arm, *p);
+                            let lay = [q[0] + across[0] * FLATTEN_LAY, q[1] + across[1] * FLATTEN_LAY, table + m.lift];
+                            (*arm, yaw, lay)
+                        })
+                        .collect();
+                    stages.push(Stage::Motion(super::motions::Phase {
+                        name: "lay",
+                        moves: ends.iter().map(|&(arm, y, p)| (arm, m.to(&f, arm, p, y))).collect(),
+                    }));
+                    stages.extend(m.let_go(&f, &ends));
+                    match check_stages(&self.envelope, stages.clone(), self.link) {
+                        Ok(()) => return Ok((grips, stages, *inset, yaw)),
+                        Err(e) if refused.is_empty() => refused = e,
+                        Err(_) => {}
+                    }
+                }
+            }
+        }
+        Err(ExecError::new(format!(
+            "no two far-apart points of the object to take within the arms' motions: {refused}"
+        )))
+    }
+
     /// Where the arms are now, from their state streams (or where the plan left them).
     fn refresh_tcp(&mut self, plan: &GraspPlan) {
         for arm in Arm::BOTH {
@@ -1625,6 +1866,52 @@ impl OrganizeExecutor<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A grey table with red rectangles on it (x0, y0, x1, y1 pixels), and a blue box.
+    fn table_with(rects: &[[u32; 4]], boxed: Option<[u32; 4]>) -> Frame {
+        let mut rgb = image::RgbImage::from_pixel(320, 240, image::Rgb([150, 150, 150]));
+        let paint = |rgb: &mut image::RgbImage, r: [u32; 4], c: [u8; 3]| {
+            for y in r[1]..r[3] {
+                for x in r[0]..r[2] {
+                    rgb.put_pixel(x, y, image::Rgb(c));
+                }
+            }
+        };
+        for r in rects {
+            paint(&mut rgb, *r, [200, 40, 40]);
+        }
+        if let Some(b) = boxed {
+            paint(&mut rgb, b, [40, 40, 200]);
+        }
+        Frame::rgb_only(0, rgb)
+    }
+
+    #[test]
+    fn a_fold_is_measured_by_the_share_of_its_footprint_at_the_start_it_covers() {
+        let flat = table_with(&[[80, 60, 240, 180]], None);
+        // Folded right onto left: half the footprint.
+        let half = footprint_coverage(&flat, &table_with(&[[80, 60, 160, 180]], None)).unwrap();
+        assert!((half - 0.5).abs() < 0.03, "{half}");
+        // A box beside the folded cloth stands out with it, but lies off the footprint.
+        let boxed = table_with(&[[80, 60, 160, 180]], Some([260, 20, 300, 60]));
+        let with_box = footprint_coverage(&flat, &boxed).unwrap();
+        assert!((with_box - half).abs() < 0.01, "{with_box} against {half}");
+        // A fold that slid back open covers nearly all of it.
+        let open = footprint_coverage(&flat, &table_with(&[[80, 60, 232, 180]], None)).unwrap();
+        assert!(open > 0.9, "{open}");
+        // Nothing stands out of the table: nothing to measure.
+        assert_eq!(footprint_coverage(&table_with(&[], None), &flat), None);
+    }
+
+    #[test]
+    fn pieces_are_the_connected_parts_of_a_mask() {
+        let mask = [1, 1, 0, 1, 0, 0, 0, 1, 1, 0, 0, 0];
+        let p = pieces(&mask, 4);
+        assert_eq!(p.iter().map(Vec::len).collect::<Vec<_>>(), [2, 2, 1], "{p:?}");
+        let (a, b) = farthest_pair(&[[0.0, 0.0], [0.1, 0.1], [0.4, 0.3], [0.2, 0.0]]).unwrap();
+        assert_eq!((a, b), ([0.0, 0.0], [0.4, 0.3]));
+        assert_eq!(farthest_pair(&[]), None);
+    }
 
     #[test]
     fn an_object_whose_blocked_candidates_lie_beside_the_bases_is_drawn_away_from_the_arms() {

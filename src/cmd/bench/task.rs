@@ -180,6 +180,7 @@ fn recoveries(events: &[Value]) -> BTreeMap<String, usize> {
                 if reason.contains("grasp missed") { "grasp retried" } else { "step grounded again" }
             }
             (Some("plan_abandoned"), _) => "plan taken over",
+            (Some("misfold_undone"), _) if e["failed"].is_null() => "misfold undone",
             (Some("step"), _) if !e["before_grasp"].is_null() => "placed from the view before its grasp",
             _ => continue,
         };
@@ -206,6 +207,8 @@ fn failure_class(reason: &str) -> String {
     let r = reason.to_lowercase();
     let class = if r.starts_with(ray::FAILED_ON_RAY) {
         ray::FAILED_ON_RAY
+    } else if r.starts_with("misfold") {
+        "misfold"
     } else if r.contains("grasp missed") {
         "grasp missed"
     } else if r.contains("confidence") {
@@ -578,6 +581,10 @@ mod tests {
         assert_eq!(failure_class("step `pick`: infeasible: grasp missed: left arm closed at 0.0000 m"), "grasp missed");
         assert_eq!(failure_class("plan a: step `x`: confidence 0.2 below 0.3"), "low grounding confidence");
         assert_eq!(failure_class("goal: coverage 0.500 above the maximum 0.400"), "goal: coverage");
+        let again =
+            "misfold: after plan `a` the object covers 0.9 of its footprint at the start, above 0.4, after 1 undone";
+        assert_eq!(failure_class(again), "misfold");
+        assert_eq!(failure_class("misfold: after plan `a` ...; laying it flat: grasp missed"), "misfold");
         assert_eq!(failure_class("ray task failed: NodeDiedError: the node was lost"), "ray task failed");
     }
 
@@ -608,6 +615,9 @@ mod tests {
     fn recoveries_are_counted_by_kind_from_the_record() {
         let events: Vec<Value> = [
             json!({"event": "plan_started", "plan": "a"}),
+            json!({"event": "misfold_undone", "plan": "a", "reason": "misfold: x"}),
+            json!({"event": "plan_started", "plan": "a", "after": "misfold_undone"}),
+            json!({"event": "misfold_undone", "plan": "a", "reason": "misfold: x", "failed": "no object"}),
             json!({"event": "step_executed", "outcome": "infeasible", "decision": "retry", "reason": "grasp missed: x"}),
             json!({"event": "step_executed", "outcome": "reground", "reason": "recovery: dragged it 0.06 m"}),
             json!({"event": "step_executed", "outcome": "reground", "reason": "operator asked to re-ground"}),
@@ -624,6 +634,7 @@ mod tests {
         assert_eq!(r.get("dragged within reach"), Some(&1));
         assert_eq!(r.get("plan taken over"), Some(&1), "the last abandoned plan hands over to none: {r:?}");
         assert_eq!(r.get("placed from the view before its grasp"), Some(&1));
-        assert_eq!(r.len(), 4, "{r:?}");
+        assert_eq!(r.get("misfold undone"), Some(&1), "an undo that failed lays nothing flat: {r:?}");
+        assert_eq!(r.len(), 5, "{r:?}");
     }
 }
