@@ -4,7 +4,8 @@
 
 use crate::common::{agdo_in, repo, text};
 use agdo_core::planner::{
-    ExecError, GroundOnly, Planner, RunOutcome, RunSummary, StaticFrames, StepContext, StepExecutor, StepOutcome,
+    ExecError, FrameError, FrameRequest, FrameSource, GroundOnly, Planner, RunOutcome, RunSummary, StaticFrames,
+    StepContext, StepExecutor, StepOutcome,
 };
 use agdo_core::record::{self, RunRecorder};
 use agdo_core::scripted::ScriptedPlugin;
@@ -391,11 +392,38 @@ impl StepExecutor for Folding {
     }
 }
 
-/// The pants (goal: at most 0.4 of the footprint at the start) with the executor `ex`.
+/// Frames of a camera whose noise makes every frame differ from the others, or of a still
+/// picture (the same image every time).
+struct Camera {
+    frames: StaticFrames,
+    live: bool,
+}
+
+impl Camera {
+    fn new(live: bool) -> Self {
+        Self { frames: StaticFrames::new(Frame::rgb_only(0, image::RgbImage::new(16, 16))), live }
+    }
+}
+
+impl FrameSource for Camera {
+    fn next_frame(&mut self, request: &FrameRequest) -> Result<Frame, FrameError> {
+        let mut frame = self.frames.next_frame(request)?;
+        if self.live {
+            frame.rgb.put_pixel(0, 0, image::Rgb([(frame.id % 251) as u8 + 1, 0, 0]));
+        }
+        Ok(frame)
+    }
+}
+
+/// The pants (goal: at most 0.4 of the footprint at the start) with the executor `ex`, on
+/// frames of a live camera.
 fn pants_folded(ex: &mut Folding) -> (RunSummary, Vec<Value>) {
+    pants_folded_on(ex, Camera::new(true))
+}
+
+fn pants_folded_on(ex: &mut Folding, mut frames: Camera) -> (RunSummary, Vec<Value>) {
     let strategy = StrategySource::Embedded.load("pants").unwrap();
     let plugin = HiddenWhileHeld::new(0.9, 0.9);
-    let mut frames = StaticFrames::new(Frame::rgb_only(0, image::RgbImage::new(16, 16)));
     let mut rec = RunRecorder::in_memory();
     let summary = Planner::new(&plugin).run(&strategy, &mut frames, ex, &mut rec).unwrap();
     (summary, rec.events().to_vec())
@@ -455,6 +483,11 @@ fn a_plan_is_not_checked_where_nothing_could_undo_a_misfold() {
     let (summary, events) = pants_folded(&mut ex);
     assert_eq!(summary.outcome, RunOutcome::Succeeded);
     assert!(checks(&events).is_empty());
+    // A still picture (each frame the first to the pixel) shows nothing the arms did.
+    let mut ex = Folding::new(&[0.9]);
+    let (summary, events) = pants_folded_on(&mut ex, Camera::new(false));
+    assert_eq!((summary.outcome, ex.flattened), (RunOutcome::Succeeded, 0));
+    assert!(checks(&events).is_empty());
     let mut ex = Folding::new(&[]);
     let (summary, events) = pants_folded(&mut ex);
     assert_eq!(summary.outcome, RunOutcome::Succeeded);
@@ -463,7 +496,7 @@ fn a_plan_is_not_checked_where_nothing_could_undo_a_misfold() {
     // A strategy whose goal bounds no footprint (the hat is hung) is not checked.
     let strategy = StrategySource::Embedded.load("hat").unwrap();
     let plugin = HiddenWhileHeld::new(0.9, 0.9);
-    let mut frames = StaticFrames::new(Frame::rgb_only(0, image::RgbImage::new(16, 16)));
+    let mut frames = Camera::new(true);
     let mut rec = RunRecorder::in_memory();
     let mut ex = Folding::new(&[0.9]);
     let summary = Planner::new(&plugin).run(&strategy, &mut frames, &mut ex, &mut rec).unwrap();

@@ -666,8 +666,9 @@ impl<'a> Planner<'a> {
     /// within the goal's `coverage_max` (and [`MISFOLD_MARGIN`]). Above it the fold did not come out (a half slid back
     /// or left open, the cloth dragged along): the executor lays the object flat again and
     /// the plan runs once more, [`MISFOLD_RETRIES`] times at most; a misfold after that fails
-    /// the run. Nothing is checked where the goal bounds no footprint, the executor cannot
-    /// undo a fold or measure a footprint.
+    /// the run. Nothing is checked where the goal bounds no footprint, the frame is the first
+    /// to the pixel (a still picture shows nothing the arms did), or the executor cannot undo
+    /// a fold or measure a footprint.
     #[allow(clippy::too_many_arguments)]
     fn check_plan(
         &self,
@@ -691,6 +692,11 @@ impl<'a> Planner<'a> {
                 }
             }
         };
+        // A picture the same to the pixel as the first is a still one (a file, a scene without
+        // a cell): it shows nothing the arms did. A camera's own noise never repeats a frame.
+        if frame.rgb.as_raw() == start.rgb.as_raw() {
+            return Ok(Checked::Done);
+        }
         let Some(coverage) = executor.coverage(start, &frame) else {
             record.emit(
                 "plan_checked",
