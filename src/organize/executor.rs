@@ -208,8 +208,8 @@ const MAX_PULL: f64 = 0.3;
 const MAX_STEP_DRAGS: u32 = 2;
 const MAX_DRAGS: u32 = 4;
 
-/// Laying a misfolded object flat: each hand takes one of the two points of the outline
-/// farthest apart this far in from it (the first that the arms reach), ...
+/// Laying a misfolded object flat: each hand takes one of two far-apart points of the
+/// outline this far in from it (the first that the arms reach), ...
 const FLATTEN_INSETS: [f64; 3] = [0.02, 0.05, 0.09];
 /// ... lifts it this high above the table, so that the folded cloth hangs open under the
 /// hands, each hand drawn this far outwards along the line between them to open it, ...
