@@ -1390,7 +1390,7 @@ fn footprint_coverage(start: &Frame, now: &Frame) -> Option<f64> {
         return None;
     }
     let whole = before.mask.iter().filter(|&&m| m != 0).count();
-    let pieces = pieces(&after.mask, after.width);
+    let pieces = agdo_plugins::heuristic::segment::pieces(&after).ok()?;
     let kept: usize = pieces
         .iter()
         .filter(|p| {
@@ -1406,39 +1406,6 @@ fn footprint_coverage(start: &Frame, now: &Frame) -> Option<f64> {
         "footprint pieces (pixels)"
     );
     (whole > 0).then(|| kept as f64 / whole as f64)
-}
-
-/// The 4-connected pieces of a mask (`width` pixels a row), each as its pixel indices.
-fn pieces(mask: &[u8], width: usize) -> Vec<Vec<usize>> {
-    let mut seen = vec![false; mask.len()];
-    let mut out = Vec::new();
-    for first in 0..mask.len() {
-        if mask[first] == 0 || seen[first] {
-            continue;
-        }
-        seen[first] = true;
-        let mut piece = vec![first];
-        let mut k = 0;
-        while k < piece.len() {
-            let i = piece[k];
-            k += 1;
-            let (x, y) = (i % width, i / width);
-            let near = [
-                (x > 0).then(|| i - 1),
-                (x + 1 < width).then_some(i + 1),
-                (y > 0).then(|| i - width),
-                (i + width < mask.len()).then_some(i + width),
-            ];
-            for n in near.into_iter().flatten() {
-                if mask[n] != 0 && !seen[n] {
-                    seen[n] = true;
-                    piece.push(n);
-                }
-            }
-        }
-        out.push(piece);
-    }
-    out
 }
 
 /// The two points of `pts` farthest apart (among about [`FLATTEN_POINTS`] of them).
@@ -1752,14 +1719,7 @@ impl grasp::MotionCheck for StepMotionCheck<'_, '_> {
 impl OrganizeExecutor<'_> {
     /// Where the arms are now, from their state streams (unchanged without them).
     fn refresh_tcp_from_link(&mut self) {
-        for arm in Arm::BOTH {
-            if let Some(p) = self.link.and_then(|l| l.tcp_world(arm, self.calibration)) {
-                match arm {
-                    Arm::Left => self.tcp.left = p,
-                    Arm::Right => self.tcp.right = p,
-                }
-            }
-        }
+        self.refresh_tcp_or(|_| None);
     }
 
     /// The motion that lays a misfolded object flat: both hands take two far-apart points of
@@ -1848,12 +1808,19 @@ impl OrganizeExecutor<'_> {
 
     /// Where the arms are now, from their state streams (or where the plan left them).
     fn refresh_tcp(&mut self, plan: &GraspPlan) {
-        for arm in Arm::BOTH {
-            let fallback = plan.grasps.get(&arm).map(|g| {
-                let p = self.calibration.world_from_base.get(arm) * Point3::from(g.retreat);
+        let calibration = self.calibration;
+        self.refresh_tcp_or(|arm| {
+            plan.grasps.get(&arm).map(|g| {
+                let p = calibration.world_from_base.get(arm) * Point3::from(g.retreat);
                 [p.x, p.y, p.z]
-            });
-            if let Some(p) = self.link.and_then(|l| l.tcp_world(arm, self.calibration)).or(fallback) {
+            })
+        });
+    }
+
+    /// Where the arms are now, from their state streams, else where `fallback` says.
+    fn refresh_tcp_or(&mut self, fallback: impl Fn(Arm) -> Option<[f64; 3]>) {
+        for arm in Arm::BOTH {
+            if let Some(p) = self.link.and_then(|l| l.tcp_world(arm, self.calibration)).or_else(|| fallback(arm)) {
                 match arm {
                     Arm::Left => self.tcp.left = p,
                     Arm::Right => self.tcp.right = p,
@@ -1905,8 +1872,17 @@ mod tests {
 
     #[test]
     fn pieces_are_the_connected_parts_of_a_mask() {
-        let mask = [1, 1, 0, 1, 0, 0, 0, 1, 1, 0, 0, 0];
-        let p = pieces(&mask, 4);
+        let mask = vec![1, 1, 0, 1, 0, 0, 0, 1, 1, 0, 0, 0];
+        let seg = Segmentation {
+            width: 4,
+            height: 3,
+            holes: vec![0; mask.len()],
+            mask,
+            contours: Vec::new(),
+            area: 6.0,
+            used_depth: false,
+        };
+        let p = agdo_plugins::heuristic::segment::pieces(&seg).unwrap();
         assert_eq!(p.iter().map(Vec::len).collect::<Vec<_>>(), [2, 2, 1], "{p:?}");
         let (a, b) = farthest_pair(&[[0.0, 0.0], [0.1, 0.1], [0.4, 0.3], [0.2, 0.0]]).unwrap();
         assert_eq!((a, b), ([0.0, 0.0], [0.4, 0.3]));

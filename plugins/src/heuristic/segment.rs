@@ -280,6 +280,21 @@ pub fn segment_closing(frame: &Frame, scales: &[i32]) -> opencv::Result<Option<S
     Ok(Some(Segmentation { width: w, height: h, mask, contours, area, holes, used_depth }))
 }
 
+/// The 4-connected pieces of a segmentation's mask, each as its pixel indices (row-major),
+/// from OpenCV's connected components.
+pub fn pieces(seg: &Segmentation) -> opencv::Result<Vec<Vec<usize>>> {
+    let src = Mat::new_rows_cols_with_data(seg.height as i32, seg.width as i32, &seg.mask)?;
+    let mut labels = Mat::default();
+    let n = imgproc::connected_components(&src, &mut labels, 4, core::CV_32S)?;
+    let mut out = vec![Vec::new(); n.max(1) as usize - 1];
+    for (i, &label) in labels.data_typed::<i32>()?.iter().enumerate() {
+        if label > 0 {
+            out[label as usize - 1].push(i);
+        }
+    }
+    Ok(out)
+}
+
 /// The sides of the object's smallest enclosing rotated rectangle (OpenCV `minAreaRect` over
 /// its outer contours), as two unit image directions at right angles: an object laid turned
 /// on the table has its sides, and is folded across them, at that turn. `None` for fewer than
