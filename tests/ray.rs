@@ -243,14 +243,20 @@ fn bench_task_on_ray_survives_a_lost_node_and_matches_the_local_run() {
     assert_eq!(removed["event"], "removed", "{removed}");
     println!("removed the added node {:.1} s into the run of {lost_run}", t1.elapsed().as_secs_f64());
 
-    // A liveness bound, not a speed target: the two runs left share the head's one CPU, and a
-    // busy machine takes a minute or more for each.
-    let deadline = Instant::now() + Duration::from_secs(360);
+    // A liveness bound, not a speed target: the runs left share the head's one CPU, one after
+    // another, and a busy machine takes a minute or more for each (five on 2 cores with a
+    // benchmark beside the suite). So the bound is on progress: the driver must log an event
+    // (a run started, finished or retried) at least every 10 minutes.
+    let (mut seen, mut last) = (0, Instant::now());
     let status = loop {
         if let Some(s) = bench.0.try_wait().unwrap() {
             break s;
         }
-        assert!(Instant::now() < deadline, "agdo bench task --ray did not finish: {:?}", events(&ray_out));
+        let now = events(&ray_out);
+        if now.len() > seen {
+            (seen, last) = (now.len(), Instant::now());
+        }
+        assert!(last.elapsed() < Duration::from_secs(600), "agdo bench task --ray made no progress in 600 s: {now:?}");
         std::thread::sleep(Duration::from_millis(300));
     };
     let ray_s = t1.elapsed().as_secs_f64();
