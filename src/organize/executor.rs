@@ -1347,7 +1347,7 @@ impl StepExecutor for OrganizeExecutor<'_> {
         let (records, batches) = self.build(&id, stages, None).map_err(ExecError::new)?;
         let checked: BTreeMap<Arm, ()> = grips.keys().map(|a| (*a, ())).collect();
         let done = self.run_batches(&id, records, batches, &checked);
-        self.refresh_tcp_from_link();
+        self.refresh_tcp_or(|_| None);
         let (commands, check) = match done {
             Ok(d) => d,
             Err(e) if e.detail.get("grasp_check").is_some() => {
@@ -1717,11 +1717,6 @@ impl grasp::MotionCheck for StepMotionCheck<'_, '_> {
 }
 
 impl OrganizeExecutor<'_> {
-    /// Where the arms are now, from their state streams (unchanged without them).
-    fn refresh_tcp_from_link(&mut self) {
-        self.refresh_tcp_or(|_| None);
-    }
-
     /// The motion that lays a misfolded object flat: both hands take two far-apart points of
     /// its outline (the left hand the one further left), lift it [`FLATTEN_LIFT`] so the
     /// folded cloth falls open, draw apart by [`FLATTEN_STRETCH`] each, and lay it down moving
@@ -1817,7 +1812,8 @@ impl OrganizeExecutor<'_> {
         });
     }
 
-    /// Where the arms are now, from their state streams, else where `fallback` says.
+    /// Where the arms are now, from their state streams, else where `fallback` says (unchanged
+    /// where it says nothing).
     fn refresh_tcp_or(&mut self, fallback: impl Fn(Arm) -> Option<[f64; 3]>) {
         for arm in Arm::BOTH {
             if let Some(p) = self.link.and_then(|l| l.tcp_world(arm, self.calibration)).or_else(|| fallback(arm)) {
@@ -1871,19 +1867,7 @@ mod tests {
     }
 
     #[test]
-    fn pieces_are_the_connected_parts_of_a_mask() {
-        let mask = vec![1, 1, 0, 1, 0, 0, 0, 1, 1, 0, 0, 0];
-        let seg = Segmentation {
-            width: 4,
-            height: 3,
-            holes: vec![0; mask.len()],
-            mask,
-            contours: Vec::new(),
-            area: 6.0,
-            used_depth: false,
-        };
-        let p = agdo_plugins::heuristic::segment::pieces(&seg).unwrap();
-        assert_eq!(p.iter().map(Vec::len).collect::<Vec<_>>(), [2, 2, 1], "{p:?}");
+    fn the_farthest_pair_is_the_two_points_farthest_apart() {
         let (a, b) = farthest_pair(&[[0.0, 0.0], [0.1, 0.1], [0.4, 0.3], [0.2, 0.0]]).unwrap();
         assert_eq!((a, b), ([0.0, 0.0], [0.4, 0.3]));
         assert_eq!(farthest_pair(&[]), None);

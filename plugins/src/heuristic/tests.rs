@@ -409,3 +409,19 @@ fn the_table_seen_through_a_bags_strap_is_a_hole_of_the_object() {
     // The mask is filled: the window counts as the object's area.
     assert_eq!(seg.mask[220 * seg.width + 320], 1);
 }
+
+#[test]
+fn pieces_are_the_connected_parts_of_a_mask() {
+    let mask = vec![1, 1, 0, 1, 0, 0, 0, 1, 1, 0, 0, 0];
+    let seg = segment::Segmentation {
+        width: 4,
+        height: 3,
+        holes: vec![0; mask.len()],
+        mask,
+        contours: Vec::new(),
+        area: 6.0,
+        used_depth: false,
+    };
+    let p = segment::pieces(&seg).unwrap();
+    assert_eq!(p.iter().map(Vec::len).collect::<Vec<_>>(), [2, 2, 1], "{p:?}");
+}
